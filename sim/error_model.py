@@ -1,0 +1,109 @@
+"""Discrete LPV tracking-error model and its polytope, SPEC section 2, (4)-(6).
+
+    e(k+1) = A(theta) e(k) + B2 u_e(k) + B1 w(k),   theta = [v_d, phi_d, e3]
+
+Only four entries of A vary with theta: a13 = -T v_d sin(phi_d), a23 = T v_d cos(phi_d),
+a14 = T cos(phi_d + e3), a24 = T sin(phi_d + e3).
+
+[reading] B1 is taken 5x2, one disturbance channel per uncertain parameter:
+B1 = [[0,0],[0,0],[0,0],[T dbeta1,max, 0],[0, T dbeta2,max]] with
+w_j = dbeta_j u_j / dbeta_j,max, so |w_j| <= |u_j|. With true betas, the error of the
+nonlinear model's Euler step is then exactly A e + B2 u_e + B1 w.
+
+[reading] The polytope Omega_i(k) of (6) must contain every A the look-ahead can take:
+the reference's (v_d, phi_d) at the coming samples and e3 in an interval that contains
+the measured e3 and zero, widened by a margin. Rather than the 16-vertex box of the four
+entries, `polytope_vertices` encloses the two arcs they lie on by triangles, which is
+tighter and gives 3 vertices on a straight reference at constant speed (SPEC 2: each
+vertex costs solver time).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+def a_matrix(period: float, v_d: float, phi_d: float, e3: float) -> np.ndarray:
+    """A_i(theta) of (4)-(5), shape (5, 5)."""
+    a = np.eye(5)
+    a[0, 2] = -period * v_d * np.sin(phi_d)
+    a[1, 2] = period * v_d * np.cos(phi_d)
+    a[0, 3] = period * np.cos(phi_d + e3)
+    a[1, 3] = period * np.sin(phi_d + e3)
+    a[2, 4] = period
+    return a
+
+
+def b2_matrix(period: float, beta_nominal: np.ndarray) -> np.ndarray:
+    """B2 of (4) with the nominal betas, shape (5, 2)."""
+    b = np.zeros((5, 2))
+    b[3, 0], b[4, 1] = period * beta_nominal[0], period * beta_nominal[1]
+    return b
+
+
+def b1_matrix(period: float, dbeta_max: np.ndarray) -> np.ndarray:
+    """B1 of (4), 5x2 (see the module's [reading]), shape (5, 2)."""
+    return b2_matrix(period, dbeta_max)
+
+
+def _arc_polygon(angle_lo: float, angle_hi: float) -> np.ndarray:
+    """A small polygon enclosing the unit-circle arc over [angle_lo, angle_hi], shape (P, 2).
+
+    A point for a zero-width arc; for a half-width h <= pi/4 the triangle of the two end
+    points and the tangents' intersection (at radius 1/cos h), which is tighter than a box
+    and has one vertex fewer; otherwise the axis-aligned box of the arc.
+    """
+    h = 0.5 * (angle_hi - angle_lo)
+    mid = 0.5 * (angle_hi + angle_lo)
+    if h <= 1e-12:
+        return np.array([[np.cos(mid), np.sin(mid)]])
+    if h <= np.pi / 4:
+        angles = np.array([angle_lo, angle_hi])
+        ends = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        apex = np.array([np.cos(mid), np.sin(mid)]) / np.cos(h)
+        return np.vstack([ends, apex])
+    quarter = np.pi / 2
+    a = np.concatenate([[angle_lo, angle_hi],
+                        quarter * np.arange(np.ceil(angle_lo / quarter), np.floor(angle_hi / quarter) + 1)])
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c.min(), s.min()], [c.min(), s.max()], [c.max(), s.min()], [c.max(), s.max()]])
+
+
+def _dedupe(points: np.ndarray, tol: float = 1e-12) -> np.ndarray:
+    keep: list[np.ndarray] = []
+    for p in points:
+        if all(np.max(np.abs(p - q)) > tol for q in keep):
+            keep.append(p)
+    return np.array(keep)
+
+
+def polytope_vertices(
+    period: float,
+    v_d: np.ndarray,
+    phi_d: np.ndarray,
+    e3_range: tuple[float, float],
+) -> np.ndarray:
+    """Vertices of Omega_i(k), (6): every A(theta) over the look-ahead lies in their hull.
+
+    v_d, phi_d: the reference at the look-ahead samples, shape (H,), phi_d unwrapped.
+    e3_range: an interval of heading errors, containing the measured e3.
+
+    The varying entries come in two pairs: (a13, a23) = T v_d (-sin phi_d, cos phi_d) and
+    (a14, a24) = T (cos(phi_d + e3), sin(phi_d + e3)). Each pair lies on an arc (scaled by
+    the range of v_d for the first), enclosed by `_arc_polygon`; the polytope is the
+    product of the two polygons. Returns shape (L, 5, 5), L <= 36, L = 3 for a straight
+    reference at constant speed.
+    """
+    v_d, phi_d = np.asarray(v_d, float), np.asarray(phi_d, float)
+    speeds = np.unique(np.round([v_d.min(), v_d.max()], 12))
+    pair1 = np.vstack([period * v * _arc_polygon(phi_d.min() + np.pi / 2, phi_d.max() + np.pi / 2)
+                       for v in speeds])
+    pair1 = _dedupe(pair1)
+    pair2 = period * _arc_polygon(phi_d.min() + e3_range[0], phi_d.max() + e3_range[1])
+    base = a_matrix(period, 0.0, 0.0, 0.0)
+    vertices = np.repeat(base[None], len(pair1) * len(pair2), axis=0)
+    for n, (p1, p2) in enumerate(itertools.product(pair1, pair2)):
+        vertices[n, 0, 2], vertices[n, 1, 2] = p1
+        vertices[n, 0, 3], vertices[n, 1, 3] = p2
+    return vertices

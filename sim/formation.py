@@ -1,0 +1,139 @@
+"""Formation graph and objective, SPEC section 4, (15)-(18).
+
+Graph Psi = (tau, E0) with an edge l = (i, j) and a desired relative vector d_ij. The
+formation vector F = D eta + d has f_l = eta_i - eta_j + d_ij for every edge and
+f_{m+1} = eta_1 (robot 1 is the leader); F = 0 means "in formation, leader on the
+reference". Its equilibrium eta_c solves D eta_c = -d, so eta_j = eta_i + d_ij along every
+edge: `places` gives these offsets c_i relative to the leader.
+
+Qf = blkdiag(q1 D^T D, q2 I) in the ordering (eta_1..eta_Na, sigma_1..sigma_Na) (18), and
+[reading] Q_i = lambda_max(Qf) I5 for every robot so that diag(Q_i) >= Qf (SPEC 4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class FormationError(ValueError):
+    """A formation graph that cannot define a formation."""
+
+
+@dataclass(frozen=True)
+class Formation:
+    """Edges (0-based robot indices), one d_ij per edge, and the frame of the offsets."""
+
+    n_robots: int
+    edges: tuple[tuple[int, int], ...]
+    offsets: np.ndarray
+    """d_ij per edge, shape (m, 2)."""
+    rotate_with_heading: bool = False
+    """[gap] False: world-frame offsets as in the paper. True: the offsets turn with the
+    reference heading (the places are p_d + R(phi_d) c_i)."""
+
+    def __post_init__(self) -> None:
+        offsets = np.asarray(self.offsets, dtype=float).reshape(-1, 2)
+        object.__setattr__(self, "offsets", offsets)
+        validate(self)
+
+    @property
+    def incidence(self) -> np.ndarray:
+        """D of (15) for scalar positions, shape (m + 1, Na); the full D is kron(., I2)."""
+        d = np.zeros((len(self.edges) + 1, self.n_robots))
+        for row, (i, j) in enumerate(self.edges):
+            d[row, i], d[row, j] = 1.0, -1.0
+        d[-1, 0] = 1.0
+        return d
+
+    @property
+    def d_matrix(self) -> np.ndarray:
+        """D of (15)-(17), shape (2(m + 1), 2 Na), acting on (eta_1, ..., eta_Na)."""
+        return np.kron(self.incidence, np.eye(2))
+
+    @property
+    def d_vector(self) -> np.ndarray:
+        """d of (15): the d_ij stacked, then zero for the leader row, shape (2(m + 1),)."""
+        return np.concatenate([self.offsets.ravel(), np.zeros(2)])
+
+    @property
+    def places(self) -> np.ndarray:
+        """c_i, each robot's place relative to the leader: eta_c of D eta_c = -d, (Na, 2)."""
+        sol, *_ = np.linalg.lstsq(self.d_matrix, -self.d_vector, rcond=None)
+        return sol.reshape(self.n_robots, 2)
+
+    def neighbours(self, i: int) -> list[int]:
+        """N_i: robots sharing an edge with robot i."""
+        return sorted({b for a, b in self.edges if a == i} | {a for a, b in self.edges if b == i})
+
+    def qf(self, q1: float, q2: float) -> np.ndarray:
+        """Qf of (18), shape (5 Na, 5 Na), ordering (eta_1..eta_Na, sigma_1..sigma_Na)."""
+        dm = self.d_matrix
+        n = self.n_robots
+        out = np.zeros((5 * n, 5 * n))
+        out[: 2 * n, : 2 * n] = q1 * dm.T @ dm
+        out[2 * n :, 2 * n :] = q2 * np.eye(3 * n)
+        return out
+
+    def q_scalar(self, q1: float, q2: float) -> float:
+        """q_i with Q_i = q_i I5 = lambda_max(Qf) I5 (SPEC 4 [reading])."""
+        return float(np.linalg.eigvalsh(self.qf(q1, q2)).max())
+
+
+def validate(f: Formation) -> None:
+    """Raise FormationError unless the graph is connected and its offsets consistent."""
+    n = f.n_robots
+    if n < 1:
+        raise FormationError("a formation needs at least one robot")
+    if len(f.offsets) != len(f.edges):
+        raise FormationError(f"{len(f.edges)} edges but {len(f.offsets)} offsets d_ij")
+    seen_edges: set[frozenset[int]] = set()
+    for i, j in f.edges:
+        if not (0 <= i < n and 0 <= j < n):
+            raise FormationError(f"edge ({i + 1}, {j + 1}) names a robot outside 1..{n}")
+        if i == j:
+            raise FormationError(f"edge ({i + 1}, {j + 1}) joins a robot to itself")
+        if frozenset((i, j)) in seen_edges:
+            raise FormationError(f"edge ({i + 1}, {j + 1}) is given twice")
+        seen_edges.add(frozenset((i, j)))
+    reached, frontier = {0}, [0]
+    while frontier:
+        k = frontier.pop()
+        for j in f.neighbours(k):
+            if j not in reached:
+                reached.add(j)
+                frontier.append(j)
+    missing = sorted(set(range(n)) - reached)
+    if missing:
+        names = ", ".join(str(m + 1) for m in missing)
+        raise FormationError(f"robots {names} are not connected to the leader (robot 1)")
+    residual = f.d_matrix @ f.places.ravel() + f.d_vector
+    if np.max(np.abs(residual), initial=0.0) > 1e-9:
+        raise FormationError(
+            "the offsets d_ij disagree around a cycle of the graph: no formation satisfies "
+            f"them all (largest mismatch {np.max(np.abs(residual)):.3g} m)"
+        )
+
+
+def hbar(
+    formation: Formation, e_tilde: np.ndarray, q1: float, q2: float
+) -> np.ndarray:
+    """Hbar_i of (23) for every robot at the measured shifted errors e~ (Na, 5) -> (Na,).
+
+    Hbar_i = (q1/2) sum_{j in N_i} |eta_i - eta_j|^2 + q2 |sigma_i|^2 + L_i, L_1 = q1 |eta_1|^2;
+    the factor 1/2 makes sum_i Hbar_i = |e~|^2_Qf (SPEC 5 [reading]).
+    """
+    eta, sigma = e_tilde[:, :2], e_tilde[:, 2:]
+    out = q2 * np.sum(sigma**2, axis=1)
+    for i, j in formation.edges:
+        half = 0.5 * q1 * np.sum((eta[i] - eta[j]) ** 2)
+        out[i] += half
+        out[j] += half
+    out[0] += q1 * np.sum(eta[0] ** 2)
+    return out
+
+
+def stack_eta_sigma(e_tilde: np.ndarray) -> np.ndarray:
+    """Reorder per-robot errors (Na, 5) into Qf's ordering (eta_1..eta_Na, sigma_1..)."""
+    return np.concatenate([e_tilde[:, :2].ravel(), e_tilde[:, 2:].ravel()])

@@ -1,0 +1,127 @@
+"""Obstacles as convex polygons, static or moving, SPEC section 3, (7)-(9).
+
+O(t) = {p : a_p . (p - v t) <= r_p, p = 1..R}: half-planes with unit normals a_p and
+offsets r_p at t = 0, translating at a constant velocity v. An obstacle may be unbounded
+(Example 1's strip); distances use its polygon clipped to a large box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+FAR = 1e4
+"""Half-width (m) of the box that closes unbounded obstacles for distance queries."""
+
+
+class ObstacleError(ValueError):
+    """An obstacle that is not a convex polygon with a non-empty interior."""
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """Half-planes normals (R, 2) . (p - velocity t) <= offsets (R,)."""
+
+    normals: np.ndarray
+    offsets: np.ndarray
+    velocity: np.ndarray
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.normals, float).reshape(-1, 2)
+        r = np.asarray(self.offsets, float).reshape(-1)
+        v = np.asarray(self.velocity, float).reshape(2)
+        if len(a) != len(r) or len(a) == 0:
+            raise ObstacleError("an obstacle needs as many offsets as normals, at least one")
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(r)) and np.all(np.isfinite(v))):
+            raise ObstacleError("obstacle numbers must be finite")
+        norm = np.linalg.norm(a, axis=1)
+        if np.any(norm < 1e-12):
+            raise ObstacleError("an obstacle normal is zero")
+        object.__setattr__(self, "normals", a / norm[:, None])
+        object.__setattr__(self, "offsets", r / norm)
+        object.__setattr__(self, "velocity", v)
+        if len(self.polygon(0.0)) < 3:
+            raise ObstacleError("the half-planes leave no area: the obstacle is empty")
+
+    @staticmethod
+    def from_vertices(vertices: np.ndarray, velocity: np.ndarray = np.zeros(2)) -> Obstacle:
+        """A convex polygon from its corners (any orientation); raises unless convex."""
+        pts = np.asarray(vertices, float).reshape(-1, 2)
+        if len(pts) < 3:
+            raise ObstacleError("a polygon needs at least 3 vertices")
+        edges = np.roll(pts, -1, axis=0) - pts
+        cross = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
+        if np.all(cross <= 1e-12):
+            pts, edges, cross = pts[::-1], -edges[::-1], -cross[::-1]
+        if not np.all(cross > 1e-12):
+            raise ObstacleError("the vertices do not form a convex polygon in order")
+        turning = np.sum(np.arctan2(cross, np.sum(edges * np.roll(edges, -1, axis=0), axis=1)))
+        if abs(turning - 2 * np.pi) > 1e-6:
+            raise ObstacleError("the vertices wind more than once: not a simple convex polygon")
+        normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)  # outward for CCW order
+        offsets = np.sum(normals * pts, axis=1)
+        return Obstacle(normals, offsets, np.asarray(velocity, float))
+
+    def offsets_at(self, t: float) -> np.ndarray:
+        """r_p(t) = r_p + a_p . v t: the half-planes at time t on the unmoved normals."""
+        return self.offsets + self.normals @ self.velocity * t
+
+    def translated(self, delta: np.ndarray) -> Obstacle:
+        """The same obstacle moved by delta (m)."""
+        return Obstacle(self.normals, self.offsets + self.normals @ np.asarray(delta, float), self.velocity)
+
+    def polygon(self, t: float) -> np.ndarray:
+        """Counter-clockwise vertices of O(t) clipped to the box |x|, |y| <= FAR, (P, 2)."""
+        box = np.array([[-FAR, -FAR], [FAR, -FAR], [FAR, FAR], [-FAR, FAR]])
+        poly = box + self.velocity * t
+        for a, r in zip(self.normals, self.offsets_at(t)):
+            poly = _clip(poly, a, r)
+            if len(poly) == 0:
+                break
+        return poly
+
+    def signed_distance(self, points: np.ndarray, t: float) -> np.ndarray:
+        """Distance from points (..., 2) to O(t): positive outside, negative inside."""
+        pts = np.asarray(points, float)
+        poly = self.polygon(t)
+        inside_depth = np.max(pts @ self.normals.T - self.offsets_at(t), axis=-1)
+        a, b = poly, np.roll(poly, -1, axis=0)
+        ab = b - a
+        rel = pts[..., None, :] - a
+        s = np.clip(np.sum(rel * ab, -1) / np.sum(ab * ab, -1), 0.0, 1.0)
+        dist = np.min(np.linalg.norm(rel - s[..., None] * ab, axis=-1), axis=-1)
+        return np.where(inside_depth > 0, dist, inside_depth)
+
+
+def _clip(poly: np.ndarray, a: np.ndarray, r: float) -> np.ndarray:
+    """Sutherland-Hodgman: the part of a convex polygon with a . p <= r."""
+    if len(poly) == 0:
+        return poly
+    out = []
+    vals = poly @ a - r
+    for k in range(len(poly)):
+        p, q, fp, fq = poly[k], poly[(k + 1) % len(poly)], vals[k], vals[(k + 1) % len(poly)]
+        if fp <= 0:
+            out.append(p)
+        if fp * fq < 0:
+            out.append(p + (q - p) * fp / (fp - fq))
+    return np.array(out).reshape(-1, 2)
+
+
+def clearance(
+    obstacles: list[Obstacle], positions: np.ndarray, times: np.ndarray, radii: np.ndarray
+) -> np.ndarray:
+    """Distance from each robot's disc to the nearest obstacle over time.
+
+    positions (K, Na, 2) at times (K,), radii (Na,) -> (K, Na); +inf with no obstacles;
+    negative means the disc overlaps an obstacle.
+    """
+    out = np.full(positions.shape[:2], np.inf)
+    for obstacle in obstacles:
+        if np.allclose(obstacle.velocity, 0.0):
+            d = obstacle.signed_distance(positions, 0.0)
+        else:
+            d = np.stack([obstacle.signed_distance(p, t) for p, t in zip(positions, times)])
+        out = np.minimum(out, d)
+    return out - radii[None, :]

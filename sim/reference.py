@@ -1,0 +1,171 @@
+"""Reference trajectories xi_d(t) = [x_d, y_d, phi_d, v_d, omega_d] and their rates.
+
+A reference gives the state and the rates [v_d', omega_d'] at any times; the nominal
+feedforward torque is u_d = [v_d' / beta1, omega_d' / beta2] (SPEC 2). The team follows
+one reference (the leader's); each robot's own desired state is its formation place,
+`place_states`. Any object with `state` and `rates` can be swapped in at run time: the
+trajectory planner does so with its regenerated references.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+
+class Reference(Protocol):
+    def state(self, t: np.ndarray) -> np.ndarray:
+        """xi_d at times t (...,) -> (..., 5)."""
+        ...
+
+    def rates(self, t: np.ndarray) -> np.ndarray:
+        """[v_d', omega_d'] at times t (...,) -> (..., 2)."""
+        ...
+
+
+def flat_state(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """State [phi, v, omega] and rates [v', omega'] of a unicycle from its path derivatives.
+
+    p1, p2, p3: velocity, acceleration and jerk of the position, (..., 2). The model (1)
+    is differentially flat in (x, y): phi = atan2(y', x'), v = |p'|,
+    omega = (p' x p'') / v^2, v' = (p' . p'') / v, and omega' from differentiating omega.
+    """
+    v2 = np.sum(p1**2, axis=-1)
+    v = np.sqrt(v2)
+    cross12 = p1[..., 0] * p2[..., 1] - p1[..., 1] * p2[..., 0]
+    cross13 = p1[..., 0] * p3[..., 1] - p1[..., 1] * p3[..., 0]
+    dot12 = np.sum(p1 * p2, axis=-1)
+    safe_v2 = np.maximum(v2, 1e-12)
+    phi = np.arctan2(p1[..., 1], p1[..., 0])
+    omega = cross12 / safe_v2
+    v_dot = dot12 / np.sqrt(safe_v2)
+    omega_dot = cross13 / safe_v2 - 2.0 * cross12 * dot12 / safe_v2**2
+    return np.stack([phi, v, omega], axis=-1), np.stack([v_dot, omega_dot], axis=-1)
+
+
+@dataclass(frozen=True)
+class StraightLine:
+    """xi_d(t) = (x0 + s t cos h, y0 + s t sin h, h, s, 0): the paper's examples."""
+
+    start: tuple[float, float] = (0.0, 0.0)
+    heading: float = 0.0
+    speed: float = 1.0
+
+    def state(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, float)
+        c, s = np.cos(self.heading), np.sin(self.heading)
+        one = np.ones_like(t)
+        return np.stack([self.start[0] + self.speed * t * c, self.start[1] + self.speed * t * s,
+                         self.heading * one, self.speed * one, 0.0 * one], axis=-1)
+
+    def rates(self, t: np.ndarray) -> np.ndarray:
+        return np.zeros((*np.shape(t), 2))
+
+
+@dataclass(frozen=True)
+class Circle:
+    """Constant speed on a circle, counter-clockwise when ccw, from start_angle at t = 0."""
+
+    center: tuple[float, float] = (0.0, 0.0)
+    radius: float = 10.0
+    speed: float = 1.0
+    start_angle: float = -np.pi / 2
+    ccw: bool = True
+
+    def state(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, float)
+        sign = 1.0 if self.ccw else -1.0
+        rate = sign * self.speed / self.radius
+        ang = self.start_angle + rate * t
+        one = np.ones_like(t)
+        return np.stack([self.center[0] + self.radius * np.cos(ang),
+                         self.center[1] + self.radius * np.sin(ang),
+                         ang + sign * np.pi / 2, self.speed * one, rate * one], axis=-1)
+
+    def rates(self, t: np.ndarray) -> np.ndarray:
+        return np.zeros((*np.shape(t), 2))
+
+
+@dataclass(frozen=True)
+class WaypointPath:
+    """A C2 cubic spline through waypoints, passed at times set by chord length / speed.
+
+    The speed is the mean speed; it varies smoothly along the path. Before the first
+    waypoint time the path starts (clamped: from rest is not assumed), after the last it
+    continues on the spline's end tangent at the end speed.
+    """
+
+    points: tuple[tuple[float, float], ...]
+    speed: float = 1.0
+
+    def _spline(self) -> CubicSpline:
+        pts = np.asarray(self.points, float)
+        chord = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        times = np.concatenate([[0.0], np.cumsum(chord)]) / self.speed
+        return CubicSpline(times, pts, bc_type="natural", axis=0, extrapolate=True)
+
+    def _derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        spline = self._spline()
+        t_end = spline.x[-1]
+        tc = np.clip(t, 0.0, t_end)
+        p0, p1 = spline(tc), spline(tc, 1)
+        p2, p3 = spline(tc, 2), spline(tc, 3)
+        # Beyond the ends: straight on at the end velocity (natural ends have p'' = 0).
+        outside = (t != tc)[..., None]
+        p0 = p0 + (t - tc)[..., None] * p1
+        p2 = np.where(outside, 0.0, p2)
+        p3 = np.where(outside, 0.0, p3)
+        return p0, p1, p2, p3
+
+    def state(self, t: np.ndarray) -> np.ndarray:
+        p0, p1, p2, p3 = self._derivatives(np.asarray(t, float))
+        pose, _ = flat_state(p1, p2, p3)
+        return np.concatenate([p0, pose], axis=-1)
+
+    def rates(self, t: np.ndarray) -> np.ndarray:
+        _, p1, p2, p3 = self._derivatives(np.asarray(t, float))
+        return flat_state(p1, p2, p3)[1]
+
+
+def rotation(phi: np.ndarray) -> np.ndarray:
+    """R(phi), shape (..., 2, 2)."""
+    c, s = np.cos(phi), np.sin(phi)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def place_states(
+    reference: Reference, places: np.ndarray, t: np.ndarray, rotate: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each robot's desired state (its formation place) and rates at times t.
+
+    places: c_i relative to the leader, (Na, 2); t: (...,). Returns (..., Na, 5) and
+    (..., Na, 2). World-frame offsets (the paper's case) translate the reference:
+    e_ic = [c_i, 0, 0, 0], u_cei = 0 (SPEC 4). Offsets turning with the heading give
+    places p_d + R(phi_d) c_i whose heading, speed and rates follow by flatness, with
+    the path derivatives taken by central differences (step 1e-2 s, error ~1e-5).
+    """
+    t = np.asarray(t, float)
+    if not rotate:
+        xi = reference.state(t)[..., None, :] + np.concatenate(
+            [places, np.zeros((len(places), 3))], axis=1)
+        rates = np.broadcast_to(reference.rates(t)[..., None, :], (*t.shape, len(places), 2))
+        return xi, rates.copy()
+
+    def position(tt: np.ndarray) -> np.ndarray:
+        xi = reference.state(tt)
+        return xi[..., None, :2] + np.einsum("...ij,nj->...ni", rotation(xi[..., 2]), places)
+
+    h = 1e-2
+    p = [position(t + k * h) for k in (-2, -1, 0, 1, 2)]
+    p1 = (p[3] - p[1]) / (2 * h)
+    p2 = (p[3] - 2 * p[2] + p[1]) / h**2
+    p3 = (p[4] - 2 * p[3] + 2 * p[1] - p[0]) / (2 * h**3)
+    pose, rates = flat_state(p1, p2, p3)
+    # A place at rest has no heading of its own: take the reference's.
+    slow = pose[..., 1] < 1e-6
+    ref_phi = np.broadcast_to(reference.state(t)[..., None, 2], slow.shape)
+    pose[..., 0] = np.where(slow, ref_phi, pose[..., 0])
+    return np.concatenate([p[2], pose], axis=-1), rates

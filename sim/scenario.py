@@ -1,0 +1,343 @@
+"""Scenario files: one TOML schema (documented in the README), parsed once into `Scenario`.
+
+Every problem in a file raises ScenarioError with the dotted path of the field and what
+is wrong with it, e.g. "robots[2].initial: expected 5 numbers, got 4". Unknown keys are
+errors too, so a misspelt field is never silently ignored.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sim.controller import ControllerSettings
+from sim.formation import Formation, FormationError
+from sim.obstacles import Obstacle, ObstacleError
+from sim.reference import Circle, Reference, StraightLine, WaypointPath
+from sim.robot import RobotParams
+from sim.sdp import Weights
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run; the message names the field and the problem."""
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """Obstacle-avoidance settings (SPEC 3); used by the trajectory planner."""
+
+    enabled: bool = True
+    horizon: int = 40
+    """M, samples of the regenerated reference."""
+    lookahead: float = 20.0
+    """s: how far ahead along the reference the trigger looks for obstacles."""
+    safety_margin: float = 0.2
+    """m added to the robot radius for the collision region."""
+    time_limit: float = 5.0
+    """s allowed for one regeneration."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    params: RobotParams
+    initial_states: np.ndarray
+    """(Na, 5)."""
+    param_error: np.ndarray | None
+    """(Na, 2): dbeta_j / dbeta_j,max in [-1, 1]; None draws it from the seed."""
+    radii: np.ndarray
+    """(Na,) body radius of each robot (m)."""
+    reference: Reference
+    formation: Formation
+    obstacles: tuple[Obstacle, ...] = ()
+    weights: Weights = Weights()
+    period: float = 0.5
+    duration: float = 60.0
+    seed: int = 0
+    substeps: int = 10
+    controller: ControllerSettings = ControllerSettings()
+    planner: PlannerSettings = PlannerSettings()
+    description: str = ""
+
+    @property
+    def n_robots(self) -> int:
+        return len(self.initial_states)
+
+
+def load_scenario(path: str) -> Scenario:
+    """Read and parse a scenario file; errors name the file."""
+    try:
+        with open(path, "rb") as f:
+            text = f.read().decode("utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: not UTF-8 text") from None
+    try:
+        return parse_scenario(text)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{path}: {exc}") from None
+
+
+def parse_scenario(text: str) -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"not valid TOML: {exc}") from None
+    return _Parser().scenario(data)
+
+
+class _Parser:
+    """Checks each field as it reads it; `path` is the dotted location for messages."""
+
+    def keys(self, tbl: dict[str, Any], path: str, allowed: set[str]) -> None:
+        unknown = sorted(set(tbl) - allowed)
+        if unknown:
+            where = f" in {path}" if path else ""
+            raise ScenarioError(f"unknown key{'s' if len(unknown) > 1 else ''} "
+                                f"{', '.join(repr(u) for u in unknown)}{where}; "
+                                f"expected some of {', '.join(sorted(allowed))}")
+
+    def table(self, data: dict[str, Any], key: str, path: str = "") -> dict[str, Any]:
+        value = data.get(key, {})
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{path}{key}: expected a table, got {type(value).__name__}")
+        return value
+
+    def number(self, tbl: dict[str, Any], key: str, path: str, default: float | None = None,
+               lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False) -> float:
+        where = f"{path}.{key}" if path else key
+        if key not in tbl:
+            if default is None:
+                raise ScenarioError(f"{where}: missing")
+            return default
+        value = tbl[key]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ScenarioError(f"{where}: expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ScenarioError(f"{where}: must be finite, got {value}")
+        if value < lo or (lo_open and value <= lo) or value > hi:
+            lo_s = f"> {lo:g}" if lo_open else f">= {lo:g}"
+            rng = f"{lo_s}" if hi == math.inf else f"{lo_s} and <= {hi:g}"
+            raise ScenarioError(f"{where}: must be {rng}, got {value:g}")
+        return value
+
+    def integer(self, tbl: dict[str, Any], key: str, path: str, default: int, lo: int, hi: int) -> int:
+        where = f"{path}.{key}" if path else key
+        value = tbl.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{where}: expected a whole number, got {value!r}")
+        if not lo <= value <= hi:
+            raise ScenarioError(f"{where}: must be between {lo} and {hi}, got {value}")
+        return value
+
+    def vector(self, tbl: dict[str, Any], key: str, path: str, length: int | None,
+               default: list[float] | None = None) -> np.ndarray:
+        where = f"{path}.{key}" if path else key
+        if key not in tbl:
+            if default is None:
+                raise ScenarioError(f"{where}: missing")
+            return np.asarray(default, float)
+        value = tbl[key]
+        if not isinstance(value, list) or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+            raise ScenarioError(f"{where}: expected a list of numbers, got {value!r}")
+        if length is not None and len(value) != length:
+            raise ScenarioError(f"{where}: expected {length} numbers, got {len(value)}")
+        arr = np.asarray(value, float)
+        if not np.all(np.isfinite(arr)):
+            raise ScenarioError(f"{where}: numbers must be finite")
+        return arr
+
+    def matrix(self, tbl: dict[str, Any], key: str, path: str, cols: int) -> np.ndarray:
+        where = f"{path}.{key}" if path else key
+        value = tbl.get(key)
+        if not isinstance(value, list) or not value:
+            raise ScenarioError(f"{where}: expected a non-empty list of rows of {cols} numbers")
+        for n, row in enumerate(value):
+            if not (isinstance(row, list) and len(row) == cols and all(
+                    isinstance(v, int | float) and not isinstance(v, bool) for v in row)):
+                raise ScenarioError(f"{where}[{n + 1}]: expected {cols} numbers, got {row!r}")
+        arr = np.asarray(value, float)
+        if not np.all(np.isfinite(arr)):
+            raise ScenarioError(f"{where}: numbers must be finite")
+        return arr
+
+    def boolean(self, tbl: dict[str, Any], key: str, path: str, default: bool) -> bool:
+        value = tbl.get(key, default)
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{path}.{key}: expected true or false, got {value!r}")
+        return value
+
+    def scenario(self, data: dict[str, Any]) -> Scenario:
+        self.keys(data, "", {"name", "description", "simulation", "robot", "robots", "reference",
+                             "formation", "obstacles", "weights", "controller", "planner"})
+        name = data.get("name", "scenario")
+        description = data.get("description", "")
+        if not isinstance(name, str) or not isinstance(description, str):
+            raise ScenarioError("name and description must be strings")
+
+        simt = self.table(data, "simulation")
+        self.keys(simt, "[simulation]", {"period", "duration", "seed", "substeps"})
+        period = self.number(simt, "period", "simulation", 0.5, lo=0.0, hi=10.0, lo_open=True)
+        duration = self.number(simt, "duration", "simulation", 60.0, lo=0.0, hi=1e5, lo_open=True)
+        seed = self.integer(simt, "seed", "simulation", 0, 0, 2**63 - 1)
+        substeps = self.integer(simt, "substeps", "simulation", 10, 1, 1000)
+
+        params = self.robot(self.table(data, "robot"))
+        robots = data.get("robots")
+        if not isinstance(robots, list) or not robots or not all(isinstance(r, dict) for r in robots):
+            raise ScenarioError("robots: expected one [[robots]] table per robot, at least one")
+        if len(robots) > 64:
+            raise ScenarioError(f"robots: at most 64 robots, got {len(robots)}")
+        initial, errors, radii = [], [], []
+        for n, rob in enumerate(robots):
+            path = f"robots[{n + 1}]"
+            self.keys(rob, path, {"initial", "param_error", "radius"})
+            initial.append(self.vector(rob, "initial", path, 5))
+            errors.append(self.vector(rob, "param_error", path, 2) if "param_error" in rob else None)
+            if errors[-1] is not None and np.any(np.abs(errors[-1]) > 1.0):
+                raise ScenarioError(f"{path}.param_error: each entry is dbeta_j / dbeta_j,max "
+                                    f"and must lie in [-1, 1], got {errors[-1].tolist()}")
+            radii.append(self.number(rob, "radius", path, params.radius, lo=0.0, hi=10.0, lo_open=True))
+        if any(e is None for e in errors) and not all(e is None for e in errors):
+            raise ScenarioError("robots: give param_error for every robot or for none "
+                                "(none: drawn from simulation.seed)")
+        param_error = None if errors[0] is None else np.stack(errors)
+
+        return Scenario(
+            name=name, description=description, params=params,
+            initial_states=np.stack(initial), param_error=param_error, radii=np.asarray(radii),
+            reference=self.reference(self.table(data, "reference")),
+            formation=self.formation(self.table(data, "formation"), len(robots)),
+            obstacles=self.obstacles(data.get("obstacles", [])),
+            weights=self.weights(self.table(data, "weights")),
+            period=period, duration=duration, seed=seed, substeps=substeps,
+            controller=self.controller(self.table(data, "controller")),
+            planner=self.planner(self.table(data, "planner")),
+        )
+
+    def robot(self, tbl: dict[str, Any]) -> RobotParams:
+        self.keys(tbl, "[robot]", {"mass", "inertia", "wheel_radius", "half_axle", "u_max",
+                                   "dbeta_frac", "radius"})
+        d = RobotParams()
+        pos = dict(lo=0.0, lo_open=True)
+        u_max = self.vector(tbl, "u_max", "robot", 2, list(d.u_max))
+        if np.any(u_max <= 0):
+            raise ScenarioError(f"robot.u_max: torque limits must be > 0, got {u_max.tolist()}")
+        frac = self.vector(tbl, "dbeta_frac", "robot", 2, list(d.dbeta_frac))
+        if np.any(frac < 0) or np.any(frac >= 1):
+            raise ScenarioError(f"robot.dbeta_frac: must lie in [0, 1), got {frac.tolist()}")
+        return RobotParams(
+            mass=self.number(tbl, "mass", "robot", d.mass, **pos),
+            inertia=self.number(tbl, "inertia", "robot", d.inertia, **pos),
+            wheel_radius=self.number(tbl, "wheel_radius", "robot", d.wheel_radius, **pos),
+            half_axle=self.number(tbl, "half_axle", "robot", d.half_axle, **pos),
+            u_max=(float(u_max[0]), float(u_max[1])),
+            dbeta_frac=(float(frac[0]), float(frac[1])),
+            radius=self.number(tbl, "radius", "robot", d.radius, lo=0.0, hi=10.0, lo_open=True),
+        )
+
+    def reference(self, tbl: dict[str, Any]) -> Reference:
+        kind = tbl.get("kind", "line")
+        pos = dict(lo=0.0, lo_open=True)
+        if kind == "line":
+            self.keys(tbl, "[reference]", {"kind", "start", "heading", "speed"})
+            start = self.vector(tbl, "start", "reference", 2, [0.0, 0.0])
+            return StraightLine(start=(float(start[0]), float(start[1])),
+                                heading=self.number(tbl, "heading", "reference", 0.0),
+                                speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0))
+        if kind == "circle":
+            self.keys(tbl, "[reference]", {"kind", "center", "radius", "speed", "start_angle", "ccw"})
+            center = self.vector(tbl, "center", "reference", 2, [0.0, 0.0])
+            return Circle(center=(float(center[0]), float(center[1])),
+                          radius=self.number(tbl, "radius", "reference", 10.0, **pos),
+                          speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0),
+                          start_angle=self.number(tbl, "start_angle", "reference", -math.pi / 2),
+                          ccw=self.boolean(tbl, "ccw", "reference", True))
+        if kind == "waypoints":
+            self.keys(tbl, "[reference]", {"kind", "points", "speed"})
+            pts = self.matrix(tbl, "points", "reference", 2)
+            if len(pts) < 2:
+                raise ScenarioError("reference.points: at least 2 waypoints")
+            if np.any(np.linalg.norm(np.diff(pts, axis=0), axis=1) < 1e-6):
+                raise ScenarioError("reference.points: consecutive waypoints must differ")
+            return WaypointPath(points=tuple(map(tuple, pts.tolist())),
+                                speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0,
+                                                  lo_open=True))
+        raise ScenarioError(f"reference.kind: expected 'line', 'circle' or 'waypoints', got {kind!r}")
+
+    def formation(self, tbl: dict[str, Any], n_robots: int) -> Formation:
+        self.keys(tbl, "[formation]", {"edges", "offsets", "frame"})
+        frame = tbl.get("frame", "world")
+        if frame not in ("world", "reference"):
+            raise ScenarioError(f"formation.frame: expected 'world' or 'reference', got {frame!r}")
+        if n_robots == 1 and "edges" not in tbl:
+            return Formation(1, (), np.zeros((0, 2)), frame == "reference")
+        edges = self.matrix(tbl, "edges", "formation", 2)
+        if np.any(edges != np.round(edges)):
+            raise ScenarioError("formation.edges: robot numbers must be whole numbers")
+        offsets = self.matrix(tbl, "offsets", "formation", 2)
+        if len(offsets) != len(edges):
+            raise ScenarioError(f"formation.offsets: one d_ij per edge: {len(edges)} edges, "
+                                f"{len(offsets)} offsets")
+        try:
+            return Formation(n_robots, tuple((int(i) - 1, int(j) - 1) for i, j in edges), offsets,
+                             frame == "reference")
+        except FormationError as exc:
+            raise ScenarioError(f"formation: {exc}") from None
+
+    def obstacles(self, items: Any) -> tuple[Obstacle, ...]:
+        if not isinstance(items, list) or not all(isinstance(o, dict) for o in items):
+            raise ScenarioError("obstacles: expected [[obstacles]] tables")
+        out = []
+        for n, tbl in enumerate(items):
+            path = f"obstacles[{n + 1}]"
+            self.keys(tbl, path, {"normals", "offsets", "vertices", "velocity", "at_time"})
+            velocity = self.vector(tbl, "velocity", path, 2, [0.0, 0.0])
+            at_time = self.number(tbl, "at_time", path, 0.0)
+            try:
+                if "vertices" in tbl:
+                    if "normals" in tbl or "offsets" in tbl:
+                        raise ScenarioError(f"{path}: give vertices or normals and offsets, not both")
+                    obs = Obstacle.from_vertices(self.matrix(tbl, "vertices", path, 2), velocity)
+                else:
+                    normals = self.matrix(tbl, "normals", path, 2)
+                    offsets = self.vector(tbl, "offsets", path, len(normals))
+                    obs = Obstacle(normals, offsets, velocity)
+            except ObstacleError as exc:
+                raise ScenarioError(f"{path}: {exc}") from None
+            # The polygon as written holds at t = at_time; store it at t = 0.
+            out.append(obs.translated(-velocity * at_time))
+        return tuple(out)
+
+    def weights(self, tbl: dict[str, Any]) -> Weights:
+        self.keys(tbl, "[weights]", {"q1", "q2", "q3", "r", "gamma"})
+        d = Weights()
+        vals = {k: self.number(tbl, k, "weights", getattr(d, k), lo=0.0, hi=1e6, lo_open=True)
+                for k in ("q1", "q2", "q3", "r", "gamma")}
+        return Weights(**vals)
+
+    def controller(self, tbl: dict[str, Any]) -> ControllerSettings:
+        self.keys(tbl, "[controller]", {"lookahead", "e3_margin", "workers"})
+        d = ControllerSettings()
+        return ControllerSettings(
+            lookahead=self.integer(tbl, "lookahead", "controller", d.lookahead, 0, 200),
+            e3_margin=self.number(tbl, "e3_margin", "controller", d.e3_margin, lo=0.0, hi=1.0),
+            workers=self.integer(tbl, "workers", "controller", d.workers, 1, 64))
+
+    def planner(self, tbl: dict[str, Any]) -> PlannerSettings:
+        self.keys(tbl, "[planner]", {"enabled", "horizon", "lookahead", "safety_margin", "time_limit"})
+        d = PlannerSettings()
+        return PlannerSettings(
+            enabled=self.boolean(tbl, "enabled", "planner", d.enabled),
+            horizon=self.integer(tbl, "horizon", "planner", d.horizon, 2, 400),
+            lookahead=self.number(tbl, "lookahead", "planner", d.lookahead, lo=0.0, hi=1e3),
+            safety_margin=self.number(tbl, "safety_margin", "planner", d.safety_margin, lo=0.0, hi=10.0),
+            time_limit=self.number(tbl, "time_limit", "planner", d.time_limit, lo=0.0, hi=600.0,
+                                   lo_open=True))

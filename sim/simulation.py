@@ -1,0 +1,125 @@
+"""The closed loop, SPEC section 6: robots, reference, obstacles and weights, stepped by T.
+
+Each step (Steps 3 and 5 of the paper's algorithm): measure the states, take each robot's
+formation place along the current reference, solve the robots' SDPs (`TeamController`),
+hold the torques over the period and integrate the true nonlinear model with RK4 on
+substeps. Weights, the reference and the obstacles may be replaced between steps.
+Runs are deterministic for a given scenario (its seed fixes any drawn parameters).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.controller import ControlDecision, TeamController, shifted_error
+from sim.obstacles import Obstacle, clearance
+from sim.reference import Reference, place_states
+from sim.robot import Team, rk4_integrate
+from sim.scenario import Scenario
+from sim.sdp import Weights
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """What happened over one period [t, t + T). Shapes: Na robots, S substeps."""
+
+    t: float
+    state: np.ndarray
+    """(Na, 5) at t."""
+    place: np.ndarray
+    """(Na, 5): each robot's desired state (its formation place) at t."""
+    decision: ControlDecision
+    weights: Weights
+    dense_t: np.ndarray
+    """(S,) substep end times in (t, t + T]."""
+    dense_state: np.ndarray
+    """(S, Na, 5)."""
+    clearance: np.ndarray
+    """(Na,): the least disc-to-obstacle distance over [t, t + T] (inf with no obstacle)."""
+    wall_time: float
+
+
+@dataclass
+class Simulation:
+    """Owns the team and steps it; the only mutable object of the engine."""
+
+    scenario: Scenario
+    team: Team = field(init=False)
+    state: np.ndarray = field(init=False)
+    k: int = field(init=False, default=0)
+    weights: Weights = field(init=False)
+    reference: Reference = field(init=False)
+    obstacles: list[Obstacle] = field(init=False)
+    records: list[StepRecord] = field(init=False, default_factory=list)
+
+    def __post_init__(self) -> None:
+        sc = self.scenario
+        rng = np.random.default_rng(sc.seed)
+        if sc.param_error is None:
+            self.team = Team.draw(sc.params, sc.n_robots, rng)
+        else:
+            self.team = Team(sc.params, sc.param_error * sc.params.dbeta_max[None, :])
+        self.state = np.array(sc.initial_states, dtype=float)
+        self.weights = sc.weights
+        self.reference = sc.reference
+        self.obstacles = list(sc.obstacles)
+        self.controller = TeamController(sc.params, sc.formation, sc.period, sc.controller)
+
+    def close(self) -> None:
+        self.controller.close()
+
+    def __enter__(self) -> Simulation:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def t(self) -> float:
+        return self.k * self.scenario.period
+
+    def places_ahead(self, t: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Places (steps + 1, Na, 5) and their nominal torques (steps + 1, Na, 2)."""
+        sc = self.scenario
+        times = t + sc.period * np.arange(steps + 1)
+        xi, rates = place_states(self.reference, sc.formation.places, times,
+                                 sc.formation.rotate_with_heading)
+        return xi, rates / sc.params.beta_nominal
+
+    def step(self) -> StepRecord:
+        sc = self.scenario
+        start = time.perf_counter()
+        t = self.t
+        places, u_place = self.places_ahead(t, sc.controller.lookahead)
+        e_tilde = shifted_error(self.state, places[0])
+        decision = self.controller.decide(e_tilde, places, u_place[0], self.weights)
+        dense = rk4_integrate(self.state, decision.u, self.team.beta_true, sc.period, sc.substeps)
+        dense_t = t + sc.period * np.arange(1, sc.substeps + 1) / sc.substeps
+        positions = np.concatenate([self.state[None, :, :2], dense[:, :, :2]])
+        times = np.concatenate([[t], dense_t])
+        clear = clearance(self.obstacles, positions, times, sc.radii).min(axis=0)
+        record = StepRecord(t=t, state=self.state.copy(), place=places[0], decision=decision,
+                            weights=self.weights, dense_t=dense_t, dense_state=dense,
+                            clearance=clear, wall_time=time.perf_counter() - start)
+        self.records.append(record)
+        self.state = dense[-1]
+        self.k += 1
+        return record
+
+    def run(self, duration: float | None = None) -> None:
+        """Step until `duration` (default: the scenario's) of simulated time has passed."""
+        end = self.scenario.duration if duration is None else self.t + duration
+        while self.t < end - 1e-9:
+            self.step()
+
+    def set_weights(self, weights: Weights) -> None:
+        self.weights = weights
+
+    def set_reference(self, reference: Reference) -> None:
+        self.reference = reference
+
+    def set_obstacles(self, obstacles: list[Obstacle]) -> None:
+        self.obstacles = list(obstacles)
