@@ -66,8 +66,13 @@ def shifted_error(state: np.ndarray, place: np.ndarray) -> np.ndarray:
 class TeamController:
     """Owns every robot's SDPs (one per vertex count, built on first use) and its gains."""
 
-    def __init__(self, params: RobotParams, formation: Formation, period: float,
-                 settings: ControllerSettings = ControllerSettings()) -> None:
+    def __init__(
+        self,
+        params: RobotParams,
+        formation: Formation,
+        period: float,
+        settings: ControllerSettings = ControllerSettings(),
+    ) -> None:
         self.params, self.formation, self.period, self.settings = params, formation, period, settings
         self.b1 = b1_matrix(period, params.dbeta_max)
         self.b2 = b2_matrix(period, params.beta_nominal)
@@ -82,8 +87,9 @@ class TeamController:
             self._pool.shutdown(wait=True)
             self._pool = None
 
-    def sdp_inputs(self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray,
-                   weights: Weights) -> list[SdpInput]:
+    def sdp_inputs(
+        self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray, weights: Weights
+    ) -> list[SdpInput]:
         """What each robot's SDP needs at this sample.
 
         e_tilde (Na, 5); places_ahead (H + 1, Na, 5), the places from now on at the
@@ -97,10 +103,10 @@ class TeamController:
             now = places_ahead[0, i]
             a = a_matrix(self.period, now[3], now[2], e[2])
             e3_range = (min(e[2], 0.0) - margin, max(e[2], 0.0) + margin)
-            vertices = polytope_vertices(self.period, places_ahead[:, i, 3],
-                                         np.unwrap(places_ahead[:, i, 2]), e3_range)
-            out.append(SdpInput(hbar=float(hb[i]), ae=a @ e, vertices=vertices,
-                                lo=-u_max - u_place[i], hi=u_max - u_place[i]))
+            vertices = polytope_vertices(self.period, places_ahead[:, i, 3], np.unwrap(places_ahead[:, i, 2]), e3_range)
+            out.append(
+                SdpInput(hbar=float(hb[i]), ae=a @ e, vertices=vertices, lo=-u_max - u_place[i], hi=u_max - u_place[i])
+            )
         return out
 
     def _solve(self, i: int, data: SdpInput, weights: Weights, q_i: float) -> SdpResult:
@@ -110,8 +116,9 @@ class TeamController:
             sdp = self._sdps[i][n_vertices] = RobotSdp(self.b1, self.b2, n_vertices)
         return sdp.solve(data, weights, q_i)
 
-    def decide(self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray,
-               weights: Weights) -> ControlDecision:
+    def decide(
+        self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray, weights: Weights
+    ) -> ControlDecision:
         """Solve every robot's SDP and apply the law (32), with the fallback above."""
         inputs = self.sdp_inputs(e_tilde, places_ahead, u_place, weights)
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
@@ -122,7 +129,7 @@ class TeamController:
             results = list(self._pool.map(lambda i: self._solve(i, inputs[i], weights, q_i), range(n)))
         u_tilde = np.zeros((n, 2))
         fallback = np.zeros(n, dtype=bool)
-        for i, (data, res) in enumerate(zip(inputs, results)):
+        for i, (data, res) in enumerate(zip(inputs, results, strict=True)):
             if res.ok and np.all(np.isfinite(res.u)):
                 u_tilde[i] = res.u
                 gain = res.k

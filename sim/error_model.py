@@ -24,6 +24,7 @@ import itertools
 
 import numpy as np
 
+
 def a_matrix(period: float, v_d: float, phi_d: float, e3: float) -> np.ndarray:
     """A_i(theta) of (4)-(5), shape (5, 5)."""
     a = np.eye(5)
@@ -64,8 +65,9 @@ def _arc_polygon(angle_lo: float, angle_hi: float) -> np.ndarray:
         apex = np.array([np.cos(mid), np.sin(mid)]) / np.cos(h)
         return np.vstack([ends, apex])
     quarter = np.pi / 2
-    a = np.concatenate([[angle_lo, angle_hi],
-                        quarter * np.arange(np.ceil(angle_lo / quarter), np.floor(angle_hi / quarter) + 1)])
+    a = np.concatenate(
+        [[angle_lo, angle_hi], quarter * np.arange(np.ceil(angle_lo / quarter), np.floor(angle_hi / quarter) + 1)]
+    )
     c, s = np.cos(a), np.sin(a)
     return np.array([[c.min(), s.min()], [c.min(), s.max()], [c.max(), s.min()], [c.max(), s.max()]])
 
@@ -97,8 +99,7 @@ def polytope_vertices(
     """
     v_d, phi_d = np.asarray(v_d, float), np.asarray(phi_d, float)
     speeds = np.unique(np.round([v_d.min(), v_d.max()], 12))
-    pair1 = np.vstack([period * v * _arc_polygon(phi_d.min() + np.pi / 2, phi_d.max() + np.pi / 2)
-                       for v in speeds])
+    pair1 = np.vstack([period * v * _arc_polygon(phi_d.min() + np.pi / 2, phi_d.max() + np.pi / 2) for v in speeds])
     pair1 = _dedupe(pair1)
     pair2 = period * _arc_polygon(phi_d.min() + e3_range[0], phi_d.max() + e3_range[1])
     base = a_matrix(period, 0.0, 0.0, 0.0)

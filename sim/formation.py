@@ -116,9 +116,7 @@ def validate(f: Formation) -> None:
         )
 
 
-def hbar(
-    formation: Formation, e_tilde: np.ndarray, q1: float, q2: float
-) -> np.ndarray:
+def hbar(formation: Formation, e_tilde: np.ndarray, q1: float, q2: float) -> np.ndarray:
     """Hbar_i of (23) for every robot at the measured shifted errors e~ (Na, 5) -> (Na,).
 
     Hbar_i = (q1/2) sum_{j in N_i} |eta_i - eta_j|^2 + q2 |sigma_i|^2 + L_i, L_1 = q1 |eta_1|^2;

@@ -45,7 +45,7 @@ class Obstacle:
             raise ObstacleError("the half-planes leave no area: the obstacle is empty")
 
     @staticmethod
-    def from_vertices(vertices: np.ndarray, velocity: np.ndarray = np.zeros(2)) -> Obstacle:
+    def from_vertices(vertices: np.ndarray, velocity: np.ndarray | None = None) -> Obstacle:
         """A convex polygon from its corners (any orientation); raises unless convex."""
         pts = np.asarray(vertices, float).reshape(-1, 2)
         if len(pts) < 3:
@@ -61,7 +61,7 @@ class Obstacle:
             raise ObstacleError("the vertices wind more than once: not a simple convex polygon")
         normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)  # outward for CCW order
         offsets = np.sum(normals * pts, axis=1)
-        return Obstacle(normals, offsets, np.asarray(velocity, float))
+        return Obstacle(normals, offsets, np.zeros(2) if velocity is None else np.asarray(velocity, float))
 
     def offsets_at(self, t: float) -> np.ndarray:
         """r_p(t) = r_p + a_p . v t: the half-planes at time t on the unmoved normals."""
@@ -75,7 +75,7 @@ class Obstacle:
         """Counter-clockwise vertices of O(t) clipped to the box |x|, |y| <= FAR, (P, 2)."""
         box = np.array([[-FAR, -FAR], [FAR, -FAR], [FAR, FAR], [-FAR, FAR]])
         poly = box + self.velocity * t
-        for a, r in zip(self.normals, self.offsets_at(t)):
+        for a, r in zip(self.normals, self.offsets_at(t), strict=True):
             poly = _clip(poly, a, r)
             if len(poly) == 0:
                 break
@@ -109,9 +109,7 @@ def _clip(poly: np.ndarray, a: np.ndarray, r: float) -> np.ndarray:
     return np.array(out).reshape(-1, 2)
 
 
-def clearance(
-    obstacles: list[Obstacle], positions: np.ndarray, times: np.ndarray, radii: np.ndarray
-) -> np.ndarray:
+def clearance(obstacles: list[Obstacle], positions: np.ndarray, times: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """Distance from each robot's disc to the nearest obstacle over time.
 
     positions (K, Na, 2) at times (K,), radii (Na,) -> (K, Na); +inf with no obstacles;
@@ -122,6 +120,6 @@ def clearance(
         if np.allclose(obstacle.velocity, 0.0):
             d = obstacle.signed_distance(positions, 0.0)
         else:
-            d = np.stack([obstacle.signed_distance(p, t) for p, t in zip(positions, times)])
+            d = np.stack([obstacle.signed_distance(p, t) for p, t in zip(positions, times, strict=True)])
         out = np.minimum(out, d)
     return out - radii[None, :]

@@ -58,8 +58,16 @@ class StraightLine:
         t = np.asarray(t, float)
         c, s = np.cos(self.heading), np.sin(self.heading)
         one = np.ones_like(t)
-        return np.stack([self.start[0] + self.speed * t * c, self.start[1] + self.speed * t * s,
-                         self.heading * one, self.speed * one, 0.0 * one], axis=-1)
+        return np.stack(
+            [
+                self.start[0] + self.speed * t * c,
+                self.start[1] + self.speed * t * s,
+                self.heading * one,
+                self.speed * one,
+                0.0 * one,
+            ],
+            axis=-1,
+        )
 
     def rates(self, t: np.ndarray) -> np.ndarray:
         return np.zeros((*np.shape(t), 2))
@@ -81,9 +89,16 @@ class Circle:
         rate = sign * self.speed / self.radius
         ang = self.start_angle + rate * t
         one = np.ones_like(t)
-        return np.stack([self.center[0] + self.radius * np.cos(ang),
-                         self.center[1] + self.radius * np.sin(ang),
-                         ang + sign * np.pi / 2, self.speed * one, rate * one], axis=-1)
+        return np.stack(
+            [
+                self.center[0] + self.radius * np.cos(ang),
+                self.center[1] + self.radius * np.sin(ang),
+                ang + sign * np.pi / 2,
+                self.speed * one,
+                rate * one,
+            ],
+            axis=-1,
+        )
 
     def rates(self, t: np.ndarray) -> np.ndarray:
         return np.zeros((*np.shape(t), 2))
@@ -149,8 +164,7 @@ def place_states(
     """
     t = np.asarray(t, float)
     if not rotate:
-        xi = reference.state(t)[..., None, :] + np.concatenate(
-            [places, np.zeros((len(places), 3))], axis=1)
+        xi = reference.state(t)[..., None, :] + np.concatenate([places, np.zeros((len(places), 3))], axis=1)
         rates = np.broadcast_to(reference.rates(t)[..., None, :], (*t.shape, len(places), 2))
         return xi, rates.copy()
 

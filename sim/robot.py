@@ -78,9 +78,7 @@ def dynamics(state: np.ndarray, u: np.ndarray, beta: np.ndarray) -> np.ndarray:
     )
 
 
-def rk4_integrate(
-    state: np.ndarray, u: np.ndarray, beta: np.ndarray, period: float, substeps: int
-) -> np.ndarray:
+def rk4_integrate(state: np.ndarray, u: np.ndarray, beta: np.ndarray, period: float, substeps: int) -> np.ndarray:
     """Integrate (1) over one sampling period with u held (zero-order hold).
 
     Returns the states at every substep end, shape (substeps, ..., 5); the last is

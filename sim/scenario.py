@@ -98,9 +98,11 @@ class _Parser:
         unknown = sorted(set(tbl) - allowed)
         if unknown:
             where = f" in {path}" if path else ""
-            raise ScenarioError(f"unknown key{'s' if len(unknown) > 1 else ''} "
-                                f"{', '.join(repr(u) for u in unknown)}{where}; "
-                                f"expected some of {', '.join(sorted(allowed))}")
+            raise ScenarioError(
+                f"unknown key{'s' if len(unknown) > 1 else ''} "
+                f"{', '.join(repr(u) for u in unknown)}{where}; "
+                f"expected some of {', '.join(sorted(allowed))}"
+            )
 
     def table(self, data: dict[str, Any], key: str, path: str = "") -> dict[str, Any]:
         value = data.get(key, {})
@@ -108,8 +110,16 @@ class _Parser:
             raise ScenarioError(f"{path}{key}: expected a table, got {type(value).__name__}")
         return value
 
-    def number(self, tbl: dict[str, Any], key: str, path: str, default: float | None = None,
-               lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False) -> float:
+    def number(
+        self,
+        tbl: dict[str, Any],
+        key: str,
+        path: str,
+        default: float | None = None,
+        lo: float = -math.inf,
+        hi: float = math.inf,
+        lo_open: bool = False,
+    ) -> float:
         where = f"{path}.{key}" if path else key
         if key not in tbl:
             if default is None:
@@ -136,8 +146,9 @@ class _Parser:
             raise ScenarioError(f"{where}: must be between {lo} and {hi}, got {value}")
         return value
 
-    def vector(self, tbl: dict[str, Any], key: str, path: str, length: int | None,
-               default: list[float] | None = None) -> np.ndarray:
+    def vector(
+        self, tbl: dict[str, Any], key: str, path: str, length: int | None, default: list[float] | None = None
+    ) -> np.ndarray:
         where = f"{path}.{key}" if path else key
         if key not in tbl:
             if default is None:
@@ -145,7 +156,8 @@ class _Parser:
             return np.asarray(default, float)
         value = tbl[key]
         if not isinstance(value, list) or not all(
-                isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value
+        ):
             raise ScenarioError(f"{where}: expected a list of numbers, got {value!r}")
         if length is not None and len(value) != length:
             raise ScenarioError(f"{where}: expected {length} numbers, got {len(value)}")
@@ -160,8 +172,11 @@ class _Parser:
         if not isinstance(value, list) or not value:
             raise ScenarioError(f"{where}: expected a non-empty list of rows of {cols} numbers")
         for n, row in enumerate(value):
-            if not (isinstance(row, list) and len(row) == cols and all(
-                    isinstance(v, int | float) and not isinstance(v, bool) for v in row)):
+            if not (
+                isinstance(row, list)
+                and len(row) == cols
+                and all(isinstance(v, int | float) and not isinstance(v, bool) for v in row)
+            ):
                 raise ScenarioError(f"{where}[{n + 1}]: expected {cols} numbers, got {row!r}")
         arr = np.asarray(value, float)
         if not np.all(np.isfinite(arr)):
@@ -175,8 +190,23 @@ class _Parser:
         return value
 
     def scenario(self, data: dict[str, Any]) -> Scenario:
-        self.keys(data, "", {"name", "description", "simulation", "robot", "robots", "reference",
-                             "formation", "obstacles", "weights", "controller", "planner"})
+        self.keys(
+            data,
+            "",
+            {
+                "name",
+                "description",
+                "simulation",
+                "robot",
+                "robots",
+                "reference",
+                "formation",
+                "obstacles",
+                "weights",
+                "controller",
+                "planner",
+            },
+        )
         name = data.get("name", "scenario")
         description = data.get("description", "")
         if not isinstance(name, str) or not isinstance(description, str):
@@ -202,29 +232,38 @@ class _Parser:
             initial.append(self.vector(rob, "initial", path, 5))
             errors.append(self.vector(rob, "param_error", path, 2) if "param_error" in rob else None)
             if errors[-1] is not None and np.any(np.abs(errors[-1]) > 1.0):
-                raise ScenarioError(f"{path}.param_error: each entry is dbeta_j / dbeta_j,max "
-                                    f"and must lie in [-1, 1], got {errors[-1].tolist()}")
+                raise ScenarioError(
+                    f"{path}.param_error: each entry is dbeta_j / dbeta_j,max "
+                    f"and must lie in [-1, 1], got {errors[-1].tolist()}"
+                )
             radii.append(self.number(rob, "radius", path, params.radius, lo=0.0, hi=10.0, lo_open=True))
         if any(e is None for e in errors) and not all(e is None for e in errors):
-            raise ScenarioError("robots: give param_error for every robot or for none "
-                                "(none: drawn from simulation.seed)")
+            raise ScenarioError(
+                "robots: give param_error for every robot or for none (none: drawn from simulation.seed)"
+            )
         param_error = None if errors[0] is None else np.stack(errors)
 
         return Scenario(
-            name=name, description=description, params=params,
-            initial_states=np.stack(initial), param_error=param_error, radii=np.asarray(radii),
+            name=name,
+            description=description,
+            params=params,
+            initial_states=np.stack(initial),
+            param_error=param_error,
+            radii=np.asarray(radii),
             reference=self.reference(self.table(data, "reference")),
             formation=self.formation(self.table(data, "formation"), len(robots)),
             obstacles=self.obstacles(data.get("obstacles", [])),
             weights=self.weights(self.table(data, "weights")),
-            period=period, duration=duration, seed=seed, substeps=substeps,
+            period=period,
+            duration=duration,
+            seed=seed,
+            substeps=substeps,
             controller=self.controller(self.table(data, "controller")),
             planner=self.planner(self.table(data, "planner")),
         )
 
     def robot(self, tbl: dict[str, Any]) -> RobotParams:
-        self.keys(tbl, "[robot]", {"mass", "inertia", "wheel_radius", "half_axle", "u_max",
-                                   "dbeta_frac", "radius"})
+        self.keys(tbl, "[robot]", {"mass", "inertia", "wheel_radius", "half_axle", "u_max", "dbeta_frac", "radius"})
         d = RobotParams()
         pos = dict(lo=0.0, lo_open=True)
         u_max = self.vector(tbl, "u_max", "robot", 2, list(d.u_max))
@@ -249,17 +288,21 @@ class _Parser:
         if kind == "line":
             self.keys(tbl, "[reference]", {"kind", "start", "heading", "speed"})
             start = self.vector(tbl, "start", "reference", 2, [0.0, 0.0])
-            return StraightLine(start=(float(start[0]), float(start[1])),
-                                heading=self.number(tbl, "heading", "reference", 0.0),
-                                speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0))
+            return StraightLine(
+                start=(float(start[0]), float(start[1])),
+                heading=self.number(tbl, "heading", "reference", 0.0),
+                speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0),
+            )
         if kind == "circle":
             self.keys(tbl, "[reference]", {"kind", "center", "radius", "speed", "start_angle", "ccw"})
             center = self.vector(tbl, "center", "reference", 2, [0.0, 0.0])
-            return Circle(center=(float(center[0]), float(center[1])),
-                          radius=self.number(tbl, "radius", "reference", 10.0, **pos),
-                          speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0),
-                          start_angle=self.number(tbl, "start_angle", "reference", -math.pi / 2),
-                          ccw=self.boolean(tbl, "ccw", "reference", True))
+            return Circle(
+                center=(float(center[0]), float(center[1])),
+                radius=self.number(tbl, "radius", "reference", 10.0, **pos),
+                speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0),
+                start_angle=self.number(tbl, "start_angle", "reference", -math.pi / 2),
+                ccw=self.boolean(tbl, "ccw", "reference", True),
+            )
         if kind == "waypoints":
             self.keys(tbl, "[reference]", {"kind", "points", "speed"})
             pts = self.matrix(tbl, "points", "reference", 2)
@@ -267,9 +310,10 @@ class _Parser:
                 raise ScenarioError("reference.points: at least 2 waypoints")
             if np.any(np.linalg.norm(np.diff(pts, axis=0), axis=1) < 1e-6):
                 raise ScenarioError("reference.points: consecutive waypoints must differ")
-            return WaypointPath(points=tuple(map(tuple, pts.tolist())),
-                                speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0,
-                                                  lo_open=True))
+            return WaypointPath(
+                points=tuple(map(tuple, pts.tolist())),
+                speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0, lo_open=True),
+            )
         raise ScenarioError(f"reference.kind: expected 'line', 'circle' or 'waypoints', got {kind!r}")
 
     def formation(self, tbl: dict[str, Any], n_robots: int) -> Formation:
@@ -284,11 +328,9 @@ class _Parser:
             raise ScenarioError("formation.edges: robot numbers must be whole numbers")
         offsets = self.matrix(tbl, "offsets", "formation", 2)
         if len(offsets) != len(edges):
-            raise ScenarioError(f"formation.offsets: one d_ij per edge: {len(edges)} edges, "
-                                f"{len(offsets)} offsets")
+            raise ScenarioError(f"formation.offsets: one d_ij per edge: {len(edges)} edges, {len(offsets)} offsets")
         try:
-            return Formation(n_robots, tuple((int(i) - 1, int(j) - 1) for i, j in edges), offsets,
-                             frame == "reference")
+            return Formation(n_robots, tuple((int(i) - 1, int(j) - 1) for i, j in edges), offsets, frame == "reference")
         except FormationError as exc:
             raise ScenarioError(f"formation: {exc}") from None
 
@@ -319,8 +361,10 @@ class _Parser:
     def weights(self, tbl: dict[str, Any]) -> Weights:
         self.keys(tbl, "[weights]", {"q1", "q2", "q3", "r", "gamma"})
         d = Weights()
-        vals = {k: self.number(tbl, k, "weights", getattr(d, k), lo=0.0, hi=1e6, lo_open=True)
-                for k in ("q1", "q2", "q3", "r", "gamma")}
+        vals = {
+            k: self.number(tbl, k, "weights", getattr(d, k), lo=0.0, hi=1e6, lo_open=True)
+            for k in ("q1", "q2", "q3", "r", "gamma")
+        }
         return Weights(**vals)
 
     def controller(self, tbl: dict[str, Any]) -> ControllerSettings:
@@ -329,7 +373,8 @@ class _Parser:
         return ControllerSettings(
             lookahead=self.integer(tbl, "lookahead", "controller", d.lookahead, 0, 200),
             e3_margin=self.number(tbl, "e3_margin", "controller", d.e3_margin, lo=0.0, hi=1.0),
-            workers=self.integer(tbl, "workers", "controller", d.workers, 1, 64))
+            workers=self.integer(tbl, "workers", "controller", d.workers, 1, 64),
+        )
 
     def planner(self, tbl: dict[str, Any]) -> PlannerSettings:
         self.keys(tbl, "[planner]", {"enabled", "horizon", "lookahead", "safety_margin", "time_limit"})
@@ -339,5 +384,5 @@ class _Parser:
             horizon=self.integer(tbl, "horizon", "planner", d.horizon, 2, 400),
             lookahead=self.number(tbl, "lookahead", "planner", d.lookahead, lo=0.0, hi=1e3),
             safety_margin=self.number(tbl, "safety_margin", "planner", d.safety_margin, lo=0.0, hi=10.0),
-            time_limit=self.number(tbl, "time_limit", "planner", d.time_limit, lo=0.0, hi=600.0,
-                                   lo_open=True))
+            time_limit=self.number(tbl, "time_limit", "planner", d.time_limit, lo=0.0, hi=600.0, lo_open=True),
+        )

@@ -102,9 +102,7 @@ class SdpResult:
         return self.y @ np.linalg.inv(self.z)
 
 
-def worst_disturbance(
-    p: np.ndarray, b1: np.ndarray, x_next: np.ndarray, weights: Weights
-) -> np.ndarray:
+def worst_disturbance(p: np.ndarray, b1: np.ndarray, x_next: np.ndarray, weights: Weights) -> np.ndarray:
     """w* of (29) for the nominal next error x_next = A e + B2 u, shape (2,)."""
     g2 = weights.gamma**-2
     m = weights.r * np.eye(b1.shape[1]) - g2 * b1.T @ p @ b1
@@ -140,11 +138,16 @@ class RobotSdp:
         z_w = z - a2 * (self.w_scale * bbt)
         cons = [
             a2 >= ALPHA2_MIN,
-            cp.bmat([[cp.reshape(a1 - self.hbar, (1, 1), order="F"), self.sqrt_q3 * u_col.T],
-                     [self.sqrt_q3 * u_col, np.eye(m)]]) >> 0,  # (27a)
+            cp.bmat(
+                [
+                    [cp.reshape(a1 - self.hbar, (1, 1), order="F"), self.sqrt_q3 * u_col.T],
+                    [self.sqrt_q3 * u_col, np.eye(m)],
+                ]
+            )
+            >> 0,  # (27a)
             cp.bmat([[np.ones((1, 1)), x_next.T], [x_next, z_w]]) >> 0,  # (27b)
-            cp.bmat([[self.r * a2 * np.eye(w), self.g_inv * a2 * b1.T],
-                     [self.g_inv * a2 * b1, z]]) >> STRICT_EPS * np.eye(w + n),  # (27c)
+            cp.bmat([[self.r * a2 * np.eye(w), self.g_inv * a2 * b1.T], [self.g_inv * a2 * b1, z]])
+            >> STRICT_EPS * np.eye(w + n),  # (27c)
             u >= self.lo,  # (27e)
             u <= self.hi,
         ]
@@ -169,7 +172,7 @@ class RobotSdp:
         scale = max(float(np.linalg.norm(data.ae)), np.sqrt(max(data.hbar, 0.0)), 1e-9)
         self.hbar.value = max(float(data.hbar), 0.0) / scale**2
         self.ae.value = data.ae / scale
-        for param, a_n in zip(self.vertices, data.vertices):
+        for param, a_n in zip(self.vertices, data.vertices, strict=True):
             param.value = a_n
         # Far-away bounds are capped: a normalised |u| of BOUND_CAP means a gain |K| of that
         # order, orders of magnitude above any solution seen, and huge bounds hurt accuracy.
@@ -191,11 +194,26 @@ class RobotSdp:
         solver_time = float(stats.solve_time) if stats and stats.solve_time else np.nan
         ok = status in OK_STATUSES and self.u.value is not None
         if not ok:
-            return SdpResult(status, False, np.full(2, np.nan), np.nan, np.nan,
-                             np.full((5, 5), np.nan), np.full((2, 5), np.nan), elapsed, solver_time)
+            return SdpResult(
+                status,
+                False,
+                np.full(2, np.nan),
+                np.nan,
+                np.nan,
+                np.full((5, 5), np.nan),
+                np.full((2, 5), np.nan),
+                elapsed,
+                solver_time,
+            )
         s2 = scale**2
         return SdpResult(
-            status=status, ok=True, u=scale * np.asarray(self.u.value),
-            alpha1=s2 * float(self.alpha1.value), alpha2=s2 * float(self.alpha2.value),
-            z=s2 * np.asarray(self.z.value), y=s2 * np.asarray(self.y.value),
-            solve_time=elapsed, solver_time=solver_time)
+            status=status,
+            ok=True,
+            u=scale * np.asarray(self.u.value),
+            alpha1=s2 * float(self.alpha1.value),
+            alpha2=s2 * float(self.alpha2.value),
+            z=s2 * np.asarray(self.z.value),
+            y=s2 * np.asarray(self.y.value),
+            solve_time=elapsed,
+            solver_time=solver_time,
+        )

@@ -85,8 +85,7 @@ class Simulation:
         """Places (steps + 1, Na, 5) and their nominal torques (steps + 1, Na, 2)."""
         sc = self.scenario
         times = t + sc.period * np.arange(steps + 1)
-        xi, rates = place_states(self.reference, sc.formation.places, times,
-                                 sc.formation.rotate_with_heading)
+        xi, rates = place_states(self.reference, sc.formation.places, times, sc.formation.rotate_with_heading)
         return xi, rates / sc.params.beta_nominal
 
     def step(self) -> StepRecord:
@@ -101,9 +100,17 @@ class Simulation:
         positions = np.concatenate([self.state[None, :, :2], dense[:, :, :2]])
         times = np.concatenate([[t], dense_t])
         clear = clearance(self.obstacles, positions, times, sc.radii).min(axis=0)
-        record = StepRecord(t=t, state=self.state.copy(), place=places[0], decision=decision,
-                            weights=self.weights, dense_t=dense_t, dense_state=dense,
-                            clearance=clear, wall_time=time.perf_counter() - start)
+        record = StepRecord(
+            t=t,
+            state=self.state.copy(),
+            place=places[0],
+            decision=decision,
+            weights=self.weights,
+            dense_t=dense_t,
+            dense_state=dense,
+            clearance=clear,
+            wall_time=time.perf_counter() - start,
+        )
         self.records.append(record)
         self.state = dense[-1]
         self.k += 1

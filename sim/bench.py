@@ -1,0 +1,116 @@
+"""`formation-sim bench`: speed figures measured in one run on this machine.
+
+Reports medians and p95s (machines are noisy; no timing is asserted anywhere):
+- the per-robot SDP time inside the closed loop of Example 1, the solver's own share of
+  it and the overhead outside the solver relative to the solver's time (target <= 15%);
+- the same SDPs solved with cvxpy's default solver for comparison;
+- the closed loop's real-time factor (simulated s per wall s) for 3, 6 and 12 robots
+  (targets: >= 10 for Example 1's 3 robots, >= 1 for 12), and 1 vs 2 solver threads.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from sim.controller import ControllerSettings
+from sim.formation import Formation
+from sim.reference import StraightLine
+from sim.scenario import Scenario, load_scenario
+from sim.sdp import RobotSdp
+from sim.simulation import Simulation
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def team_scenario(n_robots: int, workers: int = 2, seed: int = 0) -> Scenario:
+    """n robots in rows of three behind a leader on a straight line, starting off formation."""
+    base = load_scenario(str(SCENARIOS / "example1.toml"))
+    rng = np.random.default_rng(seed)
+    places = np.array([[-2.0 * ((k + 2) // 3), ((k + 2) % 3 - 1) * 1.5] for k in range(n_robots)])
+    places[0] = 0.0
+    edges = tuple((0, k) if k < 3 else (k - 3, k) for k in range(1, n_robots))
+    offsets = np.array([places[j] - places[i] for i, j in edges]).reshape(-1, 2)
+    start = np.array([-50.0, 0.0])
+    initial = np.zeros((n_robots, 5))
+    initial[:, :2] = start + places + rng.uniform(-0.5, 0.5, (n_robots, 2))
+    initial[:, 2] = rng.uniform(-0.1, 0.1, n_robots)
+    return replace(
+        base,
+        name=f"{n_robots} robots",
+        initial_states=initial,
+        param_error=rng.uniform(-1, 1, (n_robots, 2)),
+        radii=np.full(n_robots, 0.3),
+        reference=StraightLine((-50.0, 0.0), 0.0, 1.0),
+        formation=Formation(n_robots, edges, offsets),
+        obstacles=(),
+        controller=ControllerSettings(workers=workers),
+    )
+
+
+def _loop(scenario: Scenario, duration: float) -> tuple[float, Simulation]:
+    with Simulation(scenario) as sim:
+        start = time.perf_counter()
+        sim.run(duration)
+        return sim.t / (time.perf_counter() - start), sim
+
+
+def run_bench(quick: bool = False) -> Iterator[str]:
+    duration = 20.0 if quick else 40.0
+    ex1 = load_scenario(str(SCENARIOS / "example1.toml"))
+    ex1 = replace(ex1, obstacles=(), planner=replace(ex1.planner, enabled=False))
+    yield f"Closed loop of Example 1 (3 robots, no obstacle), {duration:.0f} s simulated"
+    rtf, sim = _loop(ex1, duration)
+    results = [res for r in sim.records for res in r.decision.results]
+    total = np.array([r.solve_time for r in results]) * 1e3
+    solver = np.array([r.solver_time for r in results]) * 1e3
+    overhead = (total - solver) / solver
+    n_vertices = sorted({d.vertices.shape[0] for r in sim.records for d in r.decision.inputs})
+    yield (
+        f"  per-robot SDP ({len(results)} solves, vertices {n_vertices}): median {np.median(total):.1f} ms, "
+        f"p95 {np.percentile(total, 95):.1f} ms"
+    )
+    yield (
+        f"  Clarabel's own time: median {np.median(solver):.1f} ms; its share {np.median(solver / total):.0%}; "
+        f"overhead outside the solver: median {np.median(overhead):.1%} of the solver's time "
+        f"(target <= 15%)"
+    )
+    yield f"  real-time factor with 2 threads: {rtf:.1f}x (target >= 10x)"
+
+    # The same SDPs with cvxpy's default solver (SCS for SDPs).
+    inputs = [
+        d for r in sim.records[:: max(1, len(sim.records) // (4 if quick else 10))] for d in r.decision.inputs[:1]
+    ]
+    sdp = RobotSdp(sim.controller.b1, sim.controller.b2, inputs[0].vertices.shape[0])
+    q_i = ex1.formation.q_scalar(ex1.weights.q1, ex1.weights.q2)
+    default_times, statuses, default_name = [], [], ""
+    for d in inputs:
+        if d.vertices.shape[0] != sdp.n_vertices:
+            continue
+        sdp.solve(d, ex1.weights, q_i)  # loads the parameters
+        start = time.perf_counter()
+        sdp.problem.solve()
+        default_times.append(time.perf_counter() - start)
+        statuses.append(sdp.problem.status)
+        default_name = sdp.problem.solver_stats.solver_name
+    clarabel_ms = np.median(total)
+    default_ms = np.median(default_times) * 1e3
+    yield (
+        f"  same SDP with cvxpy's default solver ({default_name}): median {default_ms:.1f} ms "
+        f"over {len(default_times)} solves ({default_ms / clarabel_ms:.1f}x Clarabel); "
+        f"statuses {sorted(set(statuses))}"
+    )
+
+    yield "Real-time factor by team size (simulated s per wall s, 2 solver threads)"
+    for n in (3, 6, 12):
+        rtf, sim = _loop(team_scenario(n), duration / 2)
+        per = np.median([res.solve_time for r in sim.records for res in r.decision.results]) * 1e3
+        step = np.median([r.wall_time for r in sim.records]) * 1e3
+        yield f"  {n:2d} robots: {rtf:5.1f}x real time, step median {step:.0f} ms, SDP median {per:.1f} ms"
+    rtf1, _ = _loop(team_scenario(3, workers=1), duration / 2)
+    rtf2, _ = _loop(team_scenario(3, workers=2), duration / 2)
+    yield f"  3 robots, 1 thread {rtf1:.1f}x vs 2 threads {rtf2:.1f}x: speed-up {rtf2 / rtf1:.2f}"

@@ -1,0 +1,136 @@
+"""The command line, `formation-sim` (also `python -m sim`): the engine's I/O edge.
+
+formation-sim run SCENARIO --out DIR [--certificates] [--plots] [--duration S]
+formation-sim theorem SCENARIO [--steps N] [--w-amplitude A] [--seed S]
+formation-sim bench [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+
+def _quiet_solver_warnings() -> None:
+    # cvxpy warns on every "almost solved" step; the status is logged per solve instead.
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from sim.log import certificate_arrays, log_arrays, summary
+    from sim.scenario import load_scenario
+    from sim.simulation import Simulation
+
+    scenario = load_scenario(args.scenario)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    with Simulation(scenario) as sim:
+        sim.run(args.duration)
+        wall = time.perf_counter() - start
+        np.savez_compressed(out / "log.npz", **log_arrays(sim))
+        info = summary(sim, wall)
+        (out / "summary.json").write_text(json.dumps(info, indent=2))
+        written = [out / "log.npz", out / "summary.json"]
+        if args.certificates:
+            np.savez_compressed(out / "certificates.npz", **certificate_arrays(sim))
+            written.append(out / "certificates.npz")
+        if args.plots:
+            from sim.plots import write_plots
+
+            written += write_plots(
+                log_arrays(sim), sim.obstacles, scenario.formation.edges, scenario.params.u_max_array, out
+            )
+    m = info["metrics"]
+    print(
+        f"{scenario.name}: {m['simulated_seconds']:.1f} s simulated in {wall:.1f} s "
+        f"({m['real_time_factor']:.1f}x real time)"
+    )
+    clearance = "no obstacles" if m["min_clearance"] is None else f"{m['min_clearance']:.3f} m"
+    print(
+        f"  min clearance {clearance}, max |u|/u_max {m['max_input_ratio']:.3f}, "
+        f"final formation error {m['formation_error']:.4f} m, tracking error {m['tracking_error']:.4f} m"
+    )
+    print(
+        f"  SDP median {m['sdp_time_median_ms']:.1f} ms, p95 {m['sdp_time_p95_ms']:.1f} ms, "
+        f"fallbacks {m['sdp_fallbacks']}"
+    )
+    for path in written:
+        print(f"  wrote {path}")
+    return 0
+
+
+def cmd_theorem(args: argparse.Namespace) -> int:
+    from sim.scenario import load_scenario
+    from sim.theorem import check_theorem
+
+    res = check_theorem(load_scenario(args.scenario), args.steps, args.w_amplitude, args.seed)
+    print(f"sum|z|^2 = {res.z_energy:.4f}, gamma^2 r sum|w|^2 = {res.w_energy:.4f}, J*(0) <= {res.j0:.4f}")
+    print(
+        f"sum|z|^2 - gamma^2 r sum|w|^2 = {res.lhs:.4f} {'<=' if res.holds else '>'} J*(0): "
+        f"Theorem 1 {'holds' if res.holds else 'FAILS'} (ratio {res.ratio:.3f}, "
+        f"fallbacks {res.fallbacks})"
+    )
+    return 0 if res.holds else 1
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from sim.bench import run_bench
+
+    for line in run_bench(quick=args.quick):
+        print(line, flush=True)
+    return 0
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="formation-sim", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="simulate a scenario headless and write the log")
+    run.add_argument("scenario", help="scenario TOML file")
+    run.add_argument("--out", required=True, help="output directory")
+    run.add_argument("--certificates", action="store_true", help="also write certificates.npz")
+    run.add_argument("--plots", action="store_true", help="also write PNG figures")
+    run.add_argument("--duration", type=_positive, default=None, help="simulated seconds (default: the scenario's)")
+    run.set_defaults(fn=cmd_run)
+    th = sub.add_parser("theorem", help="check Theorem 1 on the LPV error model")
+    th.add_argument("scenario")
+    th.add_argument("--steps", type=lambda s: int(_positive(s)), default=60)
+    th.add_argument("--w-amplitude", type=float, default=0.5)
+    th.add_argument("--seed", type=int, default=0)
+    th.set_defaults(fn=cmd_theorem)
+    bench = sub.add_parser("bench", help="print speed figures")
+    bench.add_argument("--quick", action="store_true", help="fewer repetitions")
+    bench.set_defaults(fn=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from sim.scenario import ScenarioError
+
+    args = build_parser().parse_args(argv)
+    _quiet_solver_warnings()
+    try:
+        return args.fn(args)
+    except ScenarioError as exc:
+        print(f"formation-sim: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("formation-sim: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

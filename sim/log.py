@@ -1,0 +1,155 @@
+"""A run's records as arrays (log.npz, certificates.npz) and its summary (summary.json).
+
+Pure functions of a `Simulation`'s records; the command line and the server write them.
+Metrics, all over the whole run:
+- min_clearance (m): least distance from any robot's disc to any obstacle, over the
+  dense (substep) states; negative means a collision; null with no obstacles.
+- max_input_ratio: max over robots, channels and steps of |u_j| / u_j,max (<= 1).
+- formation_error (m): at the end, max over edges (i, j) of
+  |(p_i - p_j) - (place_i - place_j)|.
+- tracking_error (m): at the end, max over robots of |p_i - place_i|.
+- sdp_fallbacks: robot-steps that used the fallback input instead of an SDP solution.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from sim.simulation import Simulation
+
+
+def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
+    """Arrays over the N steps taken so far (see the README for each field)."""
+    recs = sim.records
+    n_robots = sim.scenario.n_robots
+    if not recs:
+        empty = np.zeros((0, n_robots, 5))
+        return {
+            "t": np.zeros(0),
+            "state": empty,
+            "input": np.zeros((0, n_robots, 2)),
+            "reference": empty,
+            "dense_t": np.array([sim.t]),
+            "dense_state": sim.state[None],
+        }
+    first = recs[0]
+    return {
+        "t": np.array([r.t for r in recs]),
+        "state": np.stack([r.state for r in recs]),
+        "input": np.stack([r.decision.u for r in recs]),
+        "reference": np.stack([r.place for r in recs]),
+        "u_tilde": np.stack([r.decision.u_tilde for r in recs]),
+        "dense_t": np.concatenate([[first.t], *[r.dense_t for r in recs]]),
+        "dense_state": np.concatenate([first.state[None], *[r.dense_state for r in recs]]),
+        "fallback": np.stack([r.decision.fallback for r in recs]),
+        "sdp_status": np.array([[res.status for res in r.decision.results] for r in recs]),
+        "sdp_time": np.array([[res.solve_time for res in r.decision.results] for r in recs]),
+        "solver_time": np.array([[res.solver_time for res in r.decision.results] for r in recs]),
+        "clearance": np.stack([r.clearance for r in recs]),
+        "weights": np.array([[r.weights.q1, r.weights.q2, r.weights.q3, r.weights.r, r.weights.gamma] for r in recs]),
+        "step_wall_time": np.array([r.wall_time for r in recs]),
+    }
+
+
+def certificate_arrays(sim: Simulation) -> dict[str, np.ndarray]:
+    """Everything needed to check (27a)-(27e) of every solve independently.
+
+    Per step and robot: Z, Y, alpha1, alpha2, u (the shifted input u~ the SDP chose),
+    Ae (= A(theta) e~), vertices (the A_n used, NaN-padded to the most used; n_vertices
+    says how many), Hbar, status, lo and hi (the bounds on u). Per step: gamma, r, q3 and
+    Q (the scalar q_i of Q_i = q_i I5). Constants: B1, B2.
+    """
+    recs = sim.records
+    ctl = sim.controller
+    l_max = max((d.vertices.shape[0] for r in recs for d in r.decision.inputs), default=1)
+
+    def per(fn: Any) -> np.ndarray:
+        return np.array(
+            [[fn(res, data) for res, data in zip(r.decision.results, r.decision.inputs, strict=True)] for r in recs]
+        )
+
+    def padded(data: Any) -> np.ndarray:
+        out = np.full((l_max, 5, 5), np.nan)
+        out[: data.vertices.shape[0]] = data.vertices
+        return out
+
+    return {
+        "Z": per(lambda res, d: res.z),
+        "Y": per(lambda res, d: res.y),
+        "alpha1": per(lambda res, d: res.alpha1),
+        "alpha2": per(lambda res, d: res.alpha2),
+        "u": per(lambda res, d: res.u),
+        "Ae": per(lambda res, d: d.ae),
+        "vertices": per(lambda res, d: padded(d)),
+        "n_vertices": per(lambda res, d: d.vertices.shape[0]),
+        "Hbar": per(lambda res, d: d.hbar),
+        "status": per(lambda res, d: res.status),
+        "lo": per(lambda res, d: d.lo),
+        "hi": per(lambda res, d: d.hi),
+        "B1": ctl.b1,
+        "B2": ctl.b2,
+        "Q": np.array([sim.scenario.formation.q_scalar(r.weights.q1, r.weights.q2) for r in recs]),
+        "q3": np.array([r.weights.q3 for r in recs]),
+        "gamma": np.array([r.weights.gamma for r in recs]),
+        "r": np.array([r.weights.r for r in recs]),
+    }
+
+
+def formation_error(positions: np.ndarray, places: np.ndarray, edges: tuple[tuple[int, int], ...]) -> float:
+    """max over edges of |(p_i - p_j) - (place_i - place_j)|; positions, places (Na, 2)."""
+    err = positions - places
+    return max((float(np.linalg.norm(err[i] - err[j])) for i, j in edges), default=0.0)
+
+
+def metrics(sim: Simulation, wall_time: float) -> dict[str, Any]:
+    log = log_arrays(sim)
+    u_max = sim.scenario.params.u_max_array
+    if len(log["t"]) == 0:
+        return {"steps": 0}
+    clear = float(np.min(log["clearance"]))
+    last_state, last_place = sim.state, sim.places_ahead(sim.t, 0)[0][0]
+    times = log["sdp_time"].ravel() * 1e3
+    solver = log["solver_time"].ravel() * 1e3
+    return {
+        "steps": len(log["t"]),
+        "min_clearance": clear if np.isfinite(clear) else None,
+        "collided": bool(np.isfinite(clear) and clear < 0.0),
+        "max_input_ratio": float(np.max(np.abs(log["input"]) / u_max)),
+        "formation_error": formation_error(last_state[:, :2], last_place[:, :2], sim.scenario.formation.edges),
+        "tracking_error": float(np.max(np.linalg.norm(last_state[:, :2] - last_place[:, :2], axis=1))),
+        "sdp_fallbacks": int(np.sum(log["fallback"])),
+        "sdp_not_optimal": int(np.sum(log["sdp_status"] != "optimal")),
+        "sdp_time_median_ms": float(np.median(times)),
+        "sdp_time_p95_ms": float(np.percentile(times, 95)),
+        "solver_time_median_ms": float(np.nanmedian(solver)) if np.any(np.isfinite(solver)) else None,
+        "wall_seconds": wall_time,
+        "simulated_seconds": sim.t,
+        "real_time_factor": sim.t / wall_time if wall_time > 0 else None,
+    }
+
+
+def summary(sim: Simulation, wall_time: float) -> dict[str, Any]:
+    sc = sim.scenario
+    return {
+        "scenario": sc.name,
+        "n_robots": sc.n_robots,
+        "period": sc.period,
+        "seed": sc.seed,
+        "robot_radius": sc.radii.tolist(),
+        "u_max": sc.params.u_max_array.tolist(),
+        "beta_nominal": sc.params.beta_nominal.tolist(),
+        "beta_true": sim.team.beta_true.tolist(),
+        "formation": {
+            "edges": [[i + 1, j + 1] for i, j in sc.formation.edges],
+            "offsets": sc.formation.offsets.tolist(),
+            "places": sc.formation.places.tolist(),
+            "frame": "reference" if sc.formation.rotate_with_heading else "world",
+        },
+        "obstacles": [
+            {"normals": o.normals.tolist(), "offsets": o.offsets.tolist(), "velocity": o.velocity.tolist()}
+            for o in sim.obstacles
+        ],
+        "metrics": metrics(sim, wall_time),
+    }

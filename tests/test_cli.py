@@ -1,0 +1,119 @@
+"""`formation-sim run` end to end: the files it writes and what is in them; the
+certificates let an independent check of (27a)-(27e) pass at every sample."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import SCENARIOS
+from tests.lmi import lmi_min_eigs
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ex1")
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sim",
+            "run",
+            str(SCENARIOS / "example1.toml"),
+            "--out",
+            str(out),
+            "--certificates",
+            "--plots",
+            "--duration",
+            "6",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_log_fields(run_dir):
+    log = np.load(run_dir / "log.npz")
+    n = 12  # 6 s at T = 0.5 s
+    assert log["t"].shape == (n,) and log["state"].shape == (n, 3, 5)
+    assert log["input"].shape == (n, 3, 2) and log["reference"].shape == (n, 3, 5)
+    k = log["dense_t"].shape[0]
+    assert k == 1 + n * 10 and log["dense_state"].shape == (k, 3, 5)
+    np.testing.assert_allclose(np.diff(log["dense_t"]), 0.05)
+    # Samples are the dense states at the sample times.
+    np.testing.assert_allclose(log["dense_state"][::10][:n], log["state"])
+    # The reference is each robot's formation place: the leader's line plus d_1j.
+    np.testing.assert_allclose(log["reference"][:, 1, :2] - log["reference"][:, 0, :2], np.tile([-2, 1], (n, 1)))
+
+
+def test_summary_fields(run_dir):
+    info = json.loads((run_dir / "summary.json").read_text())
+    assert info["robot_radius"] == [0.3, 0.3, 0.3]
+    assert info["u_max"] == [2.0, 1.0]
+    ob = info["obstacles"][0]
+    assert set(ob) == {"normals", "offsets", "velocity"}
+    m = info["metrics"]
+    for key in (
+        "min_clearance",
+        "max_input_ratio",
+        "formation_error",
+        "tracking_error",
+        "sdp_fallbacks",
+        "sdp_time_median_ms",
+        "sdp_time_p95_ms",
+        "wall_seconds",
+        "simulated_seconds",
+    ):
+        assert key in m
+    assert m["simulated_seconds"] == 6.0
+    assert 0 < m["max_input_ratio"] <= 1.0
+    log = np.load(run_dir / "log.npz")
+    # The clearance, recomputed by hand for (44), the strip -1.5 <= x <= 1, y >= 0.
+    x, y = log["dense_state"][..., 0], log["dense_state"][..., 1]
+    dx = np.maximum(np.maximum(-1.5 - x, x - 1.0), 0.0)
+    dy = np.maximum(-y, 0.0)
+    assert m["min_clearance"] == pytest.approx(np.min(np.hypot(dx, dy)) - 0.3, abs=1e-9)
+
+
+def test_certificates_pass_an_independent_check(run_dir):
+    c = np.load(run_dir / "certificates.npz")
+    n_steps, n_robots = c["alpha1"].shape
+    worst = 0.0
+    for k in range(n_steps):
+        for i in range(n_robots):
+            assert c["status"][k, i] in ("optimal", "optimal_inaccurate")
+            nv = int(c["n_vertices"][k, i])
+            eigs = lmi_min_eigs(
+                Z=c["Z"][k, i],
+                Y=c["Y"][k, i],
+                alpha1=c["alpha1"][k, i],
+                alpha2=c["alpha2"][k, i],
+                u=c["u"][k, i],
+                Ae=c["Ae"][k, i],
+                vertices=c["vertices"][k, i, :nv],
+                Hbar=c["Hbar"][k, i],
+                lo=c["lo"][k, i],
+                hi=c["hi"][k, i],
+                B1=c["B1"],
+                B2=c["B2"],
+                Q=c["Q"][k],
+                q3=c["q3"][k],
+                gamma=c["gamma"][k],
+                r=c["r"][k],
+            )
+            worst = min(worst, min(eigs.values()))
+    assert worst > -1e-6
+    log = np.load(run_dir / "log.npz")
+    # The torque applied is the place's feedforward plus the SDP's u (within the limits).
+    np.testing.assert_allclose(log["u_tilde"], c["u"])
+
+
+def test_plots_written(run_dir):
+    for name in ("positions.png", "formation.png", "inputs.png", "errors.png"):
+        data = (run_dir / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000

@@ -1,0 +1,120 @@
+"""Closed loops on the nonlinear model with true parameters off the nominal ones:
+tracking and formation errors shrink below stated bounds and the torques stay within
+their limits; Theorem 1 on the LPV model; determinism."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sim.formation import Formation
+from sim.log import formation_error, log_arrays, metrics
+from sim.reference import Circle, WaypointPath
+from sim.simulation import Simulation
+from sim.theorem import check_theorem
+
+
+def run(scenario, duration):
+    with Simulation(scenario) as sim:
+        sim.run(duration)
+        return sim, metrics(sim, 1.0), log_arrays(sim)
+
+
+def assert_within_limits(scenario, log):
+    assert np.all(np.abs(log["input"]) <= scenario.params.u_max_array + 1e-12)
+
+
+def moved_to(scenario, reference, rotate=False):
+    """The scenario's robots, placed relative to a new reference's start as they were."""
+    start = reference.state(np.zeros(1))[0]
+    old = scenario.reference.state(np.zeros(1))[0]
+    init = np.array(scenario.initial_states)
+    init[:, :2] += start[:2] - old[:2]
+    init[:, 2] += start[2] - old[2]
+    f = scenario.formation
+    return replace(
+        scenario,
+        reference=reference,
+        initial_states=init,
+        obstacles=(),
+        formation=Formation(f.n_robots, f.edges, f.offsets, rotate),
+    )
+
+
+def test_example1_without_obstacle_converges(example1):
+    sc = replace(example1, obstacles=())
+    _, m, log = run(sc, 40.0)
+    assert_within_limits(sc, log)
+    assert m["sdp_fallbacks"] == 0
+    assert m["formation_error"] < 1e-3 and m["tracking_error"] < 1e-3
+    # The errors shrink: after 20 s every robot is within 5 cm of its place and stays there.
+    track = np.linalg.norm(log["state"][..., :2] - log["reference"][..., :2], axis=-1)
+    assert track[0].max() > 0.9
+    assert track[log["t"] >= 20.0].max() < 0.05
+
+
+@pytest.mark.parametrize("corner", [(1, 1), (-1, -1), (1, -1), (-1, 1)])
+def test_converges_with_parameters_off_by_the_full_bound(example1, corner):
+    sc = replace(example1, obstacles=(), param_error=np.tile(np.array(corner, float), (3, 1)))
+    sim, m, log = run(sc, 40.0)
+    np.testing.assert_allclose(np.abs(sim.team.dbeta), np.tile(sc.params.dbeta_max, (3, 1)))
+    assert_within_limits(sc, log)
+    assert m["formation_error"] < 1e-2 and m["tracking_error"] < 1e-2
+
+
+@pytest.mark.parametrize("rotate", [False, True])
+def test_circle_reference(example1, rotate):
+    sc = moved_to(example1, Circle((0.0, 0.0), 10.0, 1.0, -np.pi / 2), rotate)
+    _, m, log = run(sc, 40.0)
+    assert_within_limits(sc, log)
+    assert m["formation_error"] < 1e-2 and m["tracking_error"] < 1e-2
+    # The team really goes round: the leader has turned by 40 s / 10 s = 4 rad.
+    heading = np.unwrap(log["reference"][:, 0, 2])
+    assert heading[-1] - heading[0] > 3.5
+    if rotate:
+        # Robots 2 and 3 sit at their offsets in the leader's frame, not the world's.
+        lead = log["state"][-1, 0]
+        rot = np.array([[np.cos(lead[2]), -np.sin(lead[2])], [np.sin(lead[2]), np.cos(lead[2])]])
+        rel = (log["state"][-1, 1:, :2] - lead[:2]) @ rot
+        np.testing.assert_allclose(rel, sc.formation.places[1:], atol=0.05)
+
+
+def test_waypoint_reference(example1):
+    sc = moved_to(example1, WaypointPath(((0.0, -10.0), (15.0, -5.0), (25.0, 5.0), (40.0, 0.0))))
+    log = run(sc, 30.0)[2]
+    assert_within_limits(sc, log)
+    err = [
+        formation_error(s[:, :2], p[:, :2], sc.formation.edges)
+        for s, p in zip(log["state"], log["reference"], strict=True)
+    ]
+    assert max(err[-10:]) < 0.05
+
+
+def test_theorem_1_holds_on_the_lpv_model(example1):
+    for amplitude in (0.0, 0.5, 2.0):
+        res = check_theorem(example1, 50, amplitude, seed=1)
+        assert res.fallbacks == 0
+        assert res.holds, (res.lhs, res.j0)
+        assert res.ratio < 1.0
+    # Vanishing disturbance: asymptotic stability.
+    assert check_theorem(example1, 50, 0.0, seed=1).final_error < 1e-3
+
+
+def test_same_seed_same_log(example1):
+    sc = replace(example1, param_error=None, seed=7)
+    logs = [run(sc, 5.0)[2] for _ in range(2)]
+    for key in ("state", "input", "dense_state", "reference"):
+        np.testing.assert_array_equal(logs[0][key], logs[1][key])
+    other = run(replace(sc, seed=8), 5.0)[2]
+    assert not np.array_equal(other["state"], logs[0]["state"])
+
+
+def test_changes_between_steps(example1):
+    with Simulation(replace(example1, obstacles=())) as sim:
+        sim.run(2.0)
+        sim.set_weights(replace(sim.weights, gamma=1e-3))
+        rec = sim.step()
+        assert rec.decision.fallback.all()
+        assert np.all(np.abs(rec.decision.u) <= example1.params.u_max_array)
+        sim.set_weights(replace(sim.weights, gamma=1.2))
+        assert not sim.step().decision.fallback.any()

@@ -1,0 +1,130 @@
+"""Lemma 1's SDP: every LMI of the returned solution checked by eigenvalues with numpy,
+the inputs within bounds; infeasible set-ups give a status, and the loop a fallback."""
+
+import numpy as np
+import pytest
+from scipy.optimize import linprog
+
+from sim.controller import TeamController
+from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
+from sim.formation import Formation
+from sim.robot import RobotParams
+from sim.sdp import RobotSdp, SdpInput, Weights, worst_disturbance
+from tests.lmi import lmi_min_eigs
+
+P = RobotParams()
+T = 0.5
+B1, B2 = b1_matrix(T, P.dbeta_max), b2_matrix(T, P.beta_nominal)
+Q_I = 2 * (2 + np.sqrt(3))
+
+
+def random_case(rng, curved: bool):
+    v = rng.uniform(0.2, 1.5, 11) if curved else np.ones(11)
+    phi = np.cumsum(rng.uniform(-0.1, 0.1, 11)) if curved else np.zeros(11)
+    e = rng.normal(size=5) * [1.0, 1.0, 0.2, 0.3, 0.1] * rng.choice([1e-3, 1.0, 3.0])
+    a = a_matrix(T, v[0], phi[0], e[2])
+    u_d = rng.uniform(-0.5, 0.5, 2) * P.u_max_array
+    vertices = polytope_vertices(T, v, phi, (min(e[2], 0) - 0.1, max(e[2], 0) + 0.1))
+    return SdpInput(
+        hbar=float(rng.uniform(0, 5) * e @ e),
+        ae=a @ e,
+        vertices=vertices,
+        lo=-P.u_max_array - u_d,
+        hi=P.u_max_array - u_d,
+    )
+
+
+@pytest.mark.parametrize("curved", [False, True])
+def test_solutions_satisfy_every_lmi(curved):
+    rng = np.random.default_rng(11 if curved else 12)
+    weights = Weights()
+    sdps: dict[int, RobotSdp] = {}
+    for _ in range(8):
+        data = random_case(rng, curved)
+        sdp = sdps.setdefault(len(data.vertices), RobotSdp(B1, B2, len(data.vertices)))
+        res = sdp.solve(data, weights, Q_I)
+        assert res.ok, res.status
+        eigs = lmi_min_eigs(
+            Z=res.z,
+            Y=res.y,
+            alpha1=res.alpha1,
+            alpha2=res.alpha2,
+            u=res.u,
+            Ae=data.ae,
+            vertices=data.vertices,
+            Hbar=data.hbar,
+            lo=data.lo,
+            hi=data.hi,
+            B1=B1,
+            B2=B2,
+            Q=Q_I,
+            q3=weights.q3,
+            gamma=weights.gamma,
+            r=weights.r,
+        )
+        assert min(eigs.values()) > -1e-6, eigs
+        # P = alpha2 Z^-1 makes (29)'s inverse exist: r I - gamma^-2 B1^T P B1 > 0.
+        m = weights.r * np.eye(2) - weights.gamma**-2 * B1.T @ res.p @ B1
+        assert np.linalg.eigvalsh(m).min() > 0
+        assert np.all(np.isfinite(worst_disturbance(res.p, B1, data.ae + B2 @ res.u, weights)))
+
+
+def test_cost_bound_is_tight_at_the_optimum():
+    # alpha1 >= Hbar + q3 |u|^2 (27a) is active at the optimum (alpha1 is minimised).
+    rng = np.random.default_rng(3)
+    data = random_case(rng, False)
+    res = RobotSdp(B1, B2, len(data.vertices)).solve(data, Weights(), Q_I)
+    assert res.alpha1 == pytest.approx(data.hbar + np.sum(res.u**2), rel=1e-5, abs=1e-7)
+
+
+def test_polytope_contains_every_a_of_the_look_ahead():
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        h = int(rng.integers(1, 12))
+        v = rng.uniform(0, 2, h)
+        phi = np.cumsum(rng.uniform(-0.4, 0.4, h))
+        lo, hi = -rng.uniform(0, 0.6), rng.uniform(0, 0.6)
+        vertices = polytope_vertices(T, v, phi, (lo, hi))
+        assert len(vertices) <= 36
+        pts = vertices[:, [0, 1, 0, 1], [2, 2, 3, 3]]
+        k = rng.integers(h)
+        a = a_matrix(T, v[k], phi[k], rng.uniform(lo, hi))
+        # A lies in the hull: a convex combination of the vertices reproduces it.
+        res = linprog(
+            np.zeros(len(pts)),
+            A_eq=np.vstack([pts.T, np.ones(len(pts))]),
+            b_eq=np.r_[a[[0, 1, 0, 1], [2, 2, 3, 3]], 1.0],
+            bounds=(0, None),
+        )
+        assert res.status == 0
+        assert np.allclose(vertices[:, [2, 3, 4]], a[[2, 3, 4]])
+
+
+def test_straight_reference_needs_three_vertices():
+    assert len(polytope_vertices(T, np.ones(11), np.zeros(11), (-0.1, 0.1))) == 3
+
+
+def test_gamma_far_too_small_is_infeasible_and_falls_back():
+    rng = np.random.default_rng(8)
+    data = random_case(rng, False)
+    tiny = Weights(gamma=1e-3)
+    res = RobotSdp(B1, B2, len(data.vertices)).solve(data, tiny, Q_I)
+    assert not res.ok
+    assert np.all(np.isnan(res.u))
+
+    formation = Formation(2, ((0, 1),), np.array([[-1.0, 0.0]]))
+    ctl = TeamController(P, formation, T)
+    try:
+        places = np.zeros((11, 2, 5))
+        places[..., 3] = 1.0
+        e = np.array([[0.5, -0.3, 0.1, 0.2, 0.0], [0.1, 0.4, -0.1, 0.0, 0.05]])
+        u_place = np.array([[1.9, -0.9], [0.0, 0.0]])
+        good = ctl.decide(e, places, u_place, Weights())
+        assert not good.fallback.any()
+        bad = ctl.decide(e, places, u_place, tiny)
+        assert bad.fallback.all()
+        # The fallback uses the last gain and stays within the limits.
+        assert np.all(np.abs(bad.u) <= P.u_max_array + 1e-12)
+        assert np.all(bad.u_tilde >= np.array([d.lo for d in bad.inputs]) - 1e-12)
+    finally:
+        ctl.close()
