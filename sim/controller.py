@@ -30,8 +30,10 @@ from sim.sdp import RobotSdp, SdpInput, SdpResult, Weights
 
 @dataclass(frozen=True)
 class ControllerSettings:
-    lookahead: int = 10
-    """Samples ahead whose reference the polytope Omega_i(k) covers."""
+    lookahead: int = 1
+    """Samples ahead whose reference the polytope Omega_i(k) covers. One is what the
+    proof of Theorem 1 uses: the candidate at k + 1 (the gain found at k) needs A(k + 1)
+    in Omega_i(k). More samples enclose more of the future, at more vertices."""
     e3_margin: float = 0.1
     """rad: Omega_i(k) covers e3 in [min(e3, 0) - margin, max(e3, 0) + margin]."""
     workers: int = 2

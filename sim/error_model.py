@@ -14,8 +14,9 @@ nonlinear model's Euler step is then exactly A e + B2 u_e + B1 w.
 the reference's (v_d, phi_d) at the coming samples and e3 in an interval that contains
 the measured e3 and zero, widened by a margin. Rather than the 16-vertex box of the four
 entries, `polytope_vertices` encloses the two arcs they lie on by triangles, which is
-tighter and gives 3 vertices on a straight reference at constant speed (SPEC 2: each
-vertex costs solver time).
+tighter and gives 3 vertices on a straight reference at constant speed, at most 12 on
+any reference (SPEC 2: each vertex costs solver time). theta_i(k) only matters at the
+samples, so the reference's part of the look-ahead is a finite set of values.
 """
 
 from __future__ import annotations
@@ -72,12 +73,20 @@ def _arc_polygon(angle_lo: float, angle_hi: float) -> np.ndarray:
     return np.array([[c.min(), s.min()], [c.min(), s.max()], [c.max(), s.min()], [c.max(), s.max()]])
 
 
-def _dedupe(points: np.ndarray, tol: float = 1e-12) -> np.ndarray:
-    keep: list[np.ndarray] = []
-    for p in points:
-        if all(np.max(np.abs(p - q)) > tol for q in keep):
-            keep.append(p)
-    return np.array(keep)
+def _points_polygon(points: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """Few vertices whose hull contains a finite set of points (P, 2): the point itself,
+    the segment, or the bounding rectangle along the points' principal axis."""
+    centre = points.mean(axis=0)
+    rel = points - centre
+    if np.max(np.abs(rel), initial=0.0) <= tol:
+        return centre[None]
+    _, _, vt = np.linalg.svd(rel, full_matrices=True)
+    axis, normal = vt[0], vt[1]
+    s, n = rel @ axis, rel @ normal
+    if np.ptp(n) <= tol:
+        return centre + np.outer([s.min(), s.max()], axis) + n.mean() * normal
+    corners = [(a, b) for a in (s.min(), s.max()) for b in (n.min(), n.max())]
+    return np.array([centre + a * axis + b * normal for a, b in corners])
 
 
 def polytope_vertices(
@@ -91,16 +100,14 @@ def polytope_vertices(
     v_d, phi_d: the reference at the look-ahead samples, shape (H,), phi_d unwrapped.
     e3_range: an interval of heading errors, containing the measured e3.
 
-    The varying entries come in two pairs: (a13, a23) = T v_d (-sin phi_d, cos phi_d) and
-    (a14, a24) = T (cos(phi_d + e3), sin(phi_d + e3)). Each pair lies on an arc (scaled by
-    the range of v_d for the first), enclosed by `_arc_polygon`; the polytope is the
-    product of the two polygons. Returns shape (L, 5, 5), L <= 36, L = 3 for a straight
-    reference at constant speed.
+    The varying entries come in two pairs. (a13, a23) = T v_d (-sin phi_d, cos phi_d)
+    takes one value per look-ahead sample: its polygon is a point, a segment or a
+    rectangle around those values. (a14, a24) = T (cos(phi_d + e3), sin(phi_d + e3)) lies
+    on an arc, enclosed by `_arc_polygon`. The polytope is the product of the two
+    polygons: L = 3 vertices on a straight reference at constant speed, 6 or 12 on curves.
     """
     v_d, phi_d = np.asarray(v_d, float), np.asarray(phi_d, float)
-    speeds = np.unique(np.round([v_d.min(), v_d.max()], 12))
-    pair1 = np.vstack([period * v * _arc_polygon(phi_d.min() + np.pi / 2, phi_d.max() + np.pi / 2) for v in speeds])
-    pair1 = _dedupe(pair1)
+    pair1 = _points_polygon(period * v_d[:, None] * np.stack([-np.sin(phi_d), np.cos(phi_d)], axis=1))
     pair2 = period * _arc_polygon(phi_d.min() + e3_range[0], phi_d.max() + e3_range[1])
     base = a_matrix(period, 0.0, 0.0, 0.0)
     vertices = np.repeat(base[None], len(pair1) * len(pair2), axis=0)

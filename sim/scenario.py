@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from sim.avoidance import AvoidanceSettings
 from sim.controller import ControllerSettings
 from sim.formation import Formation, FormationError
 from sim.obstacles import Obstacle, ObstacleError
@@ -24,21 +25,6 @@ from sim.sdp import Weights
 
 class ScenarioError(ValueError):
     """A scenario that cannot be run; the message names the field and the problem."""
-
-
-@dataclass(frozen=True)
-class PlannerSettings:
-    """Obstacle-avoidance settings (SPEC 3); used by the trajectory planner."""
-
-    enabled: bool = True
-    horizon: int = 40
-    """M, samples of the regenerated reference."""
-    lookahead: float = 20.0
-    """s: how far ahead along the reference the trigger looks for obstacles."""
-    safety_margin: float = 0.2
-    """m added to the robot radius for the collision region."""
-    time_limit: float = 5.0
-    """s allowed for one regeneration."""
 
 
 @dataclass(frozen=True)
@@ -60,7 +46,7 @@ class Scenario:
     seed: int = 0
     substeps: int = 10
     controller: ControllerSettings = ControllerSettings()
-    planner: PlannerSettings = PlannerSettings()
+    planner: AvoidanceSettings = AvoidanceSettings()
     description: str = ""
 
     @property
@@ -376,13 +362,16 @@ class _Parser:
             workers=self.integer(tbl, "workers", "controller", d.workers, 1, 64),
         )
 
-    def planner(self, tbl: dict[str, Any]) -> PlannerSettings:
-        self.keys(tbl, "[planner]", {"enabled", "horizon", "lookahead", "safety_margin", "time_limit"})
-        d = PlannerSettings()
-        return PlannerSettings(
+    def planner(self, tbl: dict[str, Any]) -> AvoidanceSettings:
+        self.keys(tbl, "[planner]", {"enabled", "lookahead", "safety_margin", "rejoin_time", "max_steps",
+                                     "time_limit", "retry_period"})
+        d = AvoidanceSettings()
+        return AvoidanceSettings(
             enabled=self.boolean(tbl, "enabled", "planner", d.enabled),
-            horizon=self.integer(tbl, "horizon", "planner", d.horizon, 2, 400),
-            lookahead=self.number(tbl, "lookahead", "planner", d.lookahead, lo=0.0, hi=1e3),
+            lookahead=self.number(tbl, "lookahead", "planner", d.lookahead, lo=0.0, hi=1e3, lo_open=True),
             safety_margin=self.number(tbl, "safety_margin", "planner", d.safety_margin, lo=0.0, hi=10.0),
+            rejoin_time=self.number(tbl, "rejoin_time", "planner", d.rejoin_time, lo=0.0, hi=1e3),
+            max_steps=self.integer(tbl, "max_steps", "planner", d.max_steps, 4, 400),
             time_limit=self.number(tbl, "time_limit", "planner", d.time_limit, lo=0.0, hi=600.0, lo_open=True),
+            retry_period=self.number(tbl, "retry_period", "planner", d.retry_period, lo=0.0, hi=1e3),
         )

@@ -42,6 +42,8 @@ import numpy as np
 ALPHA2_MIN = 1e-2
 STRICT_EPS = 1e-7
 BOUND_CAP = 1e4
+SCALE_FLOOR = 1e-6
+"""Errors below this (m, rad, ...) are solved at this scale: 1e-9 made Clarabel fail."""
 OK_STATUSES = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 SOLVER_OPTS: dict = {}
 
@@ -169,7 +171,7 @@ class RobotSdp:
         """Solve (27) for one robot at one sample; q_i is the scalar of Q_i = q_i I."""
         if data.vertices.shape[0] != self.n_vertices:
             raise ValueError(f"built for {self.n_vertices} vertices, got {data.vertices.shape[0]}")
-        scale = max(float(np.linalg.norm(data.ae)), np.sqrt(max(data.hbar, 0.0)), 1e-9)
+        scale = max(float(np.linalg.norm(data.ae)), np.sqrt(max(data.hbar, 0.0)), SCALE_FLOOR)
         self.hbar.value = max(float(data.hbar), 0.0) / scale**2
         self.ae.value = data.ae / scale
         for param, a_n in zip(self.vertices, data.vertices, strict=True):

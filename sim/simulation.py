@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sim.avoidance import Avoidance
 from sim.controller import ControlDecision, TeamController, shifted_error
 from sim.obstacles import Obstacle, clearance
 from sim.reference import Reference, place_states
@@ -51,7 +52,6 @@ class Simulation:
     state: np.ndarray = field(init=False)
     k: int = field(init=False, default=0)
     weights: Weights = field(init=False)
-    reference: Reference = field(init=False)
     obstacles: list[Obstacle] = field(init=False)
     records: list[StepRecord] = field(init=False, default_factory=list)
 
@@ -64,9 +64,9 @@ class Simulation:
             self.team = Team(sc.params, sc.param_error * sc.params.dbeta_max[None, :])
         self.state = np.array(sc.initial_states, dtype=float)
         self.weights = sc.weights
-        self.reference = sc.reference
         self.obstacles = list(sc.obstacles)
         self.controller = TeamController(sc.params, sc.formation, sc.period, sc.controller)
+        self.avoidance = Avoidance(sc.planner, sc.params, sc.formation, sc.radii, sc.period, sc.reference)
 
     def close(self) -> None:
         self.controller.close()
@@ -76,6 +76,11 @@ class Simulation:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    @property
+    def reference(self) -> Reference:
+        """The reference being followed: the original one, or a regenerated one."""
+        return self.avoidance.current
 
     @property
     def t(self) -> float:
@@ -92,6 +97,7 @@ class Simulation:
         sc = self.scenario
         start = time.perf_counter()
         t = self.t
+        self.avoidance.update(t, self.obstacles)  # Step 4: regenerate if an obstacle is near
         places, u_place = self.places_ahead(t, sc.controller.lookahead)
         e_tilde = shifted_error(self.state, places[0])
         decision = self.controller.decide(e_tilde, places, u_place[0], self.weights)
@@ -126,7 +132,9 @@ class Simulation:
         self.weights = weights
 
     def set_reference(self, reference: Reference) -> None:
-        self.reference = reference
+        """Replace the original reference (a regenerated one is dropped with it)."""
+        self.avoidance.set_base(reference)
 
     def set_obstacles(self, obstacles: list[Obstacle]) -> None:
         self.obstacles = list(obstacles)
+        self.avoidance.obstacles_changed()

@@ -81,7 +81,7 @@ BAD = [
     (GOOD + "[[obstacles]]\nnormals = [[1, 0]]\noffsets = [1, 2]\n", r"obstacles\[1\]\.offsets: expected 1 numbers"),
     (GOOD + "[[obstacles]]\nvertices = [[0, 0], [1, 0], [0, 1]]\nnormals = [[1, 0]]\n", "not both"),
     (GOOD + "[controller]\nworkers = 0\n", r"controller\.workers: must be between 1 and 64"),
-    (GOOD + "[planner]\nhorizon = 1.5\n", r"planner\.horizon: expected a whole number"),
+    (GOOD + "[planner]\nmax_steps = 1.5\n", r"planner\.max_steps: expected a whole number"),
 ]
 
 

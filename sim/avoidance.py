@@ -1,0 +1,181 @@
+"""When to regenerate the reference, and what to do when it cannot be: SPEC 3 and Step 4.
+
+Trigger (Problem 1, Step 4): at every sample, predict every robot's formation place along
+the reference being followed, and every obstacle's motion, over a look-ahead; when some
+robot's disc (its radius plus half the safety margin) would meet an obstacle, regenerate
+(`planner.replan`) from the reference's current state, over M steps that cover the
+conflict plus a rejoin time, ending on the original reference at t + M T. Plans are made
+with the full margin and the trigger uses half of it, so a plan that just keeps its
+margin never triggers a replan by itself; when nothing is near nothing is solved.
+
+[gap] When no plan is found (infeasible, not in time, a gap too narrow, an obstacle
+dropped on the team), the team does not drive on into the obstacle: it keeps the last
+plan if that is still clear, and otherwise stops short along its reference (the nominal
+model braking within the torque limits) and waits. Either way an event is logged, and a
+new attempt is made every `retry_period` seconds, or at once when the obstacles change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.formation import Formation
+from sim.obstacles import Obstacle, clearance
+from sim.planner import PLAN_SUBSTEPS, Plan, PlannedReference, PlanRequest, replan, rollout
+from sim.reference import Reference, place_states
+from sim.robot import RobotParams
+
+
+@dataclass(frozen=True)
+class AvoidanceSettings:
+    enabled: bool = True
+    lookahead: float = 12.0
+    """s of reference ahead that the trigger checks."""
+    safety_margin: float = 0.2
+    """m added to each robot's radius when planning."""
+    rejoin_time: float = 6.0
+    """s after the last predicted conflict within which the plan must be back on schedule."""
+    max_steps: int = 80
+    """The longest plan, M (samples)."""
+    min_steps: int = 12
+    time_limit: float = 5.0
+    """s allowed for one regeneration."""
+    retry_period: float = 2.0
+    """s between attempts while in a fallback."""
+
+
+@dataclass(frozen=True)
+class ReplanEvent:
+    t: float
+    reason: str
+    status: str
+    """The planner's status ('optimal' or what failed)."""
+    action: str
+    """'new plan', 'kept last plan' (clear for long enough to try again), 'stopping', or
+    'still stopped'."""
+    solve_time: float
+    iterations: int
+    n_binaries: int
+    steps: int
+    min_clearance: float
+    """Of the adopted plan's places, densely (m)."""
+
+
+def predicted_conflict(
+    reference: Reference, formation: Formation, radii: np.ndarray, margin: float, obstacles: list[Obstacle],
+    t: float, horizon: float, dt: float,
+) -> np.ndarray:
+    """Times in [t, t + horizon] (step dt) at which some robot's place, inflated by its
+    radius plus margin, meets an obstacle (at its predicted position)."""
+    if not obstacles:
+        return np.zeros(0)
+    times = t + dt * np.arange(int(np.ceil(horizon / dt)) + 1)
+    places = place_states(reference, formation.places, times, formation.rotate_with_heading)[0][..., :2]
+    clear = clearance(obstacles, places, times, radii)
+    return times[np.any(clear < margin, axis=1)]
+
+
+def stopping_plan(start: np.ndarray, params: RobotParams, period: float, t0: float, steps: int) -> Plan:
+    """The nominal model braking to rest as fast as the torque limits allow, then resting."""
+    beta, u_max = params.beta_nominal, params.u_max_array
+    x = start.copy()
+    inputs = []
+    for _ in range(steps):
+        u = np.clip(-x[3:5] / (period * beta), -u_max, u_max)
+        inputs.append(u)
+        x = rollout(x, u[None], beta, period)[0][-1]
+    inputs_arr = np.array(inputs)
+    states, dense = rollout(start, inputs_arr, beta, period)
+    dense_t = t0 + period / PLAN_SUBSTEPS * np.arange(len(dense))
+    return Plan(status="stopping", t0=t0, period=period, inputs=inputs_arr, states=states, dense_t=dense_t,
+                dense_states=dense, min_clearance=np.nan, end_error=np.nan, iterations=0, n_binaries=0,
+                solve_time=0.0, milp_time=0.0, beta=beta)
+
+
+class Avoidance:
+    """Watches the reference for obstacles and swaps in regenerated references."""
+
+    def __init__(self, settings: AvoidanceSettings, params: RobotParams, formation: Formation,
+                 radii: np.ndarray, period: float, base: Reference) -> None:
+        self.settings, self.params, self.formation = settings, params, formation
+        self.radii, self.period = radii, period
+        self.base: Reference = base
+        self.current: Reference = base
+        self.plan: Plan | None = None
+        self.plans: list[Plan] = []
+        self.events: list[ReplanEvent] = []
+        self._next_attempt = -np.inf
+
+    def set_base(self, base: Reference) -> None:
+        """A new original reference (from the user): plans made for the old one are dropped."""
+        self.base = self.current = base
+        self.plan = None
+        self._next_attempt = -np.inf
+
+    def obstacles_changed(self) -> None:
+        self._next_attempt = -np.inf
+
+    def _conflicts(self, reference: Reference, obstacles: list[Obstacle], t: float, horizon: float) -> np.ndarray:
+        return predicted_conflict(reference, self.formation, self.radii, 0.5 * self.settings.safety_margin,
+                                  obstacles, t, horizon, 0.25 * self.period)
+
+    def _stopping_time(self, state: np.ndarray) -> float:
+        """s the nominal model needs to brake from this state to rest."""
+        decel = self.params.beta_nominal * self.params.u_max_array
+        return float(np.max(np.abs(state[3:5]) / decel))
+
+    def update(self, t: float, obstacles: list[Obstacle]) -> Reference:
+        """The reference to follow from t on (called once per sample, before control)."""
+        s = self.settings
+        if not s.enabled:
+            return self.current
+        if self.plan is not None and t >= self.plan.t_end:
+            self.plan, self.current = None, self.base  # back on the original reference
+        hits = self._conflicts(self.current, obstacles, t, s.lookahead)
+        stopped = self.plan is not None and self.plan.status == "stopping"
+        if len(hits) == 0 and not stopped:
+            return self.current
+        if t < self._next_attempt:
+            return self.current
+        reason = "obstacle ahead" if len(hits) else "retry after stopping"
+        # The conflict episode on the original reference decides M.
+        span = s.max_steps * self.period
+        base_hits = self._conflicts(self.base, obstacles, t, span)
+        last = base_hits.max() if len(base_hits) else (hits.max() if len(hits) else t)
+        steps = int(np.clip(np.ceil((last - t + s.rejoin_time) / self.period), s.min_steps, s.max_steps))
+        start = self.current.state(np.array([t]))[0]
+        plan = None
+        for attempt_steps in dict.fromkeys((steps, min(s.max_steps, int(steps * 1.5)))):
+            request = PlanRequest(
+                t0=t, period=self.period, steps=attempt_steps, start=start, base=self.base,
+                places=self.formation.places, rotate=self.formation.rotate_with_heading, radii=self.radii,
+                margin=s.safety_margin, obstacles=tuple(obstacles), beta=self.params.beta_nominal,
+                u_max=self.params.u_max_array, time_limit=s.time_limit)
+            plan = replan(request)
+            if plan.ok:
+                break
+        assert plan is not None
+        if plan.ok:
+            self.plan, self.current = plan, PlannedReference(self.base, plan)
+            self.plans.append(plan)
+            action = "new plan"
+            self._next_attempt = -np.inf
+        elif len(hits) == 0:
+            action = "still stopped"
+            self._next_attempt = t + s.retry_period
+        elif hits.min() - t > self._stopping_time(start) + 2.0 * self.period:
+            action = "kept last plan"  # the conflict is further than the team needs to stop
+            self._next_attempt = t + s.retry_period
+        else:
+            stop = stopping_plan(start, self.params, self.period, t, int(np.ceil(120.0 / self.period)))
+            self.plan, self.current = stop, PlannedReference(self.base, stop)
+            self.plans.append(stop)
+            action = "stopping"
+            self._next_attempt = t + s.retry_period
+        self.events.append(ReplanEvent(t=t, reason=reason, status=plan.status, action=action,
+                                       solve_time=plan.solve_time, iterations=plan.iterations,
+                                       n_binaries=plan.n_binaries, steps=len(plan.inputs),
+                                       min_clearance=plan.min_clearance))
+        return self.current
