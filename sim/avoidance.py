@@ -13,6 +13,8 @@ dropped on the team), the team does not drive on into the obstacle: it keeps the
 plan if that is still clear, and otherwise stops short along its reference (the nominal
 model braking within the torque limits) and waits. Either way an event is logged, and a
 new attempt is made every `retry_period` seconds, or at once when the obstacles change.
+[gap] A stop pauses the schedule: the team resumes along the original reference later by
+the time it waited (`Delayed`), since the schedule it missed cannot be caught up.
 """
 
 from __future__ import annotations
@@ -24,8 +26,12 @@ import numpy as np
 from sim.formation import Formation
 from sim.obstacles import Obstacle, clearance
 from sim.planner import PLAN_SUBSTEPS, Plan, PlannedReference, PlanRequest, replan, rollout
-from sim.reference import Reference, place_states
+from sim.reference import Delayed, Reference, place_states
 from sim.robot import RobotParams
+
+
+STOP_HOLD = 60.0
+"""s a stopping plan lasts before it is renewed from where the team rests."""
 
 
 @dataclass(frozen=True)
@@ -64,8 +70,14 @@ class ReplanEvent:
 
 
 def predicted_conflict(
-    reference: Reference, formation: Formation, radii: np.ndarray, margin: float, obstacles: list[Obstacle],
-    t: float, horizon: float, dt: float,
+    reference: Reference,
+    formation: Formation,
+    radii: np.ndarray,
+    margin: float,
+    obstacles: list[Obstacle],
+    t: float,
+    horizon: float,
+    dt: float,
 ) -> np.ndarray:
     """Times in [t, t + horizon] (step dt) at which some robot's place, inflated by its
     radius plus margin, meets an obstacle (at its predicted position)."""
@@ -89,28 +101,56 @@ def stopping_plan(start: np.ndarray, params: RobotParams, period: float, t0: flo
     inputs_arr = np.array(inputs)
     states, dense = rollout(start, inputs_arr, beta, period)
     dense_t = t0 + period / PLAN_SUBSTEPS * np.arange(len(dense))
-    return Plan(status="stopping", t0=t0, period=period, inputs=inputs_arr, states=states, dense_t=dense_t,
-                dense_states=dense, min_clearance=np.nan, end_error=np.nan, iterations=0, n_binaries=0,
-                solve_time=0.0, milp_time=0.0, beta=beta)
+    return Plan(
+        status="stopping",
+        t0=t0,
+        period=period,
+        inputs=inputs_arr,
+        states=states,
+        dense_t=dense_t,
+        dense_states=dense,
+        min_clearance=np.nan,
+        end_error=np.nan,
+        iterations=0,
+        n_binaries=0,
+        solve_time=0.0,
+        milp_time=0.0,
+        beta=beta,
+    )
 
 
 class Avoidance:
     """Watches the reference for obstacles and swaps in regenerated references."""
 
-    def __init__(self, settings: AvoidanceSettings, params: RobotParams, formation: Formation,
-                 radii: np.ndarray, period: float, base: Reference) -> None:
+    def __init__(
+        self,
+        settings: AvoidanceSettings,
+        params: RobotParams,
+        formation: Formation,
+        radii: np.ndarray,
+        period: float,
+        base: Reference,
+    ) -> None:
         self.settings, self.params, self.formation = settings, params, formation
         self.radii, self.period = radii, period
-        self.base: Reference = base
+        self.original: Reference = base
+        self.delay = 0.0
         self.current: Reference = base
         self.plan: Plan | None = None
         self.plans: list[Plan] = []
         self.events: list[ReplanEvent] = []
         self._next_attempt = -np.inf
+        self._stopped_since = 0.0
+
+    @property
+    def base(self) -> Reference:
+        """The original reference, as late as the stops so far have made it."""
+        return Delayed(self.original, self.delay) if self.delay else self.original
 
     def set_base(self, base: Reference) -> None:
         """A new original reference (from the user): plans made for the old one are dropped."""
-        self.base = self.current = base
+        self.original = self.current = base
+        self.delay = 0.0
         self.plan = None
         self._next_attempt = -np.inf
 
@@ -118,13 +158,36 @@ class Avoidance:
         self._next_attempt = -np.inf
 
     def _conflicts(self, reference: Reference, obstacles: list[Obstacle], t: float, horizon: float) -> np.ndarray:
-        return predicted_conflict(reference, self.formation, self.radii, 0.5 * self.settings.safety_margin,
-                                  obstacles, t, horizon, 0.25 * self.period)
+        return predicted_conflict(
+            reference,
+            self.formation,
+            self.radii,
+            0.5 * self.settings.safety_margin,
+            obstacles,
+            t,
+            horizon,
+            0.25 * self.period,
+        )
 
     def _stopping_time(self, state: np.ndarray) -> float:
         """s the nominal model needs to brake from this state to rest."""
         decel = self.params.beta_nominal * self.params.u_max_array
         return float(np.max(np.abs(state[3:5]) / decel))
+
+    def _resume_delay(self, t: float, rest: np.ndarray) -> float:
+        """The delay that puts the original reference, at t, where the team can fall in with it
+        from rest: the reference point nearest the resting team, plus half the time the
+        team needs to get up to the reference's speed (it covers half the distance)."""
+        delays = self.delay + np.arange(0.0, t - self._stopped_since + 30.0, 0.05)
+        pos = self.original.state(t - delays)[:, :2]
+        best = float(delays[np.argmin(np.linalg.norm(pos - rest[:2], axis=1))])
+        ref = self.original.state(np.array([t - best]))[0]
+        return best + 0.5 * self._stopping_time(ref)
+
+    def _stop(self, start: np.ndarray, t: float) -> None:
+        stop = stopping_plan(start, self.params, self.period, t, int(np.ceil(STOP_HOLD / self.period)))
+        self.plan, self.current = stop, PlannedReference(self.base, stop)
+        self.plans.append(stop)
 
     def update(self, t: float, obstacles: list[Obstacle]) -> Reference:
         """The reference to follow from t on (called once per sample, before control)."""
@@ -132,7 +195,10 @@ class Avoidance:
         if not s.enabled:
             return self.current
         if self.plan is not None and t >= self.plan.t_end:
-            self.plan, self.current = None, self.base  # back on the original reference
+            if self.plan.status == "stopping":  # still waiting: keep resting where it stopped
+                self._stop(self.current.state(np.array([t]))[0], t)
+            else:
+                self.plan, self.current = None, self.base  # back on the original reference
         hits = self._conflicts(self.current, obstacles, t, s.lookahead)
         stopped = self.plan is not None and self.plan.status == "stopping"
         if len(hits) == 0 and not stopped:
@@ -140,42 +206,65 @@ class Avoidance:
         if t < self._next_attempt:
             return self.current
         reason = "obstacle ahead" if len(hits) else "retry after stopping"
-        # The conflict episode on the original reference decides M.
-        span = s.max_steps * self.period
-        base_hits = self._conflicts(self.base, obstacles, t, span)
-        last = base_hits.max() if len(base_hits) else (hits.max() if len(hits) else t)
-        steps = int(np.clip(np.ceil((last - t + s.rejoin_time) / self.period), s.min_steps, s.max_steps))
         start = self.current.state(np.array([t]))[0]
+        delay = self._resume_delay(t, start) if stopped else self.delay
+        base = Delayed(self.original, delay) if delay else self.original
+        # The conflict episode on the original reference, and the time to get back up to
+        # speed after a stop, decide M.
+        span = s.max_steps * self.period
+        base_hits = self._conflicts(base, obstacles, t, span)
+        last = base_hits.max() if len(base_hits) else (hits.max() if len(hits) else t)
+        last = max(last, t + 2.0 * self._stopping_time(base.state(np.array([t]))[0]))
+        steps = int(np.clip(np.ceil((last - t + s.rejoin_time) / self.period), s.min_steps, s.max_steps))
         plan = None
         for attempt_steps in dict.fromkeys((steps, min(s.max_steps, int(steps * 1.5)))):
             request = PlanRequest(
-                t0=t, period=self.period, steps=attempt_steps, start=start, base=self.base,
-                places=self.formation.places, rotate=self.formation.rotate_with_heading, radii=self.radii,
-                margin=s.safety_margin, obstacles=tuple(obstacles), beta=self.params.beta_nominal,
-                u_max=self.params.u_max_array, time_limit=s.time_limit)
+                t0=t,
+                period=self.period,
+                steps=attempt_steps,
+                start=start,
+                base=base,
+                places=self.formation.places,
+                rotate=self.formation.rotate_with_heading,
+                radii=self.radii,
+                margin=s.safety_margin,
+                obstacles=tuple(obstacles),
+                beta=self.params.beta_nominal,
+                u_max=self.params.u_max_array,
+                time_limit=s.time_limit,
+            )
             plan = replan(request)
             if plan.ok:
                 break
         assert plan is not None
         if plan.ok:
+            self.delay = delay
             self.plan, self.current = plan, PlannedReference(self.base, plan)
             self.plans.append(plan)
             action = "new plan"
             self._next_attempt = -np.inf
-        elif len(hits) == 0:
+        elif stopped:
             action = "still stopped"
             self._next_attempt = t + s.retry_period
         elif hits.min() - t > self._stopping_time(start) + 2.0 * self.period:
             action = "kept last plan"  # the conflict is further than the team needs to stop
             self._next_attempt = t + s.retry_period
         else:
-            stop = stopping_plan(start, self.params, self.period, t, int(np.ceil(120.0 / self.period)))
-            self.plan, self.current = stop, PlannedReference(self.base, stop)
-            self.plans.append(stop)
+            self._stop(start, t)
+            self._stopped_since = t
             action = "stopping"
             self._next_attempt = t + s.retry_period
-        self.events.append(ReplanEvent(t=t, reason=reason, status=plan.status, action=action,
-                                       solve_time=plan.solve_time, iterations=plan.iterations,
-                                       n_binaries=plan.n_binaries, steps=len(plan.inputs),
-                                       min_clearance=plan.min_clearance))
+        self.events.append(
+            ReplanEvent(
+                t=t,
+                reason=reason,
+                status=plan.status,
+                action=action,
+                solve_time=plan.solve_time,
+                iterations=plan.iterations,
+                n_binaries=plan.n_binaries,
+                steps=len(plan.inputs),
+                min_clearance=plan.min_clearance,
+            )
+        )
         return self.current

@@ -9,6 +9,7 @@ Metrics, all over the whole run:
   |(p_i - p_j) - (place_i - place_j)|.
 - tracking_error (m): at the end, max over robots of |p_i - place_i|.
 - sdp_fallbacks: robot-steps that used the fallback input instead of an SDP solution.
+- replans: plans adopted; replan_failures: attempts that found none (see the events).
 """
 
 from __future__ import annotations
@@ -50,6 +51,30 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "clearance": np.stack([r.clearance for r in recs]),
         "weights": np.array([[r.weights.q1, r.weights.q2, r.weights.q3, r.weights.r, r.weights.gamma] for r in recs]),
         "step_wall_time": np.array([r.wall_time for r in recs]),
+        "original_reference": np.stack([r.original for r in recs]),
+        **replan_arrays(sim),
+    }
+
+
+def replan_arrays(sim: Simulation) -> dict[str, np.ndarray]:
+    """Replanning events (E of them) and the plans adopted (P of them, their leader paths
+    at every substep concatenated, with the plan's index)."""
+    ev = sim.avoidance.events
+    plans = sim.avoidance.plans
+    return {
+        "replan_t": np.array([e.t for e in ev]),
+        "replan_reason": np.array([e.reason for e in ev], dtype=str),
+        "replan_status": np.array([e.status for e in ev], dtype=str),
+        "replan_action": np.array([e.action for e in ev], dtype=str),
+        "replan_time": np.array([e.solve_time for e in ev]),
+        "replan_iterations": np.array([e.iterations for e in ev], dtype=int),
+        "replan_binaries": np.array([e.n_binaries for e in ev], dtype=int),
+        "replan_steps": np.array([e.steps for e in ev], dtype=int),
+        "plan_t": np.concatenate([p.dense_t for p in plans]) if plans else np.zeros(0),
+        "plan_state": np.concatenate([p.dense_states for p in plans]) if plans else np.zeros((0, 5)),
+        "plan_index": np.concatenate([np.full(len(p.dense_t), n) for n, p in enumerate(plans)])
+        if plans
+        else np.zeros(0, dtype=int),
     }
 
 
@@ -127,6 +152,32 @@ def metrics(sim: Simulation, wall_time: float) -> dict[str, Any]:
         "wall_seconds": wall_time,
         "simulated_seconds": sim.t,
         "real_time_factor": sim.t / wall_time if wall_time > 0 else None,
+        **replan_metrics(sim),
+    }
+
+
+def replan_metrics(sim: Simulation) -> dict[str, Any]:
+    ev = sim.avoidance.events
+    times = np.array([e.solve_time for e in ev]) * 1e3
+    return {
+        "replans": sum(e.action == "new plan" for e in ev),
+        "replan_failures": sum(e.status != "optimal" for e in ev),
+        "replan_time_median_ms": float(np.median(times)) if len(times) else None,
+        "replan_time_p95_ms": float(np.percentile(times, 95)) if len(times) else None,
+        "replan_events": [
+            {
+                "t": e.t,
+                "reason": e.reason,
+                "status": e.status,
+                "action": e.action,
+                "solve_time_ms": 1e3 * e.solve_time,
+                "iterations": e.iterations,
+                "binaries": e.n_binaries,
+                "steps": e.steps,
+                "min_clearance": None if not np.isfinite(e.min_clearance) else e.min_clearance,
+            }
+            for e in ev
+        ],
     }
 
 

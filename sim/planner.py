@@ -48,7 +48,7 @@ PLAN_SUBSTEPS = 10
 """RK4 substeps per period of the nominal rollout (and of its dense check)."""
 MIP_GAP = 0.2
 """The MILP only picks faces (the QPs then optimise): a 20% gap is plenty, and fast."""
-MILP_BLOCK = 3
+MILP_BLOCK = 4
 """Consecutive intervals that share one set of binaries in the MILP."""
 MILP_TRUST = np.array([3.0, 3.0, 0.6, 1.0, 0.6])
 """Trust region |X - Xb| of the MILP iteration: x, y (m), phi (rad), v (m/s), omega (rad/s)."""
@@ -57,7 +57,9 @@ QP_TRUST = np.array([1.5, 1.5, 0.3, 0.5, 0.3])
 PENALTY = 1e3
 """Weight of the exact penalties on the end-state miss and on face violations."""
 CONVERGED = 5e-3
-"""Stop when the rollout moves less than this (m, rad, m/s, rad/s) in an iteration."""
+"""Stop when the rollout moves less than this (m, rad, m/s, rad/s) in an iteration ..."""
+TOLERANCE = 1e-2
+"""... or when its summed end miss and face violations (m, rad) fall below this."""
 
 
 @dataclass(frozen=True)
@@ -275,8 +277,13 @@ class _Linearisation:
                         big[end] = np.maximum(-slack[j, faces], 0.0) + spread[faces] + 1.0
                         n_rows += len(faces)
                     groups.append(_Group((n_o, i, int(k)), faces, rows, big))
-        mat = sp.csr_matrix((np.concatenate(v_i), (np.concatenate(r_i), np.concatenate(c_i))),
-                            shape=(n_rows, self.nx + self.nu)) if groups else sp.csr_matrix((0, self.nx + self.nu))
+        mat = (
+            sp.csr_matrix(
+                (np.concatenate(v_i), (np.concatenate(r_i), np.concatenate(c_i))), shape=(n_rows, self.nx + self.nu)
+            )
+            if groups
+            else sp.csr_matrix((0, self.nx + self.nu))
+        )
         return mat, np.concatenate(rhs) if rhs else np.zeros(0), groups, blocked
 
     @property
@@ -297,7 +304,7 @@ class _Linearisation:
         ]
         return cons, cp.norm1(x[-5:] - self.end)
 
-    def solve_milp(self, time_limit: float) -> tuple[str, np.ndarray | None, dict]:
+    def solve_milp(self, time_limit: float, solver: str = cp.HIGHS) -> tuple[str, np.ndarray | None, dict]:
         """Choose the faces: a MILP on HiGHS with the L1 effort. Returns the status, z and
         the face that holds for each group.
 
@@ -340,7 +347,10 @@ class _Linearisation:
             cons.append(self.rows[idx] @ z >= self.rhs[idx] - sel @ pi)
         prob = cp.Problem(cp.Minimize(cp.norm1(z[self.nx :]) + PENALTY * miss), cons)
         try:
-            prob.solve(solver=cp.HIGHS, time_limit=time_limit, mip_rel_gap=MIP_GAP)
+            if solver == cp.HIGHS:
+                prob.solve(solver=solver, time_limit=time_limit, mip_rel_gap=MIP_GAP)
+            else:
+                prob.solve(solver=solver)
         except cp.SolverError as exc:
             return f"solver_error: {exc}", None, {}
         if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
@@ -393,9 +403,13 @@ class _Linearisation:
         trust = np.tile(self.trust, req.steps + 1)
         umax = np.tile(req.u_max, req.steps)
         blocks += [
-            (eye_x, self.xb.ravel() + trust), (-eye_x, -self.xb.ravel() + trust),
-            (eye_u, umax), (-eye_u, umax),
-            (end_x - end_e, self.end), (-end_x - end_e, -self.end), (-end_e, np.zeros(5)),
+            (eye_x, self.xb.ravel() + trust),
+            (-eye_x, -self.xb.ravel() + trust),
+            (eye_u, umax),
+            (-eye_u, umax),
+            (end_x - end_e, self.end),
+            (-end_x - end_e, -self.end),
+            (-end_e, np.zeros(5)),
         ]
         if k:
             blocks += [(-face_rows - face_s, -self.rhs[np.array(keep, dtype=int)]), (-face_s, np.zeros(k))]
@@ -413,7 +427,7 @@ class _Linearisation:
         return "optimal", np.asarray(sol.x)[:n], float(sol.obj_val)
 
 
-def replan(req: PlanRequest, max_iterations: int = 15) -> Plan:
+def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIGHS) -> Plan:
     """Solve Problem 3 by the sequential scheme above and check the result densely.
 
     After the MILP, each QP step is accepted only if the true merit (on the nonlinear
@@ -430,7 +444,7 @@ def replan(req: PlanRequest, max_iterations: int = 15) -> Plan:
     lin = _Linearisation(req, end, xb, ub, MILP_TRUST)
     iterations = 1
     t_milp = time.perf_counter()
-    status, z, faces = ("blocked", None, {}) if lin.blocked else lin.solve_milp(req.time_limit)
+    status, z, faces = ("blocked", None, {}) if lin.blocked else lin.solve_milp(req.time_limit, milp_solver)
     milp_time = time.perf_counter() - t_milp
     n_binaries = getattr(lin, "n_milp_binaries", 0)
     if status == "optimal" and z is not None:
@@ -451,15 +465,19 @@ def replan(req: PlanRequest, max_iterations: int = 15) -> Plan:
             new_u = np.clip(z[lin.nx :].reshape(m, 2), -req.u_max, req.u_max)
             new_x, _ = rollout(req.start, new_u, req.beta, req.period)
             new = merit(req, end, new_x, new_u)
-            gain = current - predicted
+            gain, actual = current - predicted, current - new
             if gain <= 1e-7 * max(1.0, current):
                 break  # the linear model sees no better point: converged
-            if (current - new) >= 0.1 * gain:
+            if actual >= 0.1 * gain:
                 change = np.max(np.abs(new_x - xb))
                 xb, ub, current = new_x, new_u, new
-                if current - new >= 0.7 * gain:
+                if actual >= 0.7 * gain:
                     trust = np.minimum(trust * 1.5, MILP_TRUST)
-                if change < CONVERGED:
+                # Done when the rollout stops moving, or when it is feasible to within
+                # TOLERANCE (m, rad: far inside the margin). The effort is by then the QP's
+                # optimum to within the linearisation error.
+                infeasibility = (current - float(np.sum(ub**2))) / PENALTY
+                if change < CONVERGED or infeasibility < TOLERANCE:
                     break
             else:
                 trust = trust * 0.5
@@ -474,10 +492,22 @@ def replan(req: PlanRequest, max_iterations: int = 15) -> Plan:
             status = "does_not_rejoin"
         elif clear < 0.5 * req.margin:
             status = "unsafe"
-    return Plan(status=status, t0=req.t0, period=req.period, inputs=ub, states=states, dense_t=dense_t,
-                dense_states=dense, min_clearance=clear, end_error=end_err, iterations=iterations,
-                n_binaries=n_binaries, solve_time=time.perf_counter() - start_time, milp_time=milp_time,
-                beta=req.beta)
+    return Plan(
+        status=status,
+        t0=req.t0,
+        period=req.period,
+        inputs=ub,
+        states=states,
+        dense_t=dense_t,
+        dense_states=dense,
+        min_clearance=clear,
+        end_error=end_err,
+        iterations=iterations,
+        n_binaries=n_binaries,
+        solve_time=time.perf_counter() - start_time,
+        milp_time=milp_time,
+        beta=req.beta,
+    )
 
 
 @dataclass(frozen=True)

@@ -52,7 +52,9 @@ def write_plots(
     xs, ys = dense[..., 0], dense[..., 1]
     pad = 3.0
     xlim = (xs.min() - pad, xs.max() + pad)
-    ylim = (min(ys.min(), ref[..., 1].min()) - pad, max(ys.max(), ref[..., 1].max()) + pad)
+    y_lo, y_hi = min(ys.min(), ref[..., 1].min()) - pad, max(ys.max(), ref[..., 1].max()) + pad
+    centre, half = 0.5 * (y_lo + y_hi), max(0.5 * (y_hi - y_lo), 0.08 * (xlim[1] - xlim[0]))
+    ylim = (centre - half, centre + half)
     moving = [o for o in obstacles if np.any(o.velocity != 0)]
     written = []
 
@@ -74,7 +76,10 @@ def write_plots(
     fig, ax = plt.subplots(figsize=(11, 4.5))
     for o in obstacles:
         _draw_obstacle(ax, o, float(t[0]))
-    ax.plot(ref[:, 0, 0], ref[:, 0, 1], "k--", lw=0.8, label="reference (leader)")
+    orig = log.get("original_reference")
+    if orig is not None and len(orig):
+        ax.plot(orig[:, 0], orig[:, 1], "k:", lw=0.8, label="original reference")
+    ax.plot(ref[:, 0, 0], ref[:, 0, 1], "k--", lw=0.8, label="reference followed (leader)")
     for i in range(n):
         c = COLOURS[i % len(COLOURS)]
         ax.plot(xs[:, i], ys[:, i], color=c, lw=1.0)
@@ -144,22 +149,26 @@ def write_plots(
     written.append(out / "errors.png")
 
     if moving:
-        # Figure 4: snapshots of the team and the moving obstacle(s).
-        snaps = np.linspace(0, len(t) - 1, 8).astype(int)
-        fig, axes = plt.subplots(2, 4, figsize=(14, 6), sharex=True, sharey=True)
+        # Figure 4: snapshots of the team around its closest approach to the moving obstacle.
+        clear = log["clearance"].min(axis=1)
+        k_close = int(np.argmin(clear))
+        t_close = float(t[k_close])
+        snaps = [int(np.argmin(np.abs(t - tt))) for tt in np.linspace(t_close - 6.0, t_close + 8.0, 8)]
+        centre_x = float(state[k_close, 0, 0])
+        fig, axes = plt.subplots(2, 4, figsize=(14, 6.5), sharex=True, sharey=True)
         for ax, k in zip(axes.ravel(), snaps, strict=True):
             for o in obstacles:
-                _draw_obstacle(ax, o, float(t[k]))
+                _draw_obstacle(ax, o, float(t[k]), 0.6)
             for i in range(n):
                 c = COLOURS[i % len(COLOURS)]
                 ax.plot(state[: k + 1, i, 0], state[: k + 1, i, 1], color=c, lw=0.8)
-                ax.plot(state[k, i, 0], state[k, i, 1], MARKERS[i % len(MARKERS)], color=c, ms=6)
+                ax.plot(state[k, i, 0], state[k, i, 1], MARKERS[i % len(MARKERS)], color=c, ms=7)
             ax.set_title(f"t = {t[k]:.1f} s", fontsize=9)
             ax.set_aspect("equal")
             ax.grid(alpha=0.3)
-        axes[0, 0].set_xlim(*xlim)
-        axes[0, 0].set_ylim(*ylim)
-        fig.suptitle("The team and the moving obstacle (paper Figure 4)")
+        axes[0, 0].set_xlim(centre_x - 9.0, centre_x + 9.0)
+        axes[0, 0].set_ylim(float(state[k_close, :, 1].mean()) - 5.0, float(state[k_close, :, 1].mean()) + 5.0)
+        fig.suptitle("The team and the moving obstacle around their closest approach (paper Figure 4)")
         fig.tight_layout()
         fig.savefig(out / "moving_obstacle.png", dpi=110)
         plt.close(fig)

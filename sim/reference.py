@@ -145,6 +145,20 @@ class WaypointPath:
         return flat_state(p1, p2, p3)[1]
 
 
+@dataclass(frozen=True)
+class Delayed:
+    """A reference run `delay` seconds late: state(t) = base.state(t - delay)."""
+
+    base: Reference
+    delay: float
+
+    def state(self, t: np.ndarray) -> np.ndarray:
+        return self.base.state(np.asarray(t, float) - self.delay)
+
+    def rates(self, t: np.ndarray) -> np.ndarray:
+        return self.base.rates(np.asarray(t, float) - self.delay)
+
+
 def rotation(phi: np.ndarray) -> np.ndarray:
     """R(phi), shape (..., 2, 2)."""
     c, s = np.cos(phi), np.sin(phi)

@@ -363,8 +363,11 @@ class _Parser:
         )
 
     def planner(self, tbl: dict[str, Any]) -> AvoidanceSettings:
-        self.keys(tbl, "[planner]", {"enabled", "lookahead", "safety_margin", "rejoin_time", "max_steps",
-                                     "time_limit", "retry_period"})
+        self.keys(
+            tbl,
+            "[planner]",
+            {"enabled", "lookahead", "safety_margin", "rejoin_time", "max_steps", "time_limit", "retry_period"},
+        )
         d = AvoidanceSettings()
         return AvoidanceSettings(
             enabled=self.boolean(tbl, "enabled", "planner", d.enabled),

@@ -32,6 +32,8 @@ class StepRecord:
     """(Na, 5) at t."""
     place: np.ndarray
     """(Na, 5): each robot's desired state (its formation place) at t."""
+    original: np.ndarray
+    """(5,): the original (not regenerated) reference at t."""
     decision: ControlDecision
     weights: Weights
     dense_t: np.ndarray
@@ -110,6 +112,7 @@ class Simulation:
             t=t,
             state=self.state.copy(),
             place=places[0],
+            original=self.avoidance.base.state(np.array([t]))[0],
             decision=decision,
             weights=self.weights,
             dense_t=dense_t,

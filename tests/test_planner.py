@@ -1,0 +1,143 @@
+"""Obstacle avoidance: the paper's examples end to end, the planner alone on many random
+cases, several and moving obstacles, and an obstacle dropped on the team."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sim.log import log_arrays, metrics
+from sim.obstacles import Obstacle
+from sim.planner import PlanRequest, place_points, replan
+from sim.robot import rk4_integrate
+from sim.simulation import Simulation
+from tests.geometry import disc_outside
+
+
+def run(scenario, duration=None):
+    with Simulation(scenario) as sim:
+        sim.run(duration)
+        return sim, metrics(sim, 1.0), log_arrays(sim)
+
+
+def assert_no_collision(scenario, obstacles, log):
+    for o in obstacles:
+        assert disc_outside(o, log["dense_state"][..., :2], log["dense_t"], scenario.radii)
+
+
+@pytest.mark.parametrize("name", ["example1", "example2"])
+def test_paper_examples_avoid_and_rejoin(name, request):
+    sc = request.getfixturevalue(name)
+    sim, m, log = run(sc)
+    assert_no_collision(sc, sc.obstacles, log)
+    assert m["min_clearance"] > 0.1
+    assert np.all(np.abs(log["input"]) <= sc.params.u_max_array + 1e-12)
+    assert m["replans"] >= 1 and m["replan_failures"] == 0
+    assert set(log["replan_action"]) == {"new plan"}
+    # Passed the obstacle, back in formation and on the original reference, on schedule.
+    obstacle_x = sc.obstacles[0].polygon(float(log["t"][-1]))[:, 0].max()
+    assert log["state"][-1, :, 0].min() > obstacle_x + 5
+    assert m["formation_error"] < 0.02 and m["tracking_error"] < 0.02
+    np.testing.assert_allclose(log["reference"][-1, 0], log["original_reference"][-1], atol=1e-9)
+    # The detour really left the original reference.
+    assert np.max(np.abs(log["reference"][:, 0, 1] - log["original_reference"][:, 1])) > 0.5
+    if name == "example2":
+        near = log["t"][log["clearance"].min(axis=1) < 2.0]
+        assert 24.0 <= near[0] <= 30.0  # the paper: "at t = 26 s the robots encountered" it
+
+
+def random_polygon(rng, centre, size):
+    ang = np.sort(rng.uniform(0, 2 * np.pi, 7))
+    rad = size * rng.uniform(0.6, 1.0, 7)
+    pts = centre + np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
+    # Convex hull by keeping the points that turn left (gift wrapping on sorted angles).
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(pts)
+    return pts[hull.vertices]
+
+
+def request_for(sc, t0, obstacles, steps=44):
+    return PlanRequest(
+        t0=t0,
+        period=sc.period,
+        steps=steps,
+        start=sc.reference.state(np.array([t0]))[0],
+        base=sc.reference,
+        places=sc.formation.places,
+        rotate=False,
+        radii=sc.radii,
+        margin=0.2,
+        obstacles=tuple(obstacles),
+        beta=sc.params.beta_nominal,
+        u_max=sc.params.u_max_array,
+    )
+
+
+def check_plan(sc, req, plan):
+    """Every returned plan: within limits, what the nominal model does, clear densely."""
+    assert np.all(np.abs(plan.inputs) <= sc.params.u_max_array + 1e-12)
+    x = req.start.copy()
+    for k, u in enumerate(plan.inputs):
+        x = rk4_integrate(x, u, req.beta, req.period, 10)[-1]
+        np.testing.assert_allclose(x, plan.states[k + 1], atol=1e-9)
+    end = req.base.state(np.array([req.t0 + req.period * req.steps]))[0]
+    assert np.max(np.abs(plan.states[-1] - end)) < 0.05
+    places = place_points(plan.dense_states, req.places, req.rotate)
+    for o in req.obstacles:
+        assert disc_outside(o, places, plan.dense_t, req.radii)
+
+
+def test_planner_on_random_obstacles(example1):
+    rng = np.random.default_rng(2024)
+    statuses = []
+    for _ in range(14):
+        centre = np.array([rng.uniform(-4, 4), rng.uniform(-2.5, 2.5)])
+        velocity = rng.uniform(-0.15, 0.15, 2) if rng.random() < 0.4 else np.zeros(2)
+        obstacle = Obstacle.from_vertices(random_polygon(rng, centre, rng.uniform(0.4, 1.5)), velocity)
+        req = request_for(example1, 36.0, [obstacle])
+        plan = replan(req)
+        statuses.append(plan.status)
+        assert isinstance(plan.status, str) and plan.status
+        if plan.ok:
+            check_plan(example1, req, plan)
+    assert statuses.count("optimal") >= 10, statuses
+
+
+def test_two_obstacles_and_a_diagonal_crossing(example1):
+    two = [
+        Obstacle.from_vertices(np.array([[-1, 0.3], [1, 0.3], [1, 2], [-1, 2]], float)),
+        Obstacle.from_vertices(np.array([[6, -2.5], [8, -2.5], [8, -0.6], [6, -0.6]], float)),
+    ]
+    diagonal = [
+        Obstacle.from_vertices(
+            np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]], float) + [-6, 10],
+            velocity=np.array([0.12, -0.2]),
+        )
+    ]
+    for obstacles in (two, diagonal):
+        sc = replace(example1, obstacles=tuple(obstacles), duration=90.0)
+        sim, m, log = run(sc)
+        assert_no_collision(sc, obstacles, log)
+        assert m["replans"] >= 1
+        assert m["formation_error"] < 0.05 and m["tracking_error"] < 0.05
+        assert np.all(np.abs(log["input"]) <= sc.params.u_max_array + 1e-12)
+
+
+def test_obstacle_dropped_on_the_team(example1):
+    # A box over the leader from the start: no plan can exist; the team stops, retries, and nothing crashes.
+    box = Obstacle.from_vertices(np.array([[-52.0, -0.6], [-49.5, -0.6], [-49.5, 0.6], [-52.0, 0.6]]))
+    sc = replace(example1, obstacles=(box,))
+    with Simulation(sc) as sim:
+        sim.run(12.0)
+        log = log_arrays(sim)
+        assert "stopping" in set(log["replan_action"])
+        assert all(s != "optimal" for s in log["replan_status"])
+        assert len(log["replan_t"]) >= 3  # retried, at the retry period
+        assert np.all(np.abs(log["input"]) <= sc.params.u_max_array + 1e-12)
+        # The reference comes to rest instead of driving on.
+        assert abs(log["reference"][-1, 0, 3]) < 1e-6
+        # Taking the obstacle away lets the team go on: the next attempt succeeds.
+        sim.set_obstacles([])
+        sim.run(2.0)
+        assert sim.avoidance.events[-1].action == "new plan"
