@@ -29,7 +29,6 @@ from sim.planner import PLAN_SUBSTEPS, Plan, PlannedReference, PlanRequest, repl
 from sim.reference import Delayed, Reference, place_states
 from sim.robot import RobotParams
 
-
 STOP_HOLD = 60.0
 """s a stopping plan lasts before it is renewed from where the team rests."""
 

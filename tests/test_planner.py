@@ -28,7 +28,7 @@ def assert_no_collision(scenario, obstacles, log):
 @pytest.mark.parametrize("name", ["example1", "example2"])
 def test_paper_examples_avoid_and_rejoin(name, request):
     sc = request.getfixturevalue(name)
-    sim, m, log = run(sc)
+    _, m, log = run(sc)
     assert_no_collision(sc, sc.obstacles, log)
     assert m["min_clearance"] > 0.1
     assert np.all(np.abs(log["input"]) <= sc.params.u_max_array + 1e-12)
@@ -111,13 +111,13 @@ def test_two_obstacles_and_a_diagonal_crossing(example1):
     ]
     diagonal = [
         Obstacle.from_vertices(
-            np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]], float) + [-6, 10],
+            np.array([[-6.5, 9.5], [-5.5, 9.5], [-5.5, 10.5], [-6.5, 10.5]]),
             velocity=np.array([0.12, -0.2]),
         )
     ]
     for obstacles in (two, diagonal):
         sc = replace(example1, obstacles=tuple(obstacles), duration=90.0)
-        sim, m, log = run(sc)
+        _, m, log = run(sc)
         assert_no_collision(sc, obstacles, log)
         assert m["replans"] >= 1
         assert m["formation_error"] < 0.05 and m["tracking_error"] < 0.05
