@@ -5,7 +5,10 @@ Reports medians and p95s (machines are noisy; no timing is asserted anywhere):
   it and the overhead outside the solver relative to the solver's time (target <= 15%);
 - the same SDPs solved with cvxpy's default solver for comparison;
 - the closed loop's real-time factor (simulated s per wall s) for 3, 6 and 12 robots
-  (targets: >= 10 for Example 1's 3 robots, >= 1 for 12), and 1 vs 2 solver threads.
+  (targets: >= 10 for Example 1's 3 robots, >= 1 for 12), and 1 vs 2 solver threads;
+- replanning (Problem 3): median and p95 time for Example 1, Example 2 and three
+  obstacles, the MILP's binaries, growth with obstacles and horizon, and SCIP against
+  HiGHS on the same MILP (target: median within one sampling period, 0.5 s).
 """
 
 from __future__ import annotations
@@ -17,8 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
+import cvxpy as cp
+
 from sim.controller import ControllerSettings
 from sim.formation import Formation
+from sim.obstacles import Obstacle
+from sim.planner import PlanRequest, replan
 from sim.reference import StraightLine
 from sim.scenario import Scenario, load_scenario
 from sim.sdp import RobotSdp
@@ -114,3 +121,71 @@ def run_bench(quick: bool = False) -> Iterator[str]:
     rtf1, _ = _loop(team_scenario(3, workers=1), duration / 2)
     rtf2, _ = _loop(team_scenario(3, workers=2), duration / 2)
     yield f"  3 robots, 1 thread {rtf1:.1f}x vs 2 threads {rtf2:.1f}x: speed-up {rtf2 / rtf1:.2f}"
+    yield from run_replan_bench(quick)
+
+
+def _box(x0: float, x1: float, y0: float, y1: float) -> Obstacle:
+    return Obstacle.from_vertices(np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]))
+
+
+def _requests(scenario: Scenario, t_first: float, steps: int, count: int) -> list[PlanRequest]:
+    """Problem 3 as the trigger poses it, from `count` consecutive samples on."""
+    out = []
+    for n in range(count):
+        t0 = t_first + n * scenario.period
+        out.append(
+            PlanRequest(
+                t0=t0,
+                period=scenario.period,
+                steps=steps,
+                start=scenario.reference.state(np.array([t0]))[0],
+                base=scenario.reference,
+                places=scenario.formation.places,
+                rotate=scenario.formation.rotate_with_heading,
+                radii=scenario.radii,
+                margin=scenario.planner.safety_margin,
+                obstacles=scenario.obstacles,
+                beta=scenario.params.beta_nominal,
+                u_max=scenario.params.u_max_array,
+            )
+        )
+    return out
+
+
+def run_replan_bench(quick: bool = False) -> Iterator[str]:
+    count = 3 if quick else 8
+    ex1 = load_scenario(str(SCENARIOS / "example1.toml"))
+    ex2 = load_scenario(str(SCENARIOS / "example2.toml"))
+    three = replace(ex1, obstacles=(ex1.obstacles[0], _box(7.0, 9.0, -3.5, -1.2), _box(12.0, 13.5, 0.8, 3.0)))
+    yield "Replanning, Problem 3 (MILP on HiGHS picks faces, QPs on Clarabel refine)"
+    # Trigger times and M as the closed loop chose them (sim.avoidance): Example 1 at 36.5 s
+    # with M = 46, Example 2 at 17.5 s with M = 39.
+    cases = [("Example 1", ex1, 36.5, 46), ("Example 2", ex2, 17.5, 39), ("three obstacles", three, 36.5, 60)]
+    for name, sc, t_first, steps in cases:
+        plans = [replan(r) for r in _requests(sc, t_first, steps, count)]
+        times = np.array([p.solve_time for p in plans]) * 1e3
+        milp = np.array([p.milp_time for p in plans]) * 1e3
+        ok = sum(p.ok for p in plans)
+        yield (
+            f"  {name:15s} M={steps}: median {np.median(times):.0f} ms, p95 {np.percentile(times, 95):.0f} ms "
+            f"(MILP median {np.median(milp):.0f} ms), binaries {int(np.median([p.n_binaries for p in plans]))}, "
+            f"iterations {int(np.median([p.iterations for p in plans]))}, {ok}/{len(plans)} optimal"
+        )
+    yield "  growth (median over the samples; obstacles of the three-obstacle case):"
+    for n_obs in (1, 2, 3):
+        cells = []
+        for steps in (40, 60, 80):
+            sc = replace(three, obstacles=three.obstacles[:n_obs])
+            plans = [replan(r) for r in _requests(sc, 36.5, steps, max(2, count // 2))]
+            cells.append(
+                f"M={steps}: {np.median([p.solve_time for p in plans]) * 1e3:4.0f} ms "
+                f"/{int(np.median([p.n_binaries for p in plans])):3d} bin"
+            )
+        yield f"    {n_obs} obstacle{'s' if n_obs > 1 else ' '}: " + ", ".join(cells)
+    if "SCIP" in cp.installed_solvers():
+        req = _requests(ex1, 36.5, 46, 1)[0]
+        highs, scip = replan(req), replan(req, milp_solver=cp.SCIP)
+        yield (
+            f"  the same MILP (Example 1): HiGHS {highs.milp_time * 1e3:.0f} ms, SCIP {scip.milp_time * 1e3:.0f} ms; "
+            f"plans' effort {np.sum(highs.inputs**2):.4f} vs {np.sum(scip.inputs**2):.4f}"
+        )

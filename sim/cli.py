@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 import warnings
@@ -17,9 +18,24 @@ from pathlib import Path
 import numpy as np
 
 
-def _quiet_solver_warnings() -> None:
-    # cvxpy warns on every "almost solved" step; the status is logged per solve instead.
+def quiet_solvers() -> None:
+    """cvxpy warns on every "almost solved" step (the status is logged per solve instead),
+    and HiGHS prints a banner on the first model a process makes: make that one here,
+    with the standard output closed for a moment."""
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+    try:
+        import highspy
+    except ImportError:  # pragma: no cover - installed with cvxpy's HiGHS support
+        return
+    sys.stdout.flush()
+    saved, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        highspy.Highs()
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -61,6 +77,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"  SDP median {m['sdp_time_median_ms']:.1f} ms, p95 {m['sdp_time_p95_ms']:.1f} ms, "
         f"fallbacks {m['sdp_fallbacks']}"
     )
+    if m["replan_events"]:
+        print(
+            f"  replans {m['replans']} (median {m['replan_time_median_ms']:.0f} ms), "
+            f"failed attempts {m['replan_failures']}"
+        )
+        for e in m["replan_events"]:
+            print(
+                f"    t = {e['t']:.1f} s: {e['reason']}: {e['status']} -> {e['action']} "
+                f"({e['solve_time_ms']:.0f} ms, {e['binaries']} binaries, M = {e['steps']})"
+            )
     for path in written:
         print(f"  wrote {path}")
     return 0
@@ -121,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     from sim.scenario import ScenarioError
 
     args = build_parser().parse_args(argv)
-    _quiet_solver_warnings()
+    quiet_solvers()
     try:
         return args.fn(args)
     except ScenarioError as exc:
