@@ -18,9 +18,8 @@ from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 import cvxpy as cp
+import numpy as np
 
 from sim.controller import ControllerSettings
 from sim.formation import Formation
