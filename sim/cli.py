@@ -106,6 +106,26 @@ def cmd_theorem(args: argparse.Namespace) -> int:
     return 0 if res.holds else 1
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    try:
+        import uvicorn
+
+        from server.app import create_app
+        from server.settings import Settings
+    except ImportError as exc:
+        print(f"formation-sim: error: the web app needs {exc.name}: pip install -e .",
+              file=sys.stderr)
+        return 2
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("viser_port", args.viser_port),
+                                   ("scenario", args.scenario)) if v is not None}
+    settings = Settings(**overrides)
+    app = create_app(settings)
+    print(f"formation-sim: open http://{settings.host}:{settings.port}/ "
+          f"(3D scene at http://{settings.host}:{settings.viser_port}/, API docs at /docs)", flush=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from sim.bench import run_bench
 
@@ -137,6 +157,12 @@ def build_parser() -> argparse.ArgumentParser:
     th.add_argument("--w-amplitude", type=float, default=0.5)
     th.add_argument("--seed", type=int, default=0)
     th.set_defaults(fn=cmd_theorem)
+    serve = sub.add_parser("serve", help="start the interactive simulator (web app)")
+    serve.add_argument("--host", default=None, help="address to listen on (default 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
+    serve.add_argument("--viser-port", type=int, default=None, help="3D scene port (default 8080)")
+    serve.add_argument("--scenario", default=None, help="scenario name or file to start with (default example1)")
+    serve.set_defaults(fn=cmd_serve)
     bench = sub.add_parser("bench", help="print speed figures")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.set_defaults(fn=cmd_bench)

@@ -73,10 +73,10 @@ class Obstacle:
 
     def polygon(self, t: float) -> np.ndarray:
         """Counter-clockwise vertices of O(t) clipped to the box |x|, |y| <= FAR, (P, 2)."""
-        box = np.array([[-FAR, -FAR], [FAR, -FAR], [FAR, FAR], [-FAR, FAR]])
+        box = FAR * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
         poly = box + self.velocity * t
         for a, r in zip(self.normals, self.offsets_at(t), strict=True):
-            poly = _clip(poly, a, r)
+            poly = clip_polygon(poly, a, r)
             if len(poly) == 0:
                 break
         return poly
@@ -94,7 +94,7 @@ class Obstacle:
         return np.where(inside_depth > 0, dist, inside_depth)
 
 
-def _clip(poly: np.ndarray, a: np.ndarray, r: float) -> np.ndarray:
+def clip_polygon(poly: np.ndarray, a: np.ndarray, r: float) -> np.ndarray:
     """Sutherland-Hodgman: the part of a convex polygon with a . p <= r."""
     if len(poly) == 0:
         return poly

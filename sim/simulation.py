@@ -50,6 +50,8 @@ class Simulation:
     """Owns the team and steps it; the only mutable object of the engine."""
 
     scenario: Scenario
+    max_records: int | None = None
+    """Keep only the latest records (a long-running server); None keeps them all."""
     team: Team = field(init=False)
     state: np.ndarray = field(init=False)
     k: int = field(init=False, default=0)
@@ -121,6 +123,8 @@ class Simulation:
             wall_time=time.perf_counter() - start,
         )
         self.records.append(record)
+        if self.max_records is not None and len(self.records) > self.max_records:
+            del self.records[: len(self.records) - self.max_records]
         self.state = dense[-1]
         self.k += 1
         return record

@@ -1,0 +1,283 @@
+"""The one loop that owns the Simulation: a thread that applies commands and steps.
+
+Everything else (HTTP handlers, viser callbacks, the scene updater) talks to it through
+`submit` / `call`, which queue a function to run on the loop's thread, and reads the
+immutable `Snapshot` it publishes after every change. No other thread touches the
+simulation, and no solver runs outside this thread.
+"""
+
+from __future__ import annotations
+
+import itertools
+import queue
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field, replace
+from typing import Any, TypeVar
+
+import numpy as np
+
+from sim.avoidance import ReplanEvent
+from sim.log import formation_error, log_arrays, summary
+from sim.obstacles import Obstacle
+from sim.scenario import Scenario
+from sim.sdp import Weights
+from sim.simulation import Simulation
+
+T = TypeVar("T")
+HISTORY = 240
+"""Samples kept for the live plots (120 s at T = 0.5 s)."""
+MAX_SPEED = 100.0
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What the loop last published; readers never see the simulation itself."""
+
+    version: int
+    scenario_version: int
+    scenario_name: str
+    t: float
+    running: bool
+    speed: float
+    """Simulated seconds per wall second asked for; inf: as fast as it goes."""
+    state: np.ndarray
+    place: np.ndarray
+    step_t: np.ndarray
+    """Times of the last period's states `step_state` (S + 1,), for smooth display."""
+    step_state: np.ndarray
+    published: float
+    """time.monotonic() when this step was published."""
+    weights: Weights
+    obstacles: dict[str, Obstacle]
+    radii: np.ndarray
+    margin: float
+    u_max: np.ndarray
+    reference_path: np.ndarray
+    """The leader's reference being followed, from 10 s back to 30 s ahead, (K, 2)."""
+    original_path: np.ndarray
+    plan_path: np.ndarray
+    """The active regenerated reference (leader), (P, 2), empty when none."""
+    fallback: np.ndarray
+    statuses: tuple[str, ...]
+    real_time_factor: float
+    replans: int
+    replan_failures: int
+    events: tuple[ReplanEvent, ...]
+    history: dict[str, np.ndarray] = field(repr=False)
+    error: str | None = None
+
+
+class SimulationLoop:
+    """Owns a Simulation on its own thread; paces it at `speed` times real time."""
+
+    def __init__(self, scenario: Scenario, *, speed: float = 1.0, autoplay: bool = True,
+                 max_records: int = 14400) -> None:
+        self._commands: queue.Queue[tuple[Callable[[], Any], Future]] = queue.Queue()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._versions = itertools.count()
+        self._scenario_versions = itertools.count()
+        self.max_records = max_records
+        self.speed = speed
+        self.running = autoplay
+        self.error: str | None = None
+        self._wall_stepping = 0.0
+        self._load(scenario, keep_weights=False)
+
+    # -- lifecycle -------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="simulation-loop", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=30.0)
+            self._thread = None
+        self.sim.close()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- talking to the loop ---------------------------------------------------------
+    def submit(self, fn: Callable[[], T]) -> Future[T]:
+        """Run fn on the loop's thread; the future holds its result or its exception."""
+        fut: Future[T] = Future()
+        self._commands.put((fn, fut))
+        return fut
+
+    def call(self, fn: Callable[[], T], timeout: float = 60.0) -> T:
+        """submit and wait; before the thread starts (or after it stops) fn runs here."""
+        if not self.alive:
+            return fn()
+        return self.submit(fn).result(timeout=timeout)
+
+    @property
+    def snapshot(self) -> Snapshot:
+        return self._snapshot
+
+    # -- commands (run on the loop thread) --------------------------------------------
+    def set_weights(self, weights: Weights) -> Snapshot:
+        self.sim.set_weights(weights)
+        return self._publish()
+
+    def set_running(self, running: bool) -> Snapshot:
+        self.running = running
+        if running:
+            self.error = None
+        return self._publish()
+
+    def set_speed(self, speed: float) -> Snapshot:
+        self.speed = speed
+        return self._publish()
+
+    def step_once(self) -> Snapshot:
+        self.running = False
+        self._step()
+        return self._snapshot
+
+    def reset(self) -> Snapshot:
+        """Back to t = 0 with the scenario's robots, keeping the weights and obstacles now in force."""
+        obstacles = dict(self.obstacles)
+        scenario = replace(self.scenario, obstacles=tuple(obstacles.values()), weights=self.sim.weights)
+        self.sim.close()
+        self._new_simulation(scenario)
+        self.obstacles = obstacles
+        return self._publish()
+
+    def load_scenario(self, scenario: Scenario) -> Snapshot:
+        self.sim.close()
+        self._load(scenario, keep_weights=False)
+        return self._snapshot
+
+    def add_obstacle(self, obstacle: Obstacle) -> str:
+        oid = f"obstacle-{next(self._obstacle_ids)}"
+        self.obstacles[oid] = obstacle
+        self._apply_obstacles()
+        return oid
+
+    def move_obstacle(self, oid: str, delta: np.ndarray) -> Obstacle:
+        self.obstacles[oid] = self.obstacles[oid].translated(delta)
+        self._apply_obstacles()
+        return self.obstacles[oid]
+
+    def remove_obstacle(self, oid: str) -> None:
+        del self.obstacles[oid]
+        self._apply_obstacles()
+
+    def log_files(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        return log_arrays(self.sim), summary(self.sim, self._wall_stepping)
+
+    # -- internals ---------------------------------------------------------------------
+    def _load(self, scenario: Scenario, keep_weights: bool) -> None:
+        self.scenario = scenario
+        self.scenario_version = next(self._scenario_versions)
+        self._obstacle_ids = itertools.count(1)
+        self._new_simulation(scenario)
+        self.obstacles = {f"obstacle-{next(self._obstacle_ids)}": o for o in scenario.obstacles}
+        self._apply_obstacles()
+
+    def _new_simulation(self, scenario: Scenario) -> None:
+        self.sim = Simulation(scenario, max_records=self.max_records)
+        self._wall_stepping = 0.0
+        self._step_t = np.array([0.0])
+        self._step_state = self.sim.state[None].copy()
+        self._history: dict[str, list] = {"t": [], "u": [], "track": [], "formation": [], "sdp_ms": []}
+        self.error = None
+
+    def _apply_obstacles(self) -> None:
+        self.sim.set_obstacles(list(self.obstacles.values()))
+        self._publish()
+
+    def _step(self) -> None:
+        start = time.perf_counter()
+        try:
+            rec = self.sim.step()
+        except Exception as exc:  # never let one bad step end the loop: pause and say why
+            self.running = False
+            self.error = f"step failed at t = {self.sim.t:.2f} s: {exc!r}"
+            traceback.print_exc()
+            self._publish()
+            return
+        self._wall_stepping += time.perf_counter() - start
+        self._step_t = np.concatenate([[rec.t], rec.dense_t])
+        self._step_state = np.concatenate([rec.state[None], rec.dense_state])
+        h = self._history
+        h["t"].append(rec.t)
+        h["u"].append(rec.decision.u)
+        h["track"].append(np.linalg.norm(rec.state[:, :2] - rec.place[:, :2], axis=1))
+        h["formation"].append(formation_error(rec.state[:, :2], rec.place[:, :2], self.scenario.formation.edges))
+        h["sdp_ms"].append(1e3 * max(r.solve_time for r in rec.decision.results))
+        for key in h:
+            del h[key][:-HISTORY]
+        self._publish()
+
+    def _publish(self) -> Snapshot:
+        sim = self.sim
+        t = sim.t
+        look = np.arange(-10.0, 30.0, 0.25)
+        ref = sim.reference.state(t + look)[:, :2]
+        orig = sim.avoidance.base.state(t + look)[:, :2]
+        plan = sim.avoidance.plan
+        plan_path = plan.dense_states[:, :2] if plan is not None and plan.t_end > t else np.zeros((0, 2))
+        last = sim.records[-1] if sim.records else None
+        events = tuple(sim.avoidance.events[-10:])
+        h = self._history
+        self._snapshot = Snapshot(
+            version=next(self._versions), scenario_version=self.scenario_version,
+            scenario_name=self.scenario.name, t=t, running=self.running, speed=self.speed,
+            state=sim.state.copy(), place=sim.places_ahead(t, 0)[0][0], step_t=self._step_t,
+            step_state=self._step_state, published=time.monotonic(), weights=sim.weights,
+            obstacles=dict(self.obstacles), radii=self.scenario.radii, margin=self.scenario.planner.safety_margin,
+            u_max=self.scenario.params.u_max_array, reference_path=ref, original_path=orig, plan_path=plan_path,
+            fallback=last.decision.fallback.copy() if last else np.zeros(self.scenario.n_robots, bool),
+            statuses=tuple(r.status for r in last.decision.results) if last else (),
+            real_time_factor=t / self._wall_stepping if self._wall_stepping > 0 else float("nan"),
+            replans=sum(e.action == "new plan" for e in sim.avoidance.events),
+            replan_failures=sum(e.status != "optimal" for e in sim.avoidance.events),
+            events=events,
+            history={
+                "t": np.array(h["t"]),
+                "u": np.array(h["u"]).reshape(-1, self.scenario.n_robots, 2),
+                "track": np.array(h["track"]).reshape(-1, self.scenario.n_robots),
+                "formation": np.array(h["formation"]),
+                "sdp_ms": np.array(h["sdp_ms"]),
+            },
+            error=self.error,
+        )
+        return self._snapshot
+
+    def _run(self) -> None:
+        next_step = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            wait = max(0.0, next_step - now) if self.running else 0.1
+            self._drain(wait)
+            if self.running and time.monotonic() >= next_step:
+                self._step()
+                period = self.scenario.period / self.speed if np.isfinite(self.speed) else 0.0
+                # Behind schedule (a slow replan): carry on from now, do not race to catch up.
+                next_step = max(next_step + period, time.monotonic() - period)
+
+    def _drain(self, wait: float) -> None:
+        try:
+            item = self._commands.get(timeout=wait) if wait > 0 else self._commands.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            fn, fut = item
+            if fut.set_running_or_notify_cancel():
+                try:
+                    fut.set_result(fn())
+                except Exception as exc:  # the caller gets it; the loop goes on
+                    fut.set_exception(exc)
+            try:
+                item = self._commands.get_nowait()
+            except queue.Empty:
+                return
+

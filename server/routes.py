@@ -1,0 +1,212 @@
+"""HTTP routes: each resource a router; handlers validate, then hand the loop a command."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
+
+from server.loop import SimulationLoop, Snapshot
+from server.schemas import (
+    ObstacleCreate,
+    ObstacleMove,
+    ObstaclePublic,
+    ReplanEventModel,
+    ScenarioLoad,
+    SpeedModel,
+    StatePublic,
+    WeightsModel,
+    WeightsUpdate,
+)
+from sim.obstacles import ObstacleError
+from sim.scenario import ScenarioError, load_scenario, parse_scenario
+
+MAX_OBSTACLES = 50
+
+
+def get_loop(request: Request) -> SimulationLoop:
+    return request.app.state.loop
+
+
+LoopDep = Annotated[SimulationLoop, Depends(get_loop)]
+
+
+def state_of(snap: Snapshot, request: Request | None = None) -> StatePublic:
+    scene = getattr(request.app.state, "scene", None) if request is not None else None
+    return StatePublic(
+        scenario=snap.scenario_name, t=snap.t, running=snap.running, speed=snap.speed,
+        n_robots=len(snap.state), state=snap.state.tolist(), places=snap.place.tolist(),
+        weights=WeightsModel.of(snap.weights), obstacles=list(snap.obstacles), fallback=snap.fallback.tolist(),
+        sdp_status=list(snap.statuses),
+        real_time_factor=None if math.isnan(snap.real_time_factor) else snap.real_time_factor,
+        replans=snap.replans, replan_failures=snap.replan_failures,
+        events=[ReplanEventModel(t=e.t, reason=e.reason, status=e.status, action=e.action,
+                                 solve_time_ms=1e3 * e.solve_time, binaries=e.n_binaries, steps=e.steps)
+                for e in snap.events],
+        error=snap.error,
+        scene_updates_per_second=scene.updates_per_second if scene is not None else None,
+    )
+
+
+state_router = APIRouter(prefix="/api", tags=["state"])
+
+
+@state_router.get("/state", response_model=StatePublic)
+def read_state(loop: LoopDep, request: Request) -> StatePublic:
+    return state_of(loop.snapshot, request)
+
+
+@state_router.get("/log.npz", response_class=Response)
+def download_log(loop: LoopDep) -> Response:
+    arrays, _ = loop.call(loop.log_files)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return Response(buf.getvalue(), media_type="application/octet-stream",
+                    headers={"Content-Disposition": 'attachment; filename="log.npz"'})
+
+
+@state_router.get("/summary.json")
+def download_summary(loop: LoopDep) -> Response:
+    _, info = loop.call(loop.log_files)
+    return Response(json.dumps(info, indent=2), media_type="application/json",
+                    headers={"Content-Disposition": 'attachment; filename="summary.json"'})
+
+
+weights_router = APIRouter(prefix="/api/weights", tags=["weights"])
+
+
+@weights_router.get("", response_model=WeightsModel)
+def read_weights(loop: LoopDep) -> WeightsModel:
+    return WeightsModel.of(loop.snapshot.weights)
+
+
+@weights_router.put("", response_model=WeightsModel)
+def update_weights(body: WeightsUpdate, loop: LoopDep) -> WeightsModel:
+    # Read-modify-write on the loop's thread, so two clients' partial updates both land.
+    snap = loop.call(lambda: loop.set_weights(body.apply(loop.sim.weights)))
+    return WeightsModel.of(snap.weights)
+
+
+obstacles_router = APIRouter(prefix="/api/obstacles", tags=["obstacles"])
+
+
+def _find(loop: SimulationLoop, oid: str) -> None:
+    if oid not in loop.snapshot.obstacles:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no obstacle {oid!r}")
+
+
+@obstacles_router.get("", response_model=list[ObstaclePublic])
+def list_obstacles(loop: LoopDep) -> list[ObstaclePublic]:
+    snap = loop.snapshot
+    return [ObstaclePublic.of(oid, ob, snap.t) for oid, ob in snap.obstacles.items()]
+
+
+@obstacles_router.post("", response_model=ObstaclePublic, status_code=status.HTTP_201_CREATED)
+def add_obstacle(body: ObstacleCreate, loop: LoopDep) -> ObstaclePublic:
+    try:
+        ob = body.to_obstacle(loop.snapshot.t)
+    except ObstacleError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
+
+    def add() -> str:
+        if len(loop.obstacles) >= MAX_OBSTACLES:
+            raise HTTPException(status.HTTP_409_CONFLICT, f"at most {MAX_OBSTACLES} obstacles")
+        return loop.add_obstacle(ob)
+
+    oid = loop.call(add)
+    return ObstaclePublic.of(oid, ob, loop.snapshot.t)
+
+
+@obstacles_router.get("/{oid}", response_model=ObstaclePublic)
+def read_obstacle(oid: str, loop: LoopDep) -> ObstaclePublic:
+    _find(loop, oid)
+    snap = loop.snapshot
+    return ObstaclePublic.of(oid, snap.obstacles[oid], snap.t)
+
+
+@obstacles_router.put("/{oid}", response_model=ObstaclePublic)
+def move_obstacle(oid: str, body: ObstacleMove, loop: LoopDep) -> ObstaclePublic:
+    def move() -> ObstaclePublic:
+        if oid not in loop.obstacles:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no obstacle {oid!r}")
+        ob = loop.obstacles[oid]
+        if body.delta is not None:
+            delta = np.asarray(body.delta, float)
+        else:
+            delta = np.asarray(body.position, float) - ob.polygon(loop.sim.t).mean(axis=0)
+        return ObstaclePublic.of(oid, loop.move_obstacle(oid, delta), loop.sim.t)
+
+    return loop.call(move)
+
+
+@obstacles_router.delete("/{oid}", status_code=status.HTTP_204_NO_CONTENT)
+def remove_obstacle(oid: str, loop: LoopDep) -> Response:
+    def remove() -> None:
+        if oid not in loop.obstacles:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no obstacle {oid!r}")
+        loop.remove_obstacle(oid)
+
+    loop.call(remove)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+control_router = APIRouter(prefix="/api", tags=["control"])
+
+
+def scenario_names(directory: Path) -> list[str]:
+    return sorted(p.stem for p in directory.glob("*.toml"))
+
+
+@control_router.get("/scenarios", response_model=list[str])
+def list_scenarios(request: Request) -> list[str]:
+    return scenario_names(request.app.state.settings.scenarios_dir)
+
+
+@control_router.post("/scenario", response_model=StatePublic)
+def load(body: ScenarioLoad, loop: LoopDep, request: Request) -> StatePublic:
+    directory: Path = request.app.state.settings.scenarios_dir
+    try:
+        if body.name is not None:
+            if body.name not in scenario_names(directory):
+                raise HTTPException(status.HTTP_404_NOT_FOUND, f"no scenario {body.name!r}; "
+                                    f"known: {', '.join(scenario_names(directory))}")
+            scenario = load_scenario(str(directory / f"{body.name}.toml"))
+        else:
+            assert body.toml is not None
+            scenario = parse_scenario(body.toml)
+    except ScenarioError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"scenario: {exc}") from None
+    return state_of(loop.call(lambda: loop.load_scenario(scenario)), request)
+
+
+@control_router.post("/play", response_model=StatePublic)
+def play(loop: LoopDep, request: Request) -> StatePublic:
+    return state_of(loop.call(lambda: loop.set_running(True)), request)
+
+
+@control_router.post("/pause", response_model=StatePublic)
+def pause(loop: LoopDep, request: Request) -> StatePublic:
+    return state_of(loop.call(lambda: loop.set_running(False)), request)
+
+
+@control_router.post("/step", response_model=StatePublic)
+def step(loop: LoopDep, request: Request) -> StatePublic:
+    return state_of(loop.call(loop.step_once), request)
+
+
+@control_router.post("/reset", response_model=StatePublic)
+def reset(loop: LoopDep, request: Request) -> StatePublic:
+    return state_of(loop.call(loop.reset), request)
+
+
+@control_router.put("/speed", response_model=StatePublic)
+def set_speed(body: SpeedModel, loop: LoopDep, request: Request) -> StatePublic:
+    return state_of(loop.call(lambda: loop.set_speed(body.speed)), request)
+
+
+ROUTERS = (state_router, weights_router, obstacles_router, control_router)

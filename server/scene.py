@@ -1,0 +1,390 @@
+"""The 3D scene and its GUI in viser: all viser code lives here.
+
+A thread redraws the scene from the loop's latest Snapshot `scene_rate` times a second,
+interpolating each robot along the last period's integrator states so that motion is
+smooth whatever the sampling period. Nodes are made once and their properties updated.
+GUI callbacks and gizmo drags only submit commands to the loop; no solver runs here.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import replace
+
+import numpy as np
+import viser
+import viser.uplot as uplot
+
+from server.loop import SimulationLoop, Snapshot
+from server.settings import Settings
+from sim.obstacles import FAR, Obstacle, clip_polygon
+from sim.scenario import ScenarioError, load_scenario
+
+COLOURS = np.array([[220, 50, 47], [38, 139, 210], [133, 153, 0], [203, 75, 22], [108, 113, 196],
+                    [42, 161, 152], [211, 54, 130], [181, 137, 0], [88, 110, 117], [147, 161, 161]])
+BODY = np.array([[0.4, 0.0], [0.1, 0.25], [-0.3, 0.25], [-0.3, -0.25], [0.1, -0.25]])
+"""The robots' outline (m), pointing along +x; scaled to each robot's radius / 0.3."""
+TRAIL = 600
+DISPLAY_HALF_WIDTH = 30.0
+"""Unbounded obstacles are drawn clipped to a box of this half-width (m)."""
+WEIGHT_RANGES = {"q1": (0.05, 20.0), "q2": (0.05, 20.0), "q3": (0.05, 20.0), "r": (0.05, 20.0), "gamma": (0.05, 5.0)}
+
+
+def extrude(polygon: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """A prism over a convex polygon (P, 2) (counter-clockwise): vertices, faces."""
+    p = len(polygon)
+    vertices = np.concatenate([np.c_[polygon, np.zeros(p)], np.c_[polygon, np.full(p, height)]]).astype(np.float32)
+    faces = [[p, p + k, p + k + 1] for k in range(1, p - 1)]  # top
+    faces += [[0, k + 1, k] for k in range(1, p - 1)]  # bottom
+    for k in range(p):
+        n = (k + 1) % p
+        faces += [[k, n, p + n], [k, p + n, p + k]]
+    return vertices, np.array(faces, dtype=np.uint32)
+
+
+def heading_wxyz(phi: float) -> tuple[float, float, float, float]:
+    return (float(np.cos(phi / 2)), 0.0, 0.0, float(np.sin(phi / 2)))
+
+
+def ring(radius: float, n: int = 40) -> np.ndarray:
+    a = np.linspace(0, 2 * np.pi, n + 1)
+    pts = np.stack([radius * np.cos(a), radius * np.sin(a), np.full(n + 1, 0.02)], axis=1)
+    return np.stack([pts[:-1], pts[1:]], axis=1)
+
+
+def polyline(points: np.ndarray, z: float = 0.03) -> np.ndarray:
+    """(K, 2) -> segments (K-1, 2, 3); a degenerate segment when K < 2."""
+    if len(points) < 2:
+        points = np.zeros((2, 2)) if len(points) == 0 else np.repeat(points[:1], 2, axis=0)
+    p3 = np.c_[points, np.full(len(points), z)]
+    return np.stack([p3[:-1], p3[1:]], axis=1)
+
+
+def display_polygon(ob: Obstacle, t: float) -> np.ndarray:
+    """The obstacle at t; an unbounded one clipped to a box around its finite corners."""
+    poly = ob.polygon(t)
+    inner = poly[np.all(np.abs(poly - ob.velocity * t) < 0.5 * FAR, axis=1)]
+    if len(inner) == len(poly):
+        return poly
+    centre = inner.mean(axis=0) if len(inner) else ob.velocity * t
+    box = Obstacle.from_vertices(centre + DISPLAY_HALF_WIDTH * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]))
+    for a, r in zip(box.normals, box.offsets, strict=True):
+        poly = clip_polygon(poly, a, r)
+    return poly
+
+
+class SceneView:
+    def __init__(self, loop: SimulationLoop, settings: Settings) -> None:
+        self.loop, self.settings = loop, settings
+        self.server = viser.ViserServer(host=settings.host, port=settings.viser_port, label="formation-sim",
+                                        verbose=False)
+        self.server.scene.set_up_direction("+z")
+        self.server.initial_camera.position = (-40.0, -14.0, 16.0)
+        self.server.initial_camera.look_at = (-30.0, 0.0, 0.0)
+        self._frames: deque[float] = deque(maxlen=120)
+        self._stop = threading.Event()
+        self._scenario_version = -1
+        self._obstacle_nodes: dict[str, tuple[viser.TransformControlsHandle, Obstacle]] = {}
+        self._dragging: dict[str, float] = {}
+        self._last_plot_version = -1
+        self._last_status = 0.0
+        self._last_follow = 0.0
+        self._followed: np.ndarray | None = None
+        self._trails: list[deque] = []
+        self._team_handles: list = []
+        self.server.scene.add_grid("/grid", width=400, height=120, cell_size=1.0, section_size=5.0,
+                                   position=(0.0, 0.0, -0.01))
+        self._build_gui()
+        self._thread = threading.Thread(target=self._run, name="scene", daemon=True)
+        self._thread.start()
+
+    @property
+    def updates_per_second(self) -> float | None:
+        frames = [f for f in self._frames if f > time.monotonic() - 2.0]
+        if len(frames) < 2:
+            return None
+        return (len(frames) - 1) / (frames[-1] - frames[0])
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.server.stop()
+
+    # -- GUI -----------------------------------------------------------------------------
+    def _build_gui(self) -> None:
+        gui, loop = self.server.gui, self.loop
+        snap = loop.snapshot
+        with gui.add_folder("Run"):
+            self.play = gui.add_button("Pause" if snap.running else "Play")
+            step = gui.add_button("Single step")
+            reset = gui.add_button("Reset")
+            self.speed = gui.add_slider("Speed (x real time)", min=0.25, max=20.0, step=0.25,
+                                        initial_value=min(max(snap.speed, 0.25), 20.0))
+            names = sorted(p.stem for p in self.settings.scenarios_dir.glob("*.toml"))
+            self.scenario = gui.add_dropdown("Scenario", names, initial_value=names[0] if names else None)
+            load = gui.add_button("Load scenario")
+        with gui.add_folder("Weights"):
+            self.weights = {
+                name: gui.add_slider(name, min=lo, max=hi, step=0.01,
+                                     initial_value=float(np.clip(getattr(snap.weights, name), lo, hi)))
+                for name, (lo, hi) in WEIGHT_RANGES.items()
+            }
+        with gui.add_folder("Obstacles"):
+            add = gui.add_button("Add a box ahead of the team")
+            self.obstacle_choice = gui.add_dropdown("Obstacle", ["-"], initial_value="-")
+            remove = gui.add_button("Remove it")
+        self.follow = gui.add_checkbox("Camera follows the team", initial_value=True)
+        self.status = gui.add_markdown("")
+        with gui.add_folder("Plots"):
+            self.plot_u1 = gui.add_uplot(*self._empty_series("u1 (N m)"), title="Torque u1", aspect=1.6)
+            self.plot_u2 = gui.add_uplot(*self._empty_series("u2 (N m)"), title="Torque u2", aspect=1.6)
+            self.plot_err = gui.add_uplot(*self._empty_series("error (m)"), title="Errors", aspect=1.6)
+            self.plot_sdp = gui.add_uplot(*self._empty_series("ms"), title="SDP time (slowest robot)", aspect=1.6)
+
+        @self.play.on_click
+        def _(_: object) -> None:
+            loop.submit(lambda: loop.set_running(not loop.running))
+
+        @step.on_click
+        def _(_: object) -> None:
+            loop.submit(loop.step_once)
+
+        @reset.on_click
+        def _(_: object) -> None:
+            loop.submit(loop.reset)
+
+        @self.speed.on_update
+        def _(_: object) -> None:
+            value = float(self.speed.value)
+            loop.submit(lambda: loop.set_speed(value))
+
+        @load.on_click
+        def _(_: object) -> None:
+            name = self.scenario.value
+            try:
+                scenario = load_scenario(str(self.settings.scenarios_dir / f"{name}.toml"))
+            except ScenarioError as exc:
+                self.status.content = f"**Cannot load {name}:** {exc}"
+                return
+            loop.submit(lambda: loop.load_scenario(scenario))
+
+        for name, slider in self.weights.items():
+            def changed(_: object, name: str = name, slider: viser.GuiSliderHandle = slider) -> None:
+                value = float(slider.value)
+                if getattr(loop.snapshot.weights, name) != value:
+                    loop.submit(lambda: loop.set_weights(replace(loop.sim.weights, **{name: value})))
+
+            slider.on_update(changed)
+
+        @add.on_click
+        def _(_: object) -> None:
+            lead = loop.snapshot.state[0]
+            centre = lead[:2] + 10.0 * np.array([np.cos(lead[2]), np.sin(lead[2])])
+            box = np.array([[-0.75, -0.75], [0.75, -0.75], [0.75, 0.75], [-0.75, 0.75]]) + centre
+            ob = Obstacle.from_vertices(box)
+            loop.submit(lambda: loop.add_obstacle(ob))
+
+        @remove.on_click
+        def _(_: object) -> None:
+            oid = self.obstacle_choice.value
+            loop.submit(lambda: loop.remove_obstacle(oid) if oid in loop.obstacles else None)
+
+    def _empty_series(self, label: str) -> tuple[tuple[np.ndarray, ...], tuple[uplot.Series, ...]]:
+        return (np.zeros(2), np.zeros(2)), (uplot.Series(label="t (s)"), uplot.Series(label=label, stroke="gray"))
+
+    # -- scene ---------------------------------------------------------------------------
+    def _rebuild_team(self, snap: Snapshot) -> None:
+        scene = self.server.scene
+        for handle in self._team_handles:
+            handle.remove()
+        n = len(snap.state)
+        self._robots, self._places, self._trail_nodes = [], [], []
+        self._trails = [deque(maxlen=TRAIL) for _ in range(n)]
+        for i in range(n):
+            colour = tuple(int(c) for c in COLOURS[i % len(COLOURS)])
+            verts, faces = extrude(BODY * snap.radii[i] / 0.3, 0.25)
+            robot = scene.add_mesh_simple(f"/robots/{i}", verts, faces, color=colour)
+            scene.add_line_segments(f"/robots/{i}/collision_region", ring(snap.radii[i] + snap.margin), colour,
+                                    thickness=0.03)
+            scene.add_label(f"/robots/{i}/label", f"{i + 1}", position=(0.0, 0.0, 0.6))
+            self._robots.append(robot)
+            self._places.append(scene.add_icosphere(f"/places/{i}", radius=0.12, color=colour, opacity=0.5))
+            self._trail_nodes.append(scene.add_line_segments(f"/trails/{i}", polyline(np.zeros((0, 2))), colour,
+                                                             thickness=0.04))
+        self._reference = scene.add_line_segments("/reference/followed", polyline(snap.reference_path), (40, 40, 40),
+                                                  thickness=0.05)
+        self._original = scene.add_line_segments("/reference/original", polyline(snap.original_path), (170, 170, 170),
+                                                 thickness=0.03)
+        self._plan = scene.add_line_segments("/reference/plan", polyline(snap.plan_path, 0.05), (255, 140, 0),
+                                             thickness=0.08)
+        self._team_handles = [*self._robots, *self._places, *self._trail_nodes, self._reference, self._original,
+                              self._plan]
+        for handle, _ in self._obstacle_nodes.values():
+            handle.remove()
+        self._obstacle_nodes.clear()
+        self._scenario_version = snap.scenario_version
+        self._followed = None
+        centre = snap.state[:, :2].mean(axis=0)
+        self.server.initial_camera.position = (float(centre[0]) - 10.0, float(centre[1]) - 12.0, 12.0)
+        self.server.initial_camera.look_at = (float(centre[0]) + 4.0, float(centre[1]), 0.0)
+
+    def _follow(self, state: np.ndarray) -> None:
+        """Move every client's camera with the team's centre (keeping the view's angle)."""
+        centre = np.r_[state[:, :2].mean(axis=0), 0.0]
+        if self._followed is not None and self.follow.value:
+            delta = centre - self._followed
+            if np.linalg.norm(delta) > 1e-3:
+                for client in self.server.get_clients().values():
+                    cam = client.camera
+                    cam.position = tuple(np.asarray(cam.position) + delta)
+                    cam.look_at = tuple(np.asarray(cam.look_at) + delta)
+        self._followed = centre
+
+    def _sync_obstacles(self, snap: Snapshot, t: float) -> None:
+        scene = self.server.scene
+        for oid in list(self._obstacle_nodes):
+            if oid not in snap.obstacles:
+                self._obstacle_nodes.pop(oid)[0].remove()
+        for oid, ob in snap.obstacles.items():
+            node = self._obstacle_nodes.get(oid)
+            if node is None or node[1] is not ob:
+                if node is not None:
+                    node[0].remove()
+                poly = display_polygon(ob, t)
+                centre = poly.mean(axis=0)
+                control = scene.add_transform_controls(
+                    f"/obstacles/{oid}", scale=1.6, active_axes=(True, True, False), disable_rotations=True,
+                    position=(float(centre[0]), float(centre[1]), 0.0), depth_test=False)
+                verts, faces = extrude(poly - centre, 0.6)
+                scene.add_mesh_simple(f"/obstacles/{oid}/body", verts, faces, color=(90, 90, 100), opacity=0.8)
+                if np.any(ob.velocity):
+                    tip = np.r_[8.0 * ob.velocity, 0.8]  # where it will be in 8 s
+                    scene.add_arrows(f"/obstacles/{oid}/velocity", points=np.array([[[0.0, 0.0, 0.8], tip]]),
+                                     colors=(255, 0, 0), shaft_radius=0.05, head_radius=0.15, head_length=0.3)
+                self._obstacle_nodes[oid] = (control, ob)
+                self._attach_drag(oid, control)
+            control, ob = self._obstacle_nodes[oid]
+            if np.any(ob.velocity) and oid not in self._dragging:
+                centre = display_polygon(ob, t).mean(axis=0)
+                control.position = (float(centre[0]), float(centre[1]), 0.0)
+        ids = list(snap.obstacles) or ["-"]
+        if tuple(self.obstacle_choice.options) != tuple(ids):
+            self.obstacle_choice.options = ids
+
+    def _attach_drag(self, oid: str, control: viser.TransformControlsHandle) -> None:
+        loop = self.loop
+
+        def move_to(position: np.ndarray) -> None:
+            def apply() -> None:
+                if oid in loop.obstacles:
+                    now = display_polygon(loop.obstacles[oid], loop.sim.t).mean(axis=0)
+                    loop.move_obstacle(oid, position - now)
+
+            loop.submit(apply)
+
+        @control.on_update
+        def _(event: viser.TransformControlsEvent) -> None:
+            position = np.asarray(event.target.position[:2], float)
+            now = time.monotonic()
+            if event.phase == "start":
+                self._dragging[oid] = 0.0
+            elif event.phase == "update" and now - self._dragging.get(oid, 0.0) > 0.15:
+                self._dragging[oid] = now  # while dragging: a move every 0.15 s at most
+                move_to(position)
+            elif event.phase == "end":
+                move_to(position)
+                self._dragging.pop(oid, None)
+
+    def _display_state(self, snap: Snapshot) -> tuple[np.ndarray, float]:
+        """The team at the display time: the last period replayed at the chosen speed."""
+        if not snap.running or not np.isfinite(snap.speed) or len(snap.step_t) < 2:
+            return snap.state, snap.t
+        t = min(snap.step_t[0] + (time.monotonic() - snap.published) * snap.speed, snap.step_t[-1])
+        k = int(np.clip(np.searchsorted(snap.step_t, t) - 1, 0, len(snap.step_t) - 2))
+        a = (t - snap.step_t[k]) / (snap.step_t[k + 1] - snap.step_t[k])
+        return (1 - a) * snap.step_state[k] + a * snap.step_state[k + 1], t
+
+    def _update_plots(self, snap: Snapshot) -> None:
+        h = snap.history
+        if len(h["t"]) < 2:
+            return
+        n = len(snap.state)
+        t = h["t"]
+        robot_series = [uplot.Series(label=f"robot {i + 1}", stroke=f"rgb{tuple(COLOURS[i % 10])}") for i in range(n)]
+        limit = [uplot.Series(label="limit", stroke="black", dash=[4, 4]),
+                 uplot.Series(label="-limit", stroke="black", dash=[4, 4])]
+        for j, handle in enumerate((self.plot_u1, self.plot_u2)):
+            handle.series = (uplot.Series(label="t (s)"), *robot_series, *limit)
+            handle.data = (t, *[h["u"][:, i, j] for i in range(n)], np.full(len(t), snap.u_max[j]),
+                           np.full(len(t), -snap.u_max[j]))
+        self.plot_err.series = (uplot.Series(label="t (s)"), *robot_series,
+                                uplot.Series(label="formation", stroke="black", width=2))
+        self.plot_err.data = (t, *[h["track"][:, i] for i in range(n)], h["formation"])
+        self.plot_sdp.series = (uplot.Series(label="t (s)"), uplot.Series(label="SDP ms", stroke="purple"))
+        self.plot_sdp.data = (t, h["sdp_ms"])
+
+    def _status_text(self, snap: Snapshot, t_shown: float) -> str:
+        rate = self.updates_per_second
+        lines = [
+            f"**{snap.scenario_name}**  ",
+            f"t = {t_shown:.1f} s ({'running' if snap.running else 'paused'}, speed {snap.speed:g}x)  ",
+            f"real-time factor {snap.real_time_factor:.1f}x, scene {rate or 0:.0f} updates/s  ",
+            f"replans {snap.replans}, failed attempts {snap.replan_failures}  ",
+        ]
+        falls = [str(i + 1) for i, f in enumerate(snap.fallback) if f]
+        lines.append(f"SDP fallback on robots {', '.join(falls)} (gamma too small?)  " if falls else "SDPs solved  ")
+        for e in snap.events[-3:]:
+            lines.append(f"t = {e.t:.1f} s: {e.reason}: {e.status}, {e.action} ({1e3 * e.solve_time:.0f} ms)  ")
+        if snap.error:
+            lines.append(f"**Error:** {snap.error}")
+        return "\n".join(lines)
+
+    def _frame(self) -> None:
+        snap = self.loop.snapshot
+        with self.server.atomic():
+            if snap.scenario_version != self._scenario_version:
+                self._rebuild_team(snap)
+            state, t_shown = self._display_state(snap)
+            for i, robot in enumerate(self._robots):
+                x, y, phi = state[i, :3]
+                robot.position = (float(x), float(y), 0.0)
+                robot.wxyz = heading_wxyz(float(phi))
+                trail = self._trails[i]
+                if not trail or np.hypot(*(trail[-1] - state[i, :2])) > 0.05:
+                    trail.append(state[i, :2].copy())
+                self._places[i].position = (float(snap.place[i, 0]), float(snap.place[i, 1]), 0.12)
+            self._sync_obstacles(snap, t_shown)
+            if time.monotonic() - self._last_follow > 0.2:
+                self._last_follow = time.monotonic()
+                self._follow(state)
+            if snap.version != self._last_plot_version:
+                self._last_plot_version = snap.version
+                for i, node in enumerate(self._trail_nodes):
+                    node.points = polyline(np.array(self._trails[i]))
+                self._reference.points = polyline(snap.reference_path)
+                self._original.points = polyline(snap.original_path)
+                self._plan.points = polyline(snap.plan_path, 0.05)
+                self._update_plots(snap)
+                self.play.label = "Pause" if snap.running else "Play"
+                for name, slider in self.weights.items():
+                    value = getattr(snap.weights, name)
+                    lo, hi = WEIGHT_RANGES[name]
+                    if abs(slider.value - value) > 1e-9 and lo <= value <= hi:
+                        slider.value = value
+            if time.monotonic() - self._last_status > 0.5:
+                self._last_status = time.monotonic()
+                self.status.content = self._status_text(snap, t_shown)
+
+    def _run(self) -> None:
+        period = 1.0 / self.settings.scene_rate
+        next_frame = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self._frame()
+            except Exception as exc:  # a drawing problem must not end the scene
+                self.status.content = f"**Scene error:** {exc!r}"
+            self._frames.append(time.monotonic())
+            next_frame = max(next_frame + period, time.monotonic())
+            self._stop.wait(max(0.0, next_frame - time.monotonic()))

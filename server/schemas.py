@@ -1,0 +1,174 @@
+"""Request and response models of the HTTP API; conversions to and from `sim` types."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from sim.obstacles import Obstacle
+from sim.sdp import Weights
+
+
+def _positive(value: float | None) -> float | None:
+    if value is not None and not (math.isfinite(value) and 0 < value <= 1e6):
+        raise ValueError("must be a finite number > 0 and <= 1e6")
+    return value
+
+
+class WeightsModel(BaseModel):
+    q1: float
+    q2: float
+    q3: float
+    r: float
+    gamma: float
+
+    @staticmethod
+    def of(w: Weights) -> WeightsModel:
+        return WeightsModel(q1=w.q1, q2=w.q2, q3=w.q3, r=w.r, gamma=w.gamma)
+
+
+class WeightsUpdate(BaseModel):
+    """Any subset of the weights; the others keep their values."""
+
+    model_config = ConfigDict(extra="forbid")
+    q1: float | None = None
+    q2: float | None = None
+    q3: float | None = None
+    r: float | None = None
+    gamma: float | None = None
+
+    @field_validator("q1", "q2", "q3", "r", "gamma")
+    @classmethod
+    def _check(cls, v: float | None) -> float | None:
+        return _positive(v)
+
+    def apply(self, w: Weights) -> Weights:
+        return Weights(**{k: (getattr(self, k) if getattr(self, k) is not None else getattr(w, k))
+                          for k in ("q1", "q2", "q3", "r", "gamma")})
+
+
+Point = tuple[float, float]
+
+
+class ObstacleCreate(BaseModel):
+    """A convex polygon: `vertices` in order, or half-planes `normals` . p <= `offsets`;
+    optionally moving at `velocity`, as written at time `at_time` (default: now)."""
+
+    model_config = ConfigDict(extra="forbid")
+    vertices: list[Point] | None = Field(None, max_length=64)
+    normals: list[Point] | None = Field(None, max_length=64)
+    offsets: list[float] | None = Field(None, max_length=64)
+    velocity: Point = (0.0, 0.0)
+    at_time: float | None = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> ObstacleCreate:
+        if (self.vertices is None) == (self.normals is None):
+            raise ValueError("give either vertices or normals with offsets")
+        if self.normals is not None and (self.offsets is None or len(self.offsets) != len(self.normals)):
+            raise ValueError("give one offset per normal")
+        values = [*(self.vertices or []), *(self.normals or []), self.velocity]
+        flat = [c for p in values for c in p] + list(self.offsets or [])
+        if not all(math.isfinite(c) and abs(c) <= 1e5 for c in flat):
+            raise ValueError("coordinates must be finite and within 1e5 m")
+        return self
+
+    def to_obstacle(self, now: float) -> Obstacle:
+        """Raises sim.obstacles.ObstacleError for a polygon that is not convex or empty."""
+        v = np.asarray(self.velocity, float)
+        if self.vertices is not None:
+            ob = Obstacle.from_vertices(np.asarray(self.vertices, float), v)
+        else:
+            ob = Obstacle(np.asarray(self.normals, float), np.asarray(self.offsets, float), v)
+        at = now if self.at_time is None else self.at_time
+        return ob.translated(-v * at)
+
+
+class ObstacleMove(BaseModel):
+    """Move by `delta`, or put the obstacle's centre at `position` (now)."""
+
+    model_config = ConfigDict(extra="forbid")
+    position: Point | None = None
+    delta: Point | None = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> ObstacleMove:
+        if (self.position is None) == (self.delta is None):
+            raise ValueError("give either position or delta")
+        p = self.position or self.delta
+        assert p is not None
+        if not all(math.isfinite(c) and abs(c) <= 1e5 for c in p):
+            raise ValueError("coordinates must be finite and within 1e5 m")
+        return self
+
+
+class ObstaclePublic(BaseModel):
+    id: str
+    normals: list[Point]
+    offsets: list[float]
+    velocity: Point
+    vertices_now: list[Point]
+    centre_now: Point
+
+    @staticmethod
+    def of(oid: str, ob: Obstacle, now: float) -> ObstaclePublic:
+        poly = ob.polygon(now)
+        return ObstaclePublic(id=oid, normals=[tuple(n) for n in ob.normals.tolist()], offsets=ob.offsets.tolist(),
+                              velocity=tuple(ob.velocity.tolist()), vertices_now=[tuple(p) for p in poly.tolist()],
+                              centre_now=tuple(poly.mean(axis=0).tolist()))
+
+
+class ScenarioLoad(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str | None = Field(None, max_length=100, pattern=r"^[A-Za-z0-9_\-]+$")
+    toml: str | None = Field(None, max_length=200_000)
+
+    @model_validator(mode="after")
+    def _one_form(self) -> ScenarioLoad:
+        if (self.name is None) == (self.toml is None):
+            raise ValueError("give either a scenario name or its TOML text")
+        return self
+
+
+class SpeedModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    speed: float = Field(..., description="simulated seconds per wall second, in (0, 100]")
+
+    @field_validator("speed")
+    @classmethod
+    def _range(cls, v: float) -> float:
+        if not (math.isfinite(v) and 0 < v <= 100):
+            raise ValueError("speed must be > 0 and <= 100")
+        return v
+
+
+class ReplanEventModel(BaseModel):
+    t: float
+    reason: str
+    status: str
+    action: str
+    solve_time_ms: float
+    binaries: int
+    steps: int
+
+
+class StatePublic(BaseModel):
+    scenario: str
+    t: float
+    running: bool
+    speed: float
+    n_robots: int
+    state: list[list[float]] = Field(description="[x, y, phi, v, omega] per robot")
+    places: list[list[float]] = Field(description="each robot's desired state (its formation place)")
+    weights: WeightsModel
+    obstacles: list[str]
+    fallback: list[bool]
+    sdp_status: list[str]
+    real_time_factor: float | None
+    replans: int
+    replan_failures: int
+    events: list[ReplanEventModel]
+    error: str | None
+    scene_updates_per_second: float | None = None

@@ -1,0 +1,33 @@
+"""Server settings: environment variables FORMATION_SIM_* or `formation-sim serve` flags."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="FORMATION_SIM_")
+
+    host: str = "127.0.0.1"
+    """Both servers listen here; 127.0.0.1 unless told otherwise."""
+    port: int = Field(8000, ge=0, le=65535)
+    """The HTTP API and the page."""
+    viser_port: int = Field(8080, ge=0, le=65535)
+    """The 3D scene (viser)."""
+    scenario: str = "example1"
+    """A name in scenarios_dir or a path to a scenario file."""
+    scenarios_dir: Path = REPO / "scenarios"
+    static_dir: Path = REPO / "static"
+    speed: float = Field(1.0, gt=0, le=100)
+    autoplay: bool = True
+    max_records: int = Field(14400, ge=10)
+    """Steps the downloadable log keeps (2 h at T = 0.5 s)."""
+    scene_rate: float = Field(30.0, gt=0, le=120)
+    """Scene updates per second."""
+    viser: bool = True
+    """Start the 3D scene (off in API-only tests)."""

@@ -1,0 +1,193 @@
+"""The HTTP API with FastAPI's TestClient: every route, a table of bad input, two clients
+at once, and a clean stop (ports freed, the loop ended)."""
+
+import io
+import json
+import re
+import socket
+import threading
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from server.app import create_app
+from server.settings import Settings
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def client():
+    app = create_app(Settings(viser=False, autoplay=False, port=free_port(), viser_port=free_port()))
+    with TestClient(app) as c:
+        yield c
+
+
+def test_state_and_controls(client):
+    s = client.get("/api/state").json()
+    assert s["t"] == 0.0 and not s["running"] and s["n_robots"] == 3
+    assert s["scenario"].startswith("Example 1")
+    assert client.post("/api/step").json()["t"] == 0.5
+    assert client.post("/api/step").json()["t"] == 1.0
+    assert client.put("/api/speed", json={"speed": 50}).json()["speed"] == 50
+    assert client.post("/api/play").json()["running"]
+    assert client.post("/api/pause").json()["running"] is False
+    assert client.post("/api/reset").json()["t"] == 0.0
+    assert set(client.get("/api/scenarios").json()) >= {"example1", "example2"}
+
+
+def test_weights(client):
+    assert client.get("/api/weights").json() == {"q1": 2.0, "q2": 1.0, "q3": 1.0, "r": 1.0, "gamma": 1.2}
+    w = client.put("/api/weights", json={"gamma": 2.5}).json()
+    assert w["gamma"] == 2.5 and w["q1"] == 2.0
+    assert client.get("/api/state").json()["weights"]["gamma"] == 2.5
+
+
+def test_infeasible_gamma_shows_the_fallback(client):
+    client.post("/api/step")
+    assert client.put("/api/weights", json={"gamma": 0.001}).status_code == 200
+    s = client.post("/api/step").json()
+    assert all(s["fallback"]) and s["error"] is None
+    s = client.post("/api/step").json()  # the loop goes on
+    assert s["t"] == 1.5 and all(s["fallback"])
+    log = np.load(io.BytesIO(client.get("/api/log.npz").content))
+    assert log["fallback"][1:].all() and np.all(np.abs(log["input"]) <= [2.0, 1.0])
+
+
+@pytest.mark.parametrize(
+    ("method", "url", "body", "code", "match"),
+    [
+        ("put", "/api/weights", {"gamma": -1}, 422, "must be a finite number > 0"),
+        ("put", "/api/weights", {"gamma": "abc"}, 422, "valid number"),
+        ("put", "/api/weights", {"gamma": 1e9}, 422, "<= 1e6"),
+        ("put", "/api/weights", {"delta": 1}, 422, "Extra inputs"),
+        ("put", "/api/speed", {"speed": 0}, 422, "speed must be > 0"),
+        ("put", "/api/speed", {"speed": 1000}, 422, "<= 100"),
+        ("post", "/api/obstacles", {"vertices": [[0, 0], [1, 1], [1, 0], [0, 1]]}, 422, "convex"),
+        ("post", "/api/obstacles", {"vertices": [[0, 0], [1, 0]]}, 422, "at least 3"),
+        ("post", "/api/obstacles", {"vertices": [[0, 0], [1, 0], [0, 1]], "normals": [[1, 0]], "offsets": [1]},
+         422, "either vertices or normals"),
+        ("post", "/api/obstacles", {"normals": [[1, 0], [-1, 0]], "offsets": [1, -2]}, 422, "empty"),
+        ("post", "/api/obstacles", {"vertices": [[0, 0], [1e9, 0], [0, 1]]}, 422, "within 1e5"),
+        ("put", "/api/obstacles/nope", {"delta": [1, 0]}, 404, "no obstacle"),
+        ("put", "/api/obstacles/obstacle-1", {"delta": [1, 0], "position": [0, 0]}, 422, "either position or delta"),
+        ("delete", "/api/obstacles/nope", None, 404, "no obstacle"),
+        ("get", "/api/obstacles/nope", None, 404, "no obstacle"),
+        ("post", "/api/scenario", {"name": "nope"}, 404, "no scenario 'nope'"),
+        ("post", "/api/scenario", {"name": "../etc/passwd"}, 422, "pattern"),
+        ("post", "/api/scenario", {"toml": "[[robots]"}, 422, "not valid TOML"),
+        ("post", "/api/scenario", {"toml": "[[robots]]\ninitial = [0, 0]\n"}, 422, r"robots\[1\]\.initial"),
+        ("post", "/api/scenario", {}, 422, "either a scenario name or its TOML"),
+    ],
+)
+def test_bad_input_leaves_the_simulation_untouched(client, method, url, body, code, match):
+    client.post("/api/step")
+    before = client.get("/api/state").json()
+    r = getattr(client, method)(url, json=body) if body is not None else getattr(client, method)(url)
+    assert r.status_code == code, r.text
+    assert re.search(match, r.text), r.text
+    after = client.get("/api/state").json()
+    for key in ("t", "scenario", "weights", "obstacles", "speed", "state"):
+        assert after[key] == before[key]
+
+
+def test_huge_request_is_refused(client):
+    r = client.post("/api/scenario", content=b"x" * 2_000_000, headers={"content-type": "application/json"})
+    assert r.status_code == 413
+
+
+def test_obstacles_add_move_remove(client):
+    assert [o["id"] for o in client.get("/api/obstacles").json()] == ["obstacle-1"]
+    r = client.post("/api/obstacles", json={"vertices": [[10, -1], [12, -1], [12, 1], [10, 1]], "velocity": [0, 0.1]})
+    assert r.status_code == 201
+    ob = r.json()
+    assert ob["id"] == "obstacle-2"
+    np.testing.assert_allclose(ob["centre_now"], [11, 0])
+    moved = client.put(f"/api/obstacles/{ob['id']}", json={"position": [20, 5]}).json()
+    np.testing.assert_allclose(moved["centre_now"], [20, 5])
+    moved = client.put(f"/api/obstacles/{ob['id']}", json={"delta": [1, -1]}).json()
+    np.testing.assert_allclose(moved["centre_now"], [21, 4])
+    assert client.get(f"/api/obstacles/{ob['id']}").json()["velocity"] == [0.0, 0.1]
+    assert client.delete(f"/api/obstacles/{ob['id']}").status_code == 204
+    assert client.delete(f"/api/obstacles/{ob['id']}").status_code == 404
+    assert client.get("/api/state").json()["obstacles"] == ["obstacle-1"]
+
+
+def test_moving_an_obstacle_into_the_path_triggers_a_replan(client):
+    client.delete("/api/obstacles/obstacle-1")
+    ob = client.post("/api/obstacles", json={"vertices": [[0, 5], [1.5, 5], [1.5, 6.5], [0, 6.5]]}).json()
+    for _ in range(10):
+        s = client.post("/api/step").json()
+    assert s["replans"] == 0
+    client.put(f"/api/obstacles/{ob['id']}", json={"position": [-36.0, 0.0]})  # 8 m ahead of the leader
+    s = client.post("/api/step").json()
+    assert s["replans"] == 1 and s["events"][-1]["action"] == "new plan"
+
+
+def test_scenarios_load_by_name_and_text(client):
+    s = client.post("/api/scenario", json={"name": "example2"}).json()
+    assert s["scenario"].startswith("Example 2") and s["t"] == 0.0
+    text = "name = 'two'\n[[robots]]\ninitial = [0, 0, 0, 0, 0]\n[[robots]]\ninitial = [-1, 0, 0, 0, 0]\n" \
+           "[formation]\nedges = [[1, 2]]\noffsets = [[-1, 0]]\n"
+    s = client.post("/api/scenario", json={"toml": text}).json()
+    assert s["scenario"] == "two" and s["n_robots"] == 2 and s["obstacles"] == []
+
+
+def test_log_download(client):
+    for _ in range(4):
+        client.post("/api/step")
+    r = client.get("/api/log.npz")
+    assert r.status_code == 200
+    log = np.load(io.BytesIO(r.content))
+    assert log["state"].shape == (4, 3, 5) and log["dense_state"].shape == (41, 3, 5)
+    info = json.loads(client.get("/api/summary.json").content)
+    assert info["metrics"]["steps"] == 4 and info["u_max"] == [2.0, 1.0]
+    assert len(info["obstacles"]) == 1
+
+
+def test_two_clients_at_once(client):
+    errors = []
+
+    def worker(name: str, values: list[float]) -> None:
+        try:
+            for v in values:
+                r = client.put("/api/weights", json={name: v})
+                assert r.status_code == 200
+                r = client.post("/api/obstacles", json={"vertices": [[50, 0], [51, 0], [51, 1]]})
+                assert r.status_code == 201
+        except Exception as exc:  # collected for the main thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker, args=("q1", [3.0, 4.0, 5.0])),
+               threading.Thread(target=worker, args=("q2", [6.0, 7.0, 8.0]))]
+    stepping = threading.Thread(target=lambda: [client.post("/api/step") for _ in range(4)])
+    for th in (*threads, stepping):
+        th.start()
+    for th in (*threads, stepping):
+        th.join()
+    assert not errors
+    s = client.get("/api/state").json()
+    assert s["weights"]["q1"] == 5.0 and s["weights"]["q2"] == 8.0  # neither client's update was lost
+    assert len(s["obstacles"]) == 1 + 6 and len(set(s["obstacles"])) == 7
+    assert s["t"] == 2.0
+
+
+def test_server_stops_cleanly():
+    http_port, viser_port = free_port(), free_port()
+    app = create_app(Settings(autoplay=True, speed=20, port=http_port, viser_port=viser_port))
+    with TestClient(app) as c:
+        assert c.get("/api/state").status_code == 200
+        loop = app.state.loop
+        assert loop.alive
+        with socket.create_connection(("127.0.0.1", viser_port), timeout=5):
+            pass  # the scene's server listens
+    assert not loop.alive
+    with socket.socket() as s:  # its port is free again
+        s.bind(("127.0.0.1", viser_port))
+    names = [t.name for t in threading.enumerate()]
+    assert "simulation-loop" not in names and "scene" not in names
