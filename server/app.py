@@ -32,8 +32,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        loop = SimulationLoop(scenario, speed=settings.speed, autoplay=settings.autoplay,
-                              max_records=settings.max_records)
+        loop = SimulationLoop(
+            scenario, speed=settings.speed, autoplay=settings.autoplay, max_records=settings.max_records
+        )
         app.state.loop = loop
         app.state.scene = None
         loop.start()
@@ -59,8 +60,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def limit_body(request: Request, call_next):
         length = request.headers.get("content-length")
         if length is not None and (not length.isdigit() or int(length) > MAX_BODY):
-            return JSONResponse({"detail": f"request body over {MAX_BODY} bytes"},
-                                status_code=status.HTTP_413_CONTENT_TOO_LARGE)
+            return JSONResponse(
+                {"detail": f"request body over {MAX_BODY} bytes"}, status_code=status.HTTP_413_CONTENT_TOO_LARGE
+            )
         return await call_next(request)
 
     for router in ROUTERS:

@@ -74,8 +74,9 @@ class Snapshot:
 class SimulationLoop:
     """Owns a Simulation on its own thread; paces it at `speed` times real time."""
 
-    def __init__(self, scenario: Scenario, *, speed: float = 1.0, autoplay: bool = True,
-                 max_records: int = 14400) -> None:
+    def __init__(
+        self, scenario: Scenario, *, speed: float = 1.0, autoplay: bool = True, max_records: int = 14400
+    ) -> None:
         self._commands: queue.Queue[tuple[Callable[[], Any], Future]] = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -229,12 +230,25 @@ class SimulationLoop:
         events = tuple(sim.avoidance.events[-10:])
         h = self._history
         self._snapshot = Snapshot(
-            version=next(self._versions), scenario_version=self.scenario_version,
-            scenario_name=self.scenario.name, t=t, running=self.running, speed=self.speed,
-            state=sim.state.copy(), place=sim.places_ahead(t, 0)[0][0], step_t=self._step_t,
-            step_state=self._step_state, published=time.monotonic(), weights=sim.weights,
-            obstacles=dict(self.obstacles), radii=self.scenario.radii, margin=self.scenario.planner.safety_margin,
-            u_max=self.scenario.params.u_max_array, reference_path=ref, original_path=orig, plan_path=plan_path,
+            version=next(self._versions),
+            scenario_version=self.scenario_version,
+            scenario_name=self.scenario.name,
+            t=t,
+            running=self.running,
+            speed=self.speed,
+            state=sim.state.copy(),
+            place=sim.places_ahead(t, 0)[0][0],
+            step_t=self._step_t,
+            step_state=self._step_state,
+            published=time.monotonic(),
+            weights=sim.weights,
+            obstacles=dict(self.obstacles),
+            radii=self.scenario.radii,
+            margin=self.scenario.planner.safety_margin,
+            u_max=self.scenario.params.u_max_array,
+            reference_path=ref,
+            original_path=orig,
+            plan_path=plan_path,
             fallback=last.decision.fallback.copy() if last else np.zeros(self.scenario.n_robots, bool),
             statuses=tuple(r.status for r in last.decision.results) if last else (),
             real_time_factor=t / self._wall_stepping if self._wall_stepping > 0 else float("nan"),
@@ -280,4 +294,3 @@ class SimulationLoop:
                 item = self._commands.get_nowait()
             except queue.Empty:
                 return
-

@@ -39,15 +39,32 @@ LoopDep = Annotated[SimulationLoop, Depends(get_loop)]
 def state_of(snap: Snapshot, request: Request | None = None) -> StatePublic:
     scene = getattr(request.app.state, "scene", None) if request is not None else None
     return StatePublic(
-        scenario=snap.scenario_name, t=snap.t, running=snap.running, speed=snap.speed,
-        n_robots=len(snap.state), state=snap.state.tolist(), places=snap.place.tolist(),
-        weights=WeightsModel.of(snap.weights), obstacles=list(snap.obstacles), fallback=snap.fallback.tolist(),
+        scenario=snap.scenario_name,
+        t=snap.t,
+        running=snap.running,
+        speed=snap.speed,
+        n_robots=len(snap.state),
+        state=snap.state.tolist(),
+        places=snap.place.tolist(),
+        weights=WeightsModel.of(snap.weights),
+        obstacles=list(snap.obstacles),
+        fallback=snap.fallback.tolist(),
         sdp_status=list(snap.statuses),
         real_time_factor=None if math.isnan(snap.real_time_factor) else snap.real_time_factor,
-        replans=snap.replans, replan_failures=snap.replan_failures,
-        events=[ReplanEventModel(t=e.t, reason=e.reason, status=e.status, action=e.action,
-                                 solve_time_ms=1e3 * e.solve_time, binaries=e.n_binaries, steps=e.steps)
-                for e in snap.events],
+        replans=snap.replans,
+        replan_failures=snap.replan_failures,
+        events=[
+            ReplanEventModel(
+                t=e.t,
+                reason=e.reason,
+                status=e.status,
+                action=e.action,
+                solve_time_ms=1e3 * e.solve_time,
+                binaries=e.n_binaries,
+                steps=e.steps,
+            )
+            for e in snap.events
+        ],
         error=snap.error,
         scene_updates_per_second=scene.updates_per_second if scene is not None else None,
     )
@@ -66,15 +83,21 @@ def download_log(loop: LoopDep) -> Response:
     arrays, _ = loop.call(loop.log_files)
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    return Response(buf.getvalue(), media_type="application/octet-stream",
-                    headers={"Content-Disposition": 'attachment; filename="log.npz"'})
+    return Response(
+        buf.getvalue(),
+        media_type="application/octet-stream",
+        headers={"Content-Disposition": 'attachment; filename="log.npz"'},
+    )
 
 
 @state_router.get("/summary.json")
 def download_summary(loop: LoopDep) -> Response:
     _, info = loop.call(loop.log_files)
-    return Response(json.dumps(info, indent=2), media_type="application/json",
-                    headers={"Content-Disposition": 'attachment; filename="summary.json"'})
+    return Response(
+        json.dumps(info, indent=2),
+        media_type="application/json",
+        headers={"Content-Disposition": 'attachment; filename="summary.json"'},
+    )
 
 
 weights_router = APIRouter(prefix="/api/weights", tags=["weights"])
@@ -173,8 +196,10 @@ def load(body: ScenarioLoad, loop: LoopDep, request: Request) -> StatePublic:
     try:
         if body.name is not None:
             if body.name not in scenario_names(directory):
-                raise HTTPException(status.HTTP_404_NOT_FOUND, f"no scenario {body.name!r}; "
-                                    f"known: {', '.join(scenario_names(directory))}")
+                raise HTTPException(
+                    status.HTTP_404_NOT_FOUND,
+                    f"no scenario {body.name!r}; known: {', '.join(scenario_names(directory))}",
+                )
             scenario = load_scenario(str(directory / f"{body.name}.toml"))
         else:
             assert body.toml is not None

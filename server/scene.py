@@ -22,8 +22,20 @@ from server.settings import Settings
 from sim.obstacles import FAR, Obstacle, clip_polygon
 from sim.scenario import ScenarioError, load_scenario
 
-COLOURS = np.array([[220, 50, 47], [38, 139, 210], [133, 153, 0], [203, 75, 22], [108, 113, 196],
-                    [42, 161, 152], [211, 54, 130], [181, 137, 0], [88, 110, 117], [147, 161, 161]])
+COLOURS = np.array(
+    [
+        [220, 50, 47],
+        [38, 139, 210],
+        [133, 153, 0],
+        [203, 75, 22],
+        [108, 113, 196],
+        [42, 161, 152],
+        [211, 54, 130],
+        [181, 137, 0],
+        [88, 110, 117],
+        [147, 161, 161],
+    ]
+)
 BODY = np.array([[0.4, 0.0], [0.1, 0.25], [-0.3, 0.25], [-0.3, -0.25], [0.1, -0.25]])
 """The robots' outline (m), pointing along +x; scaled to each robot's radius / 0.3."""
 TRAIL = 600
@@ -78,8 +90,9 @@ def display_polygon(ob: Obstacle, t: float) -> np.ndarray:
 class SceneView:
     def __init__(self, loop: SimulationLoop, settings: Settings) -> None:
         self.loop, self.settings = loop, settings
-        self.server = viser.ViserServer(host=settings.host, port=settings.viser_port, label="formation-sim",
-                                        verbose=False)
+        self.server = viser.ViserServer(
+            host=settings.host, port=settings.viser_port, label="formation-sim", verbose=False
+        )
         self.server.scene.set_up_direction("+z")
         self.server.initial_camera.position = (-40.0, -14.0, 16.0)
         self.server.initial_camera.look_at = (-30.0, 0.0, 0.0)
@@ -94,8 +107,9 @@ class SceneView:
         self._followed: np.ndarray | None = None
         self._trails: list[deque] = []
         self._team_handles: list = []
-        self.server.scene.add_grid("/grid", width=400, height=120, cell_size=1.0, section_size=5.0,
-                                   position=(0.0, 0.0, -0.01))
+        self.server.scene.add_grid(
+            "/grid", width=400, height=120, cell_size=1.0, section_size=5.0, position=(0.0, 0.0, -0.01)
+        )
         self._build_gui()
         self._thread = threading.Thread(target=self._run, name="scene", daemon=True)
         self._thread.start()
@@ -120,15 +134,17 @@ class SceneView:
             self.play = gui.add_button("Pause" if snap.running else "Play")
             step = gui.add_button("Single step")
             reset = gui.add_button("Reset")
-            self.speed = gui.add_slider("Speed (x real time)", min=0.25, max=20.0, step=0.25,
-                                        initial_value=min(max(snap.speed, 0.25), 20.0))
+            self.speed = gui.add_slider(
+                "Speed (x real time)", min=0.25, max=20.0, step=0.25, initial_value=min(max(snap.speed, 0.25), 20.0)
+            )
             names = sorted(p.stem for p in self.settings.scenarios_dir.glob("*.toml"))
             self.scenario = gui.add_dropdown("Scenario", names, initial_value=names[0] if names else None)
             load = gui.add_button("Load scenario")
         with gui.add_folder("Weights"):
             self.weights = {
-                name: gui.add_slider(name, min=lo, max=hi, step=0.01,
-                                     initial_value=float(np.clip(getattr(snap.weights, name), lo, hi)))
+                name: gui.add_slider(
+                    name, min=lo, max=hi, step=0.01, initial_value=float(np.clip(getattr(snap.weights, name), lo, hi))
+                )
                 for name, (lo, hi) in WEIGHT_RANGES.items()
             }
         with gui.add_folder("Obstacles"):
@@ -171,6 +187,7 @@ class SceneView:
             loop.submit(lambda: loop.load_scenario(scenario))
 
         for name, slider in self.weights.items():
+
             def changed(_: object, name: str = name, slider: viser.GuiSliderHandle = slider) -> None:
                 value = float(slider.value)
                 if getattr(loop.snapshot.weights, name) != value:
@@ -206,21 +223,32 @@ class SceneView:
             colour = tuple(int(c) for c in COLOURS[i % len(COLOURS)])
             verts, faces = extrude(BODY * snap.radii[i] / 0.3, 0.25)
             robot = scene.add_mesh_simple(f"/robots/{i}", verts, faces, color=colour)
-            scene.add_line_segments(f"/robots/{i}/collision_region", ring(snap.radii[i] + snap.margin), colour,
-                                    thickness=0.03)
+            scene.add_line_segments(
+                f"/robots/{i}/collision_region", ring(snap.radii[i] + snap.margin), colour, thickness=0.03
+            )
             scene.add_label(f"/robots/{i}/label", f"{i + 1}", position=(0.0, 0.0, 0.6))
             self._robots.append(robot)
             self._places.append(scene.add_icosphere(f"/places/{i}", radius=0.12, color=colour, opacity=0.5))
-            self._trail_nodes.append(scene.add_line_segments(f"/trails/{i}", polyline(np.zeros((0, 2))), colour,
-                                                             thickness=0.04))
-        self._reference = scene.add_line_segments("/reference/followed", polyline(snap.reference_path), (40, 40, 40),
-                                                  thickness=0.05)
-        self._original = scene.add_line_segments("/reference/original", polyline(snap.original_path), (170, 170, 170),
-                                                 thickness=0.03)
-        self._plan = scene.add_line_segments("/reference/plan", polyline(snap.plan_path, 0.05), (255, 140, 0),
-                                             thickness=0.08)
-        self._team_handles = [*self._robots, *self._places, *self._trail_nodes, self._reference, self._original,
-                              self._plan]
+            self._trail_nodes.append(
+                scene.add_line_segments(f"/trails/{i}", polyline(np.zeros((0, 2))), colour, thickness=0.04)
+            )
+        self._reference = scene.add_line_segments(
+            "/reference/followed", polyline(snap.reference_path), (40, 40, 40), thickness=0.05
+        )
+        self._original = scene.add_line_segments(
+            "/reference/original", polyline(snap.original_path), (170, 170, 170), thickness=0.03
+        )
+        self._plan = scene.add_line_segments(
+            "/reference/plan", polyline(snap.plan_path, 0.05), (255, 140, 0), thickness=0.08
+        )
+        self._team_handles = [
+            *self._robots,
+            *self._places,
+            *self._trail_nodes,
+            self._reference,
+            self._original,
+            self._plan,
+        ]
         for handle, _ in self._obstacle_nodes.values():
             handle.remove()
         self._obstacle_nodes.clear()
@@ -255,14 +283,25 @@ class SceneView:
                 poly = display_polygon(ob, t)
                 centre = poly.mean(axis=0)
                 control = scene.add_transform_controls(
-                    f"/obstacles/{oid}", scale=1.6, active_axes=(True, True, False), disable_rotations=True,
-                    position=(float(centre[0]), float(centre[1]), 0.0), depth_test=False)
+                    f"/obstacles/{oid}",
+                    scale=1.6,
+                    active_axes=(True, True, False),
+                    disable_rotations=True,
+                    position=(float(centre[0]), float(centre[1]), 0.0),
+                    depth_test=False,
+                )
                 verts, faces = extrude(poly - centre, 0.6)
                 scene.add_mesh_simple(f"/obstacles/{oid}/body", verts, faces, color=(90, 90, 100), opacity=0.8)
                 if np.any(ob.velocity):
                     tip = np.r_[8.0 * ob.velocity, 0.8]  # where it will be in 8 s
-                    scene.add_arrows(f"/obstacles/{oid}/velocity", points=np.array([[[0.0, 0.0, 0.8], tip]]),
-                                     colors=(255, 0, 0), shaft_radius=0.05, head_radius=0.15, head_length=0.3)
+                    scene.add_arrows(
+                        f"/obstacles/{oid}/velocity",
+                        points=np.array([[[0.0, 0.0, 0.8], tip]]),
+                        colors=(255, 0, 0),
+                        shaft_radius=0.05,
+                        head_radius=0.15,
+                        head_length=0.3,
+                    )
                 self._obstacle_nodes[oid] = (control, ob)
                 self._attach_drag(oid, control)
             control, ob = self._obstacle_nodes[oid]
@@ -313,14 +352,23 @@ class SceneView:
         n = len(snap.state)
         t = h["t"]
         robot_series = [uplot.Series(label=f"robot {i + 1}", stroke=f"rgb{tuple(COLOURS[i % 10])}") for i in range(n)]
-        limit = [uplot.Series(label="limit", stroke="black", dash=[4, 4]),
-                 uplot.Series(label="-limit", stroke="black", dash=[4, 4])]
+        limit = [
+            uplot.Series(label="limit", stroke="black", dash=[4, 4]),
+            uplot.Series(label="-limit", stroke="black", dash=[4, 4]),
+        ]
         for j, handle in enumerate((self.plot_u1, self.plot_u2)):
             handle.series = (uplot.Series(label="t (s)"), *robot_series, *limit)
-            handle.data = (t, *[h["u"][:, i, j] for i in range(n)], np.full(len(t), snap.u_max[j]),
-                           np.full(len(t), -snap.u_max[j]))
-        self.plot_err.series = (uplot.Series(label="t (s)"), *robot_series,
-                                uplot.Series(label="formation", stroke="black", width=2))
+            handle.data = (
+                t,
+                *[h["u"][:, i, j] for i in range(n)],
+                np.full(len(t), snap.u_max[j]),
+                np.full(len(t), -snap.u_max[j]),
+            )
+        self.plot_err.series = (
+            uplot.Series(label="t (s)"),
+            *robot_series,
+            uplot.Series(label="formation", stroke="black", width=2),
+        )
         self.plot_err.data = (t, *[h["track"][:, i] for i in range(n)], h["formation"])
         self.plot_sdp.series = (uplot.Series(label="t (s)"), uplot.Series(label="SDP ms", stroke="purple"))
         self.plot_sdp.data = (t, h["sdp_ms"])
@@ -330,7 +378,12 @@ class SceneView:
         lines = [
             f"**{snap.scenario_name}**  ",
             f"t = {t_shown:.1f} s ({'running' if snap.running else 'paused'}, speed {snap.speed:g}x)  ",
-            f"real-time factor {snap.real_time_factor:.1f}x, scene {rate or 0:.0f} updates/s  ",
+            (
+                f"real-time factor {snap.real_time_factor:.1f}x"
+                if np.isfinite(snap.real_time_factor)
+                else "not stepped yet"
+            )
+            + f", scene {rate or 0:.0f} updates/s  ",
             f"replans {snap.replans}, failed attempts {snap.replan_failures}  ",
         ]
         falls = [str(i + 1) for i, f in enumerate(snap.fallback) if f]

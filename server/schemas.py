@@ -45,8 +45,12 @@ class WeightsUpdate(BaseModel):
         return _positive(v)
 
     def apply(self, w: Weights) -> Weights:
-        return Weights(**{k: (getattr(self, k) if getattr(self, k) is not None else getattr(w, k))
-                          for k in ("q1", "q2", "q3", "r", "gamma")})
+        return Weights(
+            **{
+                k: (getattr(self, k) if getattr(self, k) is not None else getattr(w, k))
+                for k in ("q1", "q2", "q3", "r", "gamma")
+            }
+        )
 
 
 Point = tuple[float, float]
@@ -115,9 +119,14 @@ class ObstaclePublic(BaseModel):
     @staticmethod
     def of(oid: str, ob: Obstacle, now: float) -> ObstaclePublic:
         poly = ob.polygon(now)
-        return ObstaclePublic(id=oid, normals=[tuple(n) for n in ob.normals.tolist()], offsets=ob.offsets.tolist(),
-                              velocity=tuple(ob.velocity.tolist()), vertices_now=[tuple(p) for p in poly.tolist()],
-                              centre_now=tuple(poly.mean(axis=0).tolist()))
+        return ObstaclePublic(
+            id=oid,
+            normals=[tuple(n) for n in ob.normals.tolist()],
+            offsets=ob.offsets.tolist(),
+            velocity=tuple(ob.velocity.tolist()),
+            vertices_now=[tuple(p) for p in poly.tolist()],
+            centre_now=tuple(poly.mean(axis=0).tolist()),
+        )
 
 
 class ScenarioLoad(BaseModel):

@@ -113,15 +113,25 @@ def cmd_serve(args: argparse.Namespace) -> int:
         from server.app import create_app
         from server.settings import Settings
     except ImportError as exc:
-        print(f"formation-sim: error: the web app needs {exc.name}: pip install -e .",
-              file=sys.stderr)
+        print(f"formation-sim: error: the web app needs {exc.name}: pip install -e .", file=sys.stderr)
         return 2
-    overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("viser_port", args.viser_port),
-                                   ("scenario", args.scenario)) if v is not None}
+    overrides = {
+        k: v
+        for k, v in (
+            ("host", args.host),
+            ("port", args.port),
+            ("viser_port", args.viser_port),
+            ("scenario", args.scenario),
+        )
+        if v is not None
+    }
     settings = Settings(**overrides)
     app = create_app(settings)
-    print(f"formation-sim: open http://{settings.host}:{settings.port}/ "
-          f"(3D scene at http://{settings.host}:{settings.viser_port}/, API docs at /docs)", flush=True)
+    print(
+        f"formation-sim: open http://{settings.host}:{settings.port}/ "
+        f"(3D scene at http://{settings.host}:{settings.viser_port}/, API docs at /docs)",
+        flush=True,
+    )
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning")
     return 0
 

@@ -70,8 +70,13 @@ def test_infeasible_gamma_shows_the_fallback(client):
         ("put", "/api/speed", {"speed": 1000}, 422, "<= 100"),
         ("post", "/api/obstacles", {"vertices": [[0, 0], [1, 1], [1, 0], [0, 1]]}, 422, "convex"),
         ("post", "/api/obstacles", {"vertices": [[0, 0], [1, 0]]}, 422, "at least 3"),
-        ("post", "/api/obstacles", {"vertices": [[0, 0], [1, 0], [0, 1]], "normals": [[1, 0]], "offsets": [1]},
-         422, "either vertices or normals"),
+        (
+            "post",
+            "/api/obstacles",
+            {"vertices": [[0, 0], [1, 0], [0, 1]], "normals": [[1, 0]], "offsets": [1]},
+            422,
+            "either vertices or normals",
+        ),
         ("post", "/api/obstacles", {"normals": [[1, 0], [-1, 0]], "offsets": [1, -2]}, 422, "empty"),
         ("post", "/api/obstacles", {"vertices": [[0, 0], [1e9, 0], [0, 1]]}, 422, "within 1e5"),
         ("put", "/api/obstacles/nope", {"delta": [1, 0]}, 404, "no obstacle"),
@@ -132,8 +137,10 @@ def test_moving_an_obstacle_into_the_path_triggers_a_replan(client):
 def test_scenarios_load_by_name_and_text(client):
     s = client.post("/api/scenario", json={"name": "example2"}).json()
     assert s["scenario"].startswith("Example 2") and s["t"] == 0.0
-    text = "name = 'two'\n[[robots]]\ninitial = [0, 0, 0, 0, 0]\n[[robots]]\ninitial = [-1, 0, 0, 0, 0]\n" \
-           "[formation]\nedges = [[1, 2]]\noffsets = [[-1, 0]]\n"
+    text = (
+        "name = 'two'\n[[robots]]\ninitial = [0, 0, 0, 0, 0]\n[[robots]]\ninitial = [-1, 0, 0, 0, 0]\n"
+        "[formation]\nedges = [[1, 2]]\noffsets = [[-1, 0]]\n"
+    )
     s = client.post("/api/scenario", json={"toml": text}).json()
     assert s["scenario"] == "two" and s["n_robots"] == 2 and s["obstacles"] == []
 
@@ -163,8 +170,10 @@ def test_two_clients_at_once(client):
         except Exception as exc:  # collected for the main thread
             errors.append(exc)
 
-    threads = [threading.Thread(target=worker, args=("q1", [3.0, 4.0, 5.0])),
-               threading.Thread(target=worker, args=("q2", [6.0, 7.0, 8.0]))]
+    threads = [
+        threading.Thread(target=worker, args=("q1", [3.0, 4.0, 5.0])),
+        threading.Thread(target=worker, args=("q2", [6.0, 7.0, 8.0])),
+    ]
     stepping = threading.Thread(target=lambda: [client.post("/api/step") for _ in range(4)])
     for th in (*threads, stepping):
         th.start()

@@ -1,0 +1,170 @@
+"""The real thing in headless Debian chromium, driven by Playwright: the page loads without
+console errors, the scene shows the robots, the gamma slider moves the backend's weight,
+and a real mouse drag of an obstacle's gizmo moves the obstacle and triggers a replan.
+A screenshot is saved in test-artifacts/."""
+
+import os
+import shutil
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import uvicorn
+import viser.transforms as tf
+from PIL import Image
+
+from server.app import create_app
+from server.settings import Settings
+from sim.obstacles import Obstacle
+
+CHROMIUM = "/usr/bin/chromium"
+ARTIFACTS = Path(os.environ.get("ARTIFACTS", Path(__file__).resolve().parent.parent / "test-artifacts"))
+FLAGS = [
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+]
+
+if not shutil.which(CHROMIUM) and not os.environ.get("CI"):
+    pytest.skip("Debian's chromium is not installed (apt-get install -y chromium)", allow_module_level=True)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate, timeout: float, what: str):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def live():
+    http_port, viser_port = free_port(), free_port()
+    app = create_app(Settings(port=http_port, viser_port=viser_port, autoplay=False))
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http_port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    wait_for(lambda: server.started, 30, "the server to start")
+    yield app, f"http://127.0.0.1:{http_port}", f"http://127.0.0.1:{viser_port}"
+    server.should_exit = True
+    thread.join(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        yield b
+        b.close()
+
+
+def project(camera, canvas: dict, point: np.ndarray) -> tuple[float, float]:
+    """Pixel of a world point: viser's camera follows OpenCV (P_world = R p_cam + t, +z ahead,
+    +y down), with a vertical field of view."""
+    r = tf.SO3(np.asarray(camera.wxyz)).as_matrix()
+    pc = r.T @ (np.asarray(point, float) - camera.position)
+    f = 0.5 * canvas["height"] / np.tan(camera.fov / 2)
+    return canvas["x"] + canvas["width"] / 2 + f * pc[0] / pc[2], canvas["y"] + canvas["height"] / 2 + f * pc[1] / pc[2]
+
+
+def test_scene_slider_and_drag(live, browser):
+    app, http, scene_url = live
+    loop, scene = app.state.loop, app.state.scene
+    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    problems = []
+    page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: problems.append(str(e)))
+
+    # The page explains the tool and embeds the scene.
+    page.goto(http + "/")
+    assert "formation-sim" in page.title()
+    page.wait_for_function("document.getElementById('status').textContent.includes('Example 1')", timeout=20000)
+
+    page.goto(scene_url + "/")
+    page.wait_for_selector("canvas", timeout=30000)
+    client = wait_for(lambda: next(iter(scene.server.get_clients().values()), None), 30, "the scene's client")
+    wait_for(
+        lambda: client.camera.update_timestamp > 0 if hasattr(client.camera, "update_timestamp") else True,
+        10,
+        "the camera",
+    )
+    scene.follow.value = False
+    client.camera.position = (-50.0, -7.0, 14.0)
+    client.camera.look_at = (-50.0, 0.0, 0.0)
+    time.sleep(2.0)
+    canvas = page.locator("canvas").first.bounding_box()
+
+    # The robots are drawn where the camera says they are: those pixels change when the
+    # robots are hidden, and come back when they are shown.
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    shot = ARTIFACTS / "browser-scene.png"
+
+    def grab(path: Path) -> np.ndarray:
+        page.screenshot(path=str(path))
+        return np.asarray(Image.open(path).convert("RGB")).astype(int)
+
+    shown = grab(shot)
+    for robot in scene._robots:
+        robot.visible = False
+    time.sleep(1.0)
+    hidden = grab(ARTIFACTS / "browser-robots-hidden.png")
+    for robot in scene._robots:
+        robot.visible = True
+    for i in range(3):
+        x, y = project(client.camera, canvas, np.r_[loop.snapshot.state[i, :2], 0.12])
+        window = (slice(int(y) - 10, int(y) + 10), slice(int(x) - 10, int(x) + 10))
+        changed = np.sum(np.abs(shown[window] - hidden[window]).sum(axis=-1) > 60)
+        assert changed > 30, f"robot {i + 1} not drawn near ({x:.0f}, {y:.0f})"
+
+    # A real drag of the gamma slider changes the backend's weight.
+    thumb = page.locator("[role=slider][aria-valuemax='5']")
+    track = page.locator(".mantine-Slider-root").filter(has=thumb).bounding_box()
+    box = thumb.bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+    page.mouse.move(track["x"] + 0.6 * track["width"], box["y"] + box["height"] / 2, steps=8)
+    page.mouse.up()
+    gamma = wait_for(lambda: (g := loop.snapshot.weights.gamma) != 1.2 and g, 10, "gamma to change")
+    assert 2.5 < gamma < 3.5
+
+    # A real drag of an obstacle's gizmo: a box beside the path, pulled into it along -y.
+    box = Obstacle.from_vertices(np.array([[-43.0, 4.0], [-41.5, 4.0], [-41.5, 5.5], [-43.0, 5.5]]))
+    oid = loop.call(lambda: loop.add_obstacle(box))
+    time.sleep(1.5)
+    centre = np.array([-42.25, 4.75, 0.0])
+    start = project(client.camera, canvas, centre + [0.0, 1.0, 0.0])  # on the y arrow's shaft
+    end = project(client.camera, canvas, centre + [0.0, 1.0 - 4.75, 0.0])
+    page.mouse.move(*start)
+    page.mouse.down()
+    page.mouse.move(*end, steps=25)
+    page.mouse.up()
+    moved = wait_for(
+        lambda: (
+            abs(loop.snapshot.obstacles[oid].polygon(0.0).mean(axis=0)[1] - 4.75) > 2.0 and loop.snapshot.obstacles[oid]
+        ),
+        10,
+        "the obstacle to move",
+    )
+    assert abs(moved.polygon(0.0).mean(axis=0)[1]) < 1.5  # now across the team's path
+    for _ in range(3):
+        loop.call(loop.step_once)
+    assert loop.snapshot.replans >= 1
+    page.screenshot(path=str(ARTIFACTS / "browser-after-drag.png"))
+    assert not problems, problems
+    page.close()
