@@ -148,8 +148,8 @@ def test_scene_slider_and_drag(live, browser):
     oid = loop.call(lambda: loop.add_obstacle(box))
     time.sleep(1.5)
     centre = np.array([-42.25, 4.75, 0.0])
-    start = project(client.camera, canvas, centre + [0.0, 1.0, 0.0])  # on the y arrow's shaft
-    end = project(client.camera, canvas, centre + [0.0, 1.0 - 4.75, 0.0])
+    start = project(client.camera, canvas, centre + np.array([0.0, 1.0, 0.0]))  # on the y arrow's shaft
+    end = project(client.camera, canvas, centre + np.array([0.0, 1.0 - 4.75, 0.0]))
     page.mouse.move(*start)
     page.mouse.down()
     page.mouse.move(*end, steps=25)
