@@ -26,9 +26,10 @@ def initial_scenario(settings: Settings) -> Scenario:
     return load_scenario(str(path if path.exists() else Path(settings.scenario)))
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, scenario: Scenario | None = None) -> FastAPI:
+    """The app; `scenario` overrides settings.scenario (benchmarks build their own)."""
     settings = settings or Settings()
-    scenario = initial_scenario(settings)  # a bad scenario fails here, before anything starts
+    scenario = scenario or initial_scenario(settings)  # a bad scenario fails here, before anything starts
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

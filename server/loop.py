@@ -61,6 +61,7 @@ class Snapshot:
     original_path: np.ndarray
     plan_path: np.ndarray
     """The active regenerated reference (leader), (P, 2), empty when none."""
+    plans_made: int
     fallback: np.ndarray
     statuses: tuple[str, ...]
     real_time_factor: float
@@ -193,6 +194,8 @@ class SimulationLoop:
 
     def _apply_obstacles(self) -> None:
         self.sim.set_obstacles(list(self.obstacles.values()))
+        # Check the way at once, not at the next sample: a plan shows as soon as it is made.
+        self.sim.avoidance.update(self.sim.t, self.sim.obstacles)
         self._publish()
 
     def _step(self) -> None:
@@ -249,6 +252,7 @@ class SimulationLoop:
             reference_path=ref,
             original_path=orig,
             plan_path=plan_path,
+            plans_made=len(sim.avoidance.plans),
             fallback=last.decision.fallback.copy() if last else np.zeros(self.scenario.n_robots, bool),
             statuses=tuple(r.status for r in last.decision.results) if last else (),
             real_time_factor=t / self._wall_stepping if self._wall_stepping > 0 else float("nan"),

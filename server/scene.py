@@ -107,6 +107,8 @@ class SceneView:
         self._followed: np.ndarray | None = None
         self._trails: list[deque] = []
         self._team_handles: list = []
+        self._plans_shown = 0
+        self.plan_shown_at = 0.0
         self.server.scene.add_grid(
             "/grid", width=400, height=120, cell_size=1.0, section_size=5.0, position=(0.0, 0.0, -0.01)
         )
@@ -418,6 +420,9 @@ class SceneView:
                     node.points = polyline(np.array(self._trails[i]))
                 self._reference.points = polyline(snap.reference_path)
                 self._original.points = polyline(snap.original_path)
+                if snap.plans_made != self._plans_shown:
+                    self.plan_shown_at = time.monotonic()  # for the benchmark's latency
+                self._plans_shown = snap.plans_made
                 self._plan.points = polyline(snap.plan_path, 0.05)
                 self._update_plots(snap)
                 self.play.label = "Pause" if snap.running else "Play"

@@ -88,6 +88,15 @@ def predicted_conflict(
     return times[np.any(clear < margin, axis=1)]
 
 
+def first_episode_end(hits: np.ndarray, gap: float) -> float:
+    """The end of the first run of conflict times whose gaps are shorter than `gap`: the
+    plan covers that obstacle (or group of obstacles) and rejoins before the next, which
+    gets a plan of its own when it comes near."""
+    hits = np.sort(hits)
+    breaks = np.flatnonzero(np.diff(hits) > gap)
+    return float(hits[breaks[0]] if len(breaks) else hits[-1])
+
+
 def stopping_plan(start: np.ndarray, params: RobotParams, period: float, t0: float, steps: int) -> Plan:
     """The nominal model braking to rest as fast as the torque limits allow, then resting."""
     beta, u_max = params.beta_nominal, params.u_max_array
@@ -212,7 +221,7 @@ class Avoidance:
         # speed after a stop, decide M.
         span = s.max_steps * self.period
         base_hits = self._conflicts(base, obstacles, t, span)
-        last = base_hits.max() if len(base_hits) else (hits.max() if len(hits) else t)
+        last = first_episode_end(base_hits, 2.0 * s.rejoin_time) if len(base_hits) else t
         last = max(last, t + 2.0 * self._stopping_time(base.state(np.array([t]))[0]))
         steps = int(np.clip(np.ceil((last - t + s.rejoin_time) / self.period), s.min_steps, s.max_steps))
         plan = None

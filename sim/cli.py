@@ -141,6 +141,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     for line in run_bench(quick=args.quick):
         print(line, flush=True)
+    try:
+        from server.bench import run_web_bench
+    except ImportError as exc:  # the engine's figures stand on their own
+        print(f"Web app: skipped ({exc})")
+        return 0
+    for line in run_web_bench(quick=args.quick):
+        print(line, flush=True)
     return 0
 
 

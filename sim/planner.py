@@ -427,6 +427,29 @@ class _Linearisation:
         return "optimal", np.asarray(sol.x)[:n], float(sol.obj_val)
 
 
+def first_guess(req: PlanRequest) -> np.ndarray:
+    """Inputs that bring the nominal model onto the original reference, obstacles ignored:
+    the reference's feedforward plus a unicycle tracking law (errors in the reference's
+    frame), clipped to the limits. From a start on the reference this is the reference
+    itself; from rest or from the middle of a detour it gives the linearisation speed and
+    heading to work with (at v = 0 the linearised model cannot move sideways)."""
+    times = req.t0 + req.period * np.arange(req.steps + 1)
+    ref, rates = req.base.state(times), req.base.rates(times)
+    x = req.start.copy()
+    inputs = np.zeros((req.steps, 2))
+    for k in range(req.steps):
+        c, s = np.cos(ref[k + 1, 2]), np.sin(ref[k + 1, 2])
+        dx, dy = x[0] - ref[k + 1, 0], x[1] - ref[k + 1, 1]
+        ex, ey = c * dx + s * dy, -s * dx + c * dy  # the model's offset ahead of / left of the reference
+        ephi = (x[2] - ref[k + 1, 2] + np.pi) % (2 * np.pi) - np.pi
+        v_des = ref[k + 1, 3] * np.cos(ephi) - 0.5 * ex
+        w_des = ref[k + 1, 4] - ref[k + 1, 3] * (0.3 * ey + 1.0 * np.sin(ephi))
+        u = rates[k] / req.beta + 0.5 * (np.array([v_des - x[3], w_des - x[4]]) / (req.period * req.beta))
+        inputs[k] = np.clip(u, -req.u_max, req.u_max)
+        x = rollout(x, inputs[k : k + 1], req.beta, req.period)[0][-1]
+    return inputs
+
+
 def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIGHS) -> Plan:
     """Solve Problem 3 by the sequential scheme above and check the result densely.
 
@@ -438,8 +461,7 @@ def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIG
     m = req.steps
     times = req.t0 + req.period * np.arange(m + 1)
     end = req.base.state(np.array([times[-1]]))[0]
-    # First guess: the original reference's feedforward, rolled out from the start.
-    ub = np.clip(req.base.rates(times[:-1]) / req.beta, -req.u_max, req.u_max)
+    ub = first_guess(req)
     xb, _ = rollout(req.start, ub, req.beta, req.period)
     lin = _Linearisation(req, end, xb, ub, MILP_TRUST)
     iterations = 1

@@ -1,0 +1,8 @@
+# The README's first command, in a container. Inside it the servers must listen on all
+# interfaces to be reachable through the published ports; outside, the default is 127.0.0.1.
+FROM python:3.11-slim-bookworm
+WORKDIR /app
+COPY . .
+RUN python3 -m venv .venv && .venv/bin/pip install --no-cache-dir -e .
+EXPOSE 8000 8080
+CMD [".venv/bin/formation-sim", "serve", "--host", "0.0.0.0"]

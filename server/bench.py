@@ -1,0 +1,120 @@
+"""The web app's speed figures (part of `formation-sim bench`): how often the scene updates
+while the simulation runs, with 3 and 12 robots and a real browser connected, and how long
+after an obstacle is let go in the team's way the new plan shows."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import uvicorn
+
+from server.app import create_app
+from server.settings import Settings
+from sim.bench import team_scenario
+from sim.obstacles import Obstacle
+from sim.scenario import Scenario
+
+FLAGS = [
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+]
+
+
+FRAME_RATE_JS = """() => new Promise(done => {
+    let n = 0; const t0 = performance.now();
+    function f(t) { n++; if (t - t0 < 2000) requestAnimationFrame(f); else done(n / ((t - t0) / 1000)); }
+    requestAnimationFrame(f); })"""
+"""The browser's own drawing rate over 2 s."""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def _served(scenario: Scenario | None):
+    http, viser_port = _free_port(), _free_port()
+    app = create_app(Settings(port=http, viser_port=viser_port, autoplay=True, speed=1.0), scenario)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.05)
+    try:
+        yield app, f"http://127.0.0.1:{viser_port}/"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
+
+
+def _open(browser, url: str, app) -> object:
+    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    page.goto(url)
+    page.wait_for_selector("canvas", timeout=30000)
+    while not app.state.scene.server.get_clients():
+        time.sleep(0.1)
+    return page
+
+
+def run_web_bench(quick: bool = False) -> Iterator[str]:
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        yield "Web app: skipped (pip install playwright, and Debian's chromium, to measure it)"
+        return
+    seconds = 4.0 if quick else 8.0
+    yield "Web app (server, scene and headless Debian chromium on this machine)"
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=FLAGS)
+        for label, scenario in (("3 robots (Example 1)", None), ("12 robots", team_scenario(12))):
+            with _served(scenario) as (app, url):
+                page = _open(browser, url, app)
+                time.sleep(1.0)
+                scene = app.state.scene
+                rates, start = [], time.monotonic()
+                while time.monotonic() - start < seconds:
+                    time.sleep(0.5)
+                    rates.append(scene.updates_per_second or 0.0)
+                fps = page.evaluate(FRAME_RATE_JS)
+                snap = app.state.loop.snapshot
+                yield (
+                    f"  {label}: scene updates median {np.median(rates):.1f}/s (min {min(rates):.1f}, target >= 20) "
+                    f"while simulating {snap.t:.1f} s; browser draws {fps:.0f} frames/s (software WebGL)"
+                )
+                page.close()
+        with _served(None) as (app, url):
+            page = _open(browser, url, app)
+            loop, scene = app.state.loop, app.state.scene
+            latencies, replans = [], []
+            for n in range(2 if quick else 5):
+                time.sleep(1.5)
+                lead = loop.snapshot.state[0]
+                centre = lead[:2] + np.array([8.0, 0.2 * (-1) ** n])  # let go right in the way
+                box = Obstacle.from_vertices(centre + np.array([[-0.6, -0.6], [0.6, -0.6], [0.6, 0.6], [-0.6, 0.6]]))
+                made = loop.snapshot.plans_made
+                let_go = time.monotonic()
+                oid = loop.submit(lambda box=box: loop.add_obstacle(box)).result(timeout=30)
+                while scene.plan_shown_at < let_go or loop.snapshot.plans_made == made:
+                    time.sleep(0.005)
+                latencies.append(scene.plan_shown_at - let_go)
+                replans.append(loop.snapshot.events[-1].solve_time)
+                loop.submit(lambda oid=oid: loop.remove_obstacle(oid)).result(timeout=30)
+            extra = np.array(latencies) - np.array(replans)
+            yield (
+                f"  obstacle let go in the way -> new plan shown: median {np.median(latencies) * 1e3:.0f} ms "
+                f"(replan median {np.median(replans) * 1e3:.0f} ms, display after the replan median "
+                f"{np.median(extra) * 1e3:.0f} ms, max {np.max(extra) * 1e3:.0f} ms; target <= 200 ms)"
+            )
+            page.close()
+        browser.close()
