@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.scenario import ScenarioError
+
 
 def quiet_solvers() -> None:
     """cvxpy warns on every "almost solved" step (the status is logged per solve instead),
@@ -106,6 +108,56 @@ def cmd_theorem(args: argparse.Namespace) -> int:
     return 0 if res.holds else 1
 
 
+def _vary(items: list[str]) -> dict[str, object]:
+    """--vary NAME=VALUE: numbers, a comma-separated grid (weights), or a word."""
+    from sim.sweep import WEIGHT_NAMES
+
+    out: dict[str, object] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ScenarioError(f"--vary {item!r}: expected NAME=VALUE")
+        parts = value.split(",")
+        try:
+            numbers = [float(p) for p in parts]
+            out[name] = numbers if len(numbers) > 1 or name in WEIGHT_NAMES else numbers[0]
+        except ValueError:
+            out[name] = value
+    return out
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from sim.scenario import load_scenario
+    from sim.sweep import parse_spec
+    from sim.sweep_runner import run_sweep, study_numbers
+
+    base = load_scenario(args.scenario)
+    overrides = _vary(args.vary)
+    if args.runs is not None:
+        overrides["runs"] = args.runs
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    spec = parse_spec(base.sweep, overrides)
+    rows = run_sweep(
+        base,
+        spec,
+        Path(args.out),
+        workers=args.workers,
+        scheduler=args.scheduler,
+        duration=args.duration,
+        resume=args.resume,
+    )
+    n = study_numbers(rows)
+    ratio = n["hinf_ratio"] or {}
+    print(
+        f"{n['runs']} runs, {n['failed']} failed; collisions {n['collisions']} (rate {n['collision_rate']}); "
+        f"worst clearance {n['worst_clearance']} m (run {n['worst_clearance_run']}); "
+        f"H-infinity ratio min {ratio.get('min')}, median {ratio.get('median')}, max {ratio.get('max')}"
+    )
+    print(f"  wrote {args.out}/runs.csv and {args.out}/report.html")
+    return 0
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     try:
         import uvicorn
@@ -174,6 +226,24 @@ def build_parser() -> argparse.ArgumentParser:
     th.add_argument("--w-amplitude", type=float, default=0.5)
     th.add_argument("--seed", type=int, default=0)
     th.set_defaults(fn=cmd_theorem)
+    sweep = sub.add_parser("sweep", help="Monte Carlo runs and parameter sweeps")
+    sweep.add_argument("scenario")
+    sweep.add_argument("--out", required=True, help="output directory")
+    sweep.add_argument("--runs", type=lambda s: int(_positive(s)), default=None)
+    sweep.add_argument("--seed", type=int, default=None, help="the sweep's seed (each run's is drawn from it)")
+    sweep.add_argument(
+        "--vary",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="param_error=uniform|corners|fixed, initial_position=M, initial_heading=RAD, "
+        "obstacle_position=M, obstacle_speed=M/S, or a weight grid such as gamma=0.8,1.2,2",
+    )
+    sweep.add_argument("--workers", type=lambda s: int(_positive(s)), default=None, help="local processes (all cores)")
+    sweep.add_argument("--scheduler", default=None, help="a Dask scheduler address (instead of local processes)")
+    sweep.add_argument("--duration", type=_positive, default=None, help="simulated seconds per run")
+    sweep.add_argument("--resume", action="store_true", help="carry on an interrupted sweep in --out")
+    sweep.set_defaults(fn=cmd_sweep)
     serve = sub.add_parser("serve", help="start the interactive simulator (web app)")
     serve.add_argument("--host", default=None, help="address to listen on (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
@@ -187,8 +257,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sim.scenario import ScenarioError
-
     args = build_parser().parse_args(argv)
     quiet_solvers()
     try:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -48,6 +48,8 @@ class Scenario:
     controller: ControllerSettings = ControllerSettings()
     planner: AvoidanceSettings = AvoidanceSettings()
     description: str = ""
+    sweep: dict[str, Any] = field(default_factory=dict)
+    """The raw `[sweep]` table; `sweep.parse_spec` checks it."""
 
     @property
     def n_robots(self) -> int:
@@ -191,6 +193,7 @@ class _Parser:
                 "weights",
                 "controller",
                 "planner",
+                "sweep",
             },
         )
         name = data.get("name", "scenario")
@@ -246,6 +249,7 @@ class _Parser:
             substeps=substeps,
             controller=self.controller(self.table(data, "controller")),
             planner=self.planner(self.table(data, "planner")),
+            sweep=self.table(data, "sweep"),
         )
 
     def robot(self, tbl: dict[str, Any]) -> RobotParams:

@@ -1,0 +1,278 @@
+"""Robustness studies: what a sweep varies, each run's scenario, and each run's outcome.
+
+A `SweepSpec` (from a scenario's `[sweep]` table or `--vary` options) says what changes
+from run to run: each robot's true parameters within the bound (uniform in the box, or at
+its corners), the initial positions and headings, the obstacles' positions and speeds, and
+grids of weights (every combination, the runs spread over them in turn). Run n draws its
+variation from its own seed (SeedSequence(spec.seed).spawn), so a run is a pure function of
+(scenario, spec, n): `run_scenario` gives the concrete scenario, which `scenario_toml`
+writes out so that `formation-sim run` replays it alone; `run_outcome` runs it.
+
+The measured H-infinity ratio of a closed-loop run, after Theorem 1 (SPEC 5), is
+sum_k |z(k)|^2 / (gamma^2 r sum_k |w(k)|^2 + J*(0)) with z = [Qf^1/2 e~; sqrt(q3) u~], the
+true parametric disturbance w_j = dbeta_j u_j / dbeta_j,max of each robot (the 5x2 B1
+reading, `error_model`) and J*(0) = sum_i (alpha1_i + alpha2_i) at k = 0. Theorem 1 bounds
+it by 1 for the LPV model; here it is measured on the nonlinear robots.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+import traceback
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from sim.formation import stack_eta_sigma
+from sim.log import metrics
+from sim.reference import Circle, StraightLine, WaypointPath
+from sim.scenario import Scenario, ScenarioError, parse_scenario
+from sim.simulation import Simulation
+
+WEIGHT_NAMES = ("q1", "q2", "q3", "r", "gamma")
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    runs: int = 20
+    seed: int = 0
+    param_error: str = "uniform"
+    """'uniform' in the box |dbeta_j| <= dbeta_j,max, 'corners' (each +-1 at random), or
+    'fixed' (the scenario's own)."""
+    initial_position: float = 0.0
+    """m: each robot's initial x and y moved uniformly within +- this."""
+    initial_heading: float = 0.0
+    """rad: each robot's initial heading turned uniformly within +- this."""
+    obstacle_position: float = 0.0
+    """m: each obstacle moved uniformly within +- this in x and y."""
+    obstacle_speed: float = 0.0
+    """m/s: each obstacle's velocity changed uniformly within +- this per axis."""
+    weights: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    """Grids of weights; the runs take the combinations in turn."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.runs <= 1_000_000:
+            raise ScenarioError(f"sweep.runs: must be between 1 and 1000000, got {self.runs}")
+        if self.param_error not in ("uniform", "corners", "fixed"):
+            raise ScenarioError(
+                f"sweep.param_error: expected 'uniform', 'corners' or 'fixed', got {self.param_error!r}"
+            )
+        for name in ("initial_position", "initial_heading", "obstacle_position", "obstacle_speed"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ScenarioError(f"sweep.{name}: must be a number >= 0, got {value!r}")
+        for name, grid in self.weights.items():
+            if name not in WEIGHT_NAMES:
+                raise ScenarioError(
+                    f"sweep.weights: unknown weight {name!r}; expected some of {', '.join(WEIGHT_NAMES)}"
+                )
+            if not grid or not all(isinstance(v, float) and math.isfinite(v) and v > 0 for v in grid):
+                raise ScenarioError(f"sweep.weights.{name}: expected a list of numbers > 0, got {list(grid)!r}")
+
+    @property
+    def grid(self) -> list[dict[str, float]]:
+        names = sorted(self.weights)
+        return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*(self.weights[n] for n in names))]
+
+    def seeds(self) -> list[int]:
+        return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(self.seed).spawn(self.runs)]
+
+
+def parse_spec(table: dict[str, Any], overrides: dict[str, Any] | None = None) -> SweepSpec:
+    """A SweepSpec from a `[sweep]` table and command-line overrides (which win)."""
+    data = {**table, **(overrides or {})}
+    known = {
+        "runs",
+        "seed",
+        "param_error",
+        "initial_position",
+        "initial_heading",
+        "obstacle_position",
+        "obstacle_speed",
+        "weights",
+    }
+    unknown = sorted(set(data) - known - set(WEIGHT_NAMES))
+    if unknown:
+        raise ScenarioError(
+            f"sweep: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; "
+            f"expected some of {', '.join(sorted(known | set(WEIGHT_NAMES)))}"
+        )
+    weights = dict(data.pop("weights", {}) or {})
+    for name in WEIGHT_NAMES:  # `--vary gamma=0.8,1.2` sits at the top level
+        if name in data:
+            weights[name] = data.pop(name)
+    try:
+        grids = {k: tuple(float(v) for v in (g if isinstance(g, list | tuple) else [g])) for k, g in weights.items()}
+        return SweepSpec(
+            runs=int(data.get("runs", 20)),
+            seed=int(data.get("seed", 0)),
+            param_error=str(data.get("param_error", "uniform")),
+            initial_position=float(data.get("initial_position", 0.0)),
+            initial_heading=float(data.get("initial_heading", 0.0)),
+            obstacle_position=float(data.get("obstacle_position", 0.0)),
+            obstacle_speed=float(data.get("obstacle_speed", 0.0)),
+            weights=grids,
+        )
+    except (TypeError, ValueError) as exc:
+        raise ScenarioError(f"sweep: {exc}") from None
+
+
+def run_scenario(base: Scenario, spec: SweepSpec, run: int, seed: int) -> Scenario:
+    """The concrete scenario of run `run` (its own seed; SDPs on one thread, as the runs
+    themselves are what is spread over the cores)."""
+    rng = np.random.default_rng(seed)
+    n = base.n_robots
+    if spec.param_error == "uniform":
+        param_error = rng.uniform(-1.0, 1.0, (n, 2))
+    elif spec.param_error == "corners":
+        param_error = rng.choice([-1.0, 1.0], (n, 2))
+    else:
+        param_error = base.param_error if base.param_error is not None else rng.uniform(-1.0, 1.0, (n, 2))
+    initial = np.array(base.initial_states, float)
+    initial[:, :2] += rng.uniform(-1, 1, (n, 2)) * spec.initial_position
+    initial[:, 2] += rng.uniform(-1, 1, n) * spec.initial_heading
+    obstacles = tuple(
+        replace(
+            o.translated(rng.uniform(-1, 1, 2) * spec.obstacle_position),
+            velocity=o.velocity + rng.uniform(-1, 1, 2) * spec.obstacle_speed,
+        )
+        for o in base.obstacles
+    )
+    grid = spec.grid
+    weights = replace(base.weights, **grid[run % len(grid)]) if grid else base.weights
+    return replace(
+        base,
+        name=f"{base.name} [run {run}]",
+        initial_states=initial,
+        param_error=param_error,
+        obstacles=obstacles,
+        weights=weights,
+        seed=seed,
+        controller=replace(base.controller, workers=1),
+    )
+
+
+def hinf_ratio(sim: Simulation) -> float:
+    """sum|z|^2 / (gamma^2 r sum|w|^2 + J*(0)) of a closed-loop run (module docstring)."""
+    recs = sim.records
+    if not recs:
+        return float("nan")
+    f = sim.scenario.formation
+    w_frac = sim.team.dbeta / sim.scenario.params.dbeta_max  # dbeta_j / dbeta_j,max, (Na, 2)
+    z2 = w2 = 0.0
+    for r in recs:
+        wt = r.weights
+        e = r.state - r.place
+        e[:, 2] = (e[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        stacked = stack_eta_sigma(e)
+        z2 += float(stacked @ f.qf(wt.q1, wt.q2) @ stacked + wt.q3 * np.sum(r.decision.u_tilde**2))
+        w2 += float(wt.gamma**2 * wt.r * np.sum((w_frac * r.decision.u) ** 2))
+    j0 = float(sum(res.alpha1 + res.alpha2 for res in recs[0].decision.results if res.ok))
+    return z2 / (w2 + j0) if w2 + j0 > 0 else float("nan")
+
+
+def run_outcome(scenario_text: str, run: int, seed: int, duration: float | None = None) -> dict[str, Any]:
+    """Run one scenario (as TOML text, so that it travels to any worker) and summarise it.
+    Never raises: a failure is a row with its error."""
+    import warnings
+
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+    start = time.perf_counter()
+    row: dict[str, Any] = {"run": run, "seed": seed}
+    try:
+        scenario = parse_scenario(scenario_text)
+        row.update({name: getattr(scenario.weights, name) for name in WEIGHT_NAMES})
+        row["param_error_max"] = (
+            float(np.max(np.abs(scenario.param_error))) if scenario.param_error is not None else None
+        )
+        with Simulation(scenario) as sim:
+            sim.run(duration)
+            m = metrics(sim, time.perf_counter() - start)
+            row.update(
+                {
+                    "status": "ok",
+                    "error": "",
+                    "collided": m["collided"],
+                    "min_clearance": m["min_clearance"],
+                    "max_input_ratio": m["max_input_ratio"],
+                    "formation_error": m["formation_error"],
+                    "tracking_error": m["tracking_error"],
+                    "replans": m["replans"],
+                    "replan_failures": m["replan_failures"],
+                    "sdp_fallbacks": m["sdp_fallbacks"],
+                    "hinf_ratio": hinf_ratio(sim),
+                }
+            )
+    except Exception as exc:  # recorded, never fatal to the sweep
+        row.update(
+            {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=5)}
+        )
+    row["wall_time"] = time.perf_counter() - start
+    return row
+
+
+def scenario_toml(sc: Scenario) -> str:
+    """The scenario as a file that `parse_scenario` reads back to the same scenario."""
+    import tomli_w
+
+    ref = sc.reference
+    if isinstance(ref, StraightLine):
+        reference = {"kind": "line", "start": list(ref.start), "heading": ref.heading, "speed": ref.speed}
+    elif isinstance(ref, Circle):
+        reference = {
+            "kind": "circle",
+            "center": list(ref.center),
+            "radius": ref.radius,
+            "speed": ref.speed,
+            "start_angle": ref.start_angle,
+            "ccw": ref.ccw,
+        }
+    elif isinstance(ref, WaypointPath):
+        reference = {"kind": "waypoints", "points": [list(p) for p in ref.points], "speed": ref.speed}
+    else:
+        raise ScenarioError(f"cannot write a reference of type {type(ref).__name__}")
+    p, f = sc.params, sc.formation
+    data: dict[str, Any] = {
+        "name": sc.name,
+        "description": sc.description,
+        "simulation": {"period": sc.period, "duration": sc.duration, "seed": sc.seed, "substeps": sc.substeps},
+        "robot": {
+            "mass": p.mass,
+            "inertia": p.inertia,
+            "wheel_radius": p.wheel_radius,
+            "half_axle": p.half_axle,
+            "u_max": list(p.u_max),
+            "dbeta_frac": list(p.dbeta_frac),
+            "radius": p.radius,
+        },
+        "robots": [
+            {"initial": x.tolist(), "radius": float(r)}
+            | ({"param_error": sc.param_error[i].tolist()} if sc.param_error is not None else {})
+            for i, (x, r) in enumerate(zip(sc.initial_states, sc.radii, strict=True))
+        ],
+        "reference": reference,
+        "obstacles": [
+            {"normals": o.normals.tolist(), "offsets": o.offsets.tolist(), "velocity": o.velocity.tolist()}
+            for o in sc.obstacles
+        ],
+        "weights": {name: getattr(sc.weights, name) for name in WEIGHT_NAMES},
+        "controller": {
+            "lookahead": sc.controller.lookahead,
+            "e3_margin": sc.controller.e3_margin,
+            "workers": sc.controller.workers,
+        },
+        "planner": {
+            k: getattr(sc.planner, k)
+            for k in ("enabled", "lookahead", "safety_margin", "rejoin_time", "max_steps", "time_limit", "retry_period")
+        },
+    }
+    if f.edges:
+        data["formation"] = {
+            "edges": [[i + 1, j + 1] for i, j in f.edges],
+            "offsets": f.offsets.tolist(),
+            "frame": "reference" if f.rotate_with_heading else "world",
+        }
+    return tomli_w.dumps(data)

@@ -1,0 +1,181 @@
+"""Robustness studies: the same rows on local processes and on a Dask LocalCluster, resume,
+a failing run recorded, the report's numbers, and a run replayed alone."""
+
+import csv
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sim.scenario import ScenarioError
+from sim.sweep import SweepSpec, parse_spec, run_outcome
+from sim.sweep_runner import run_sweep
+
+OUTCOMES = (
+    "collided",
+    "min_clearance",
+    "max_input_ratio",
+    "formation_error",
+    "tracking_error",
+    "replans",
+    "sdp_fallbacks",
+    "hinf_ratio",
+    "gamma",
+    "seed",
+)
+DURATION = 8.0
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return parse_spec(
+        {},
+        {
+            "runs": 12,
+            "seed": 5,
+            "param_error": "corners",
+            "initial_position": 0.3,
+            "obstacle_position": 0.5,
+            "gamma": [1.2, 2.0],
+        },
+    )
+
+
+def outcomes(rows):
+    return [{k: r[k] for k in OUTCOMES} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def local_rows(example1, spec, tmp_path_factory):
+    out = tmp_path_factory.mktemp("local")
+    return out, run_sweep(example1, spec, out, workers=2, duration=DURATION, progress=False)
+
+
+def test_spec_from_table_and_errors():
+    s = parse_spec({"runs": 3, "weights": {"gamma": [1.0, 2.0], "q1": 3}})
+    assert s.grid == [{"gamma": 1.0, "q1": 3.0}, {"gamma": 2.0, "q1": 3.0}]
+    assert SweepSpec(runs=3, seed=1).seeds() == SweepSpec(runs=5, seed=1).seeds()[:3]  # extending keeps seeds
+    for table, match in [
+        ({"runs": 0}, "sweep.runs"),
+        ({"param_error": "wild"}, "sweep.param_error"),
+        ({"gamma": [-1]}, r"sweep.weights.gamma"),
+        ({"speed": 1}, "unknown key"),
+        ({"initial_position": -1}, "sweep.initial_position"),
+    ]:
+        with pytest.raises(ScenarioError, match=match):
+            parse_spec(table)
+
+
+def test_local_and_dask_give_the_same_rows(example1, spec, local_rows, tmp_path):
+    from distributed import Client, LocalCluster
+
+    _, rows = local_rows
+    assert [r["run"] for r in rows] == list(range(12))
+    assert all(r["status"] == "ok" for r in rows)
+    assert {r["gamma"] for r in rows} == {1.2, 2.0}
+    with (
+        LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
+        dask_rows = run_sweep(example1, spec, tmp_path, scheduler=client, duration=DURATION, progress=False)
+    assert outcomes(dask_rows) == outcomes(rows)
+
+
+def test_resume_skips_finished_runs(example1, spec, local_rows, tmp_path):
+    _, full = local_rows
+
+    def interrupted(jobs):
+        for job in jobs[:5]:
+            yield run_outcome(*job)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, runner=interrupted)
+    assert len((tmp_path / "results.jsonl").read_text().splitlines()) == 5
+    with pytest.raises(ScenarioError, match="--resume"):
+        run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False)
+    ran = []
+
+    def counting(jobs):
+        ran.extend(job[1] for job in jobs)
+        yield from (run_outcome(*job) for job in jobs)
+
+    rows = run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, resume=True, runner=counting)
+    assert sorted(ran) == list(range(5, 12))
+    assert outcomes(rows) == outcomes(full)
+
+
+def test_a_failing_run_is_recorded(example1, tmp_path):
+    spec = SweepSpec(runs=4, seed=2)
+
+    def one_breaks(jobs):
+        for text, run, seed, duration in jobs:
+            yield run_outcome(
+                text.replace("[[robots]]", "[[robots]]\nbroken = 1", 1) if run == 2 else text, run, seed, duration
+            )
+
+    rows = run_sweep(example1, spec, tmp_path, duration=4.0, progress=False, runner=one_breaks)
+    assert [r["status"] for r in rows] == ["ok", "ok", "failed", "ok"]
+    assert "unknown key 'broken'" in rows[2]["error"] and rows[2]["seed"] == spec.seeds()[2]
+    with (tmp_path / "runs.csv").open() as f:
+        table = list(csv.DictReader(f))
+    assert table[2]["status"] == "failed" and "broken" in table[2]["error"]
+
+
+def test_report_holds_the_numbers_of_the_table(local_rows):
+    out, _ = local_rows
+    with (out / "runs.csv").open() as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == 12
+    clear = np.array([float(r["min_clearance"]) for r in table])
+    ratio = np.array([float(r["hinf_ratio"]) for r in table])
+    numbers = json.loads((out / "report.json").read_text())
+    assert numbers["collisions"] == sum(r["collided"] == "True" for r in table) == 0
+    assert numbers["worst_clearance"] == pytest.approx(clear.min())
+    assert numbers["hinf_ratio"]["median"] == pytest.approx(np.median(ratio))
+    assert np.all((ratio > 0) & (ratio < 1))  # the measured ratio stays within Theorem 1's bound here
+    html = (out / "report.html").read_text()
+    assert f"{clear.min():.4g}" in html
+    for png in ("clearance.png", "hinf_ratio.png", "formation_vs_gamma.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_run_replays_alone(local_rows, tmp_path):
+    out, rows = local_rows
+    row = rows[7]
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sim",
+            "run",
+            str(out / row["scenario_file"]),
+            "--out",
+            str(tmp_path),
+            "--duration",
+            str(DURATION),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    m = json.loads((tmp_path / "summary.json").read_text())["metrics"]
+    assert m["min_clearance"] == pytest.approx(row["min_clearance"], abs=1e-12)
+    assert m["formation_error"] == pytest.approx(row["formation_error"], abs=1e-12)
+
+
+def test_scenario_file_round_trip(example1, example2):
+    from sim.scenario import parse_scenario
+    from sim.sweep import scenario_toml
+
+    for sc in (example1, example2, replace(example1, param_error=None)):
+        back = parse_scenario(scenario_toml(sc))
+        np.testing.assert_allclose(back.initial_states, sc.initial_states)
+        assert back.reference == sc.reference and back.weights == sc.weights
+        assert back.formation.edges == sc.formation.edges
+        for a, b in zip(back.obstacles, sc.obstacles, strict=True):
+            np.testing.assert_allclose(a.offsets, b.offsets)
+            np.testing.assert_allclose(a.velocity, b.velocity)
