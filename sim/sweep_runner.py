@@ -244,7 +244,8 @@ def write_report(rows: list[dict[str, Any]], spec: SweepSpec, base: Scenario, ou
     summary_rows = "".join(f"<tr><th>{k}</th><td>{_fmt(v)}</td></tr>" for k, v in numbers.items())
     html = f"""<!doctype html><html><head><meta charset="utf-8"><title>Sweep: {base.name}</title>
 <style>body{{font:14px system-ui,sans-serif;margin:24px;max-width:1100px}}
-table{{border-collapse:collapse;margin:8px 0 18px}} td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}img{{max-width:48%;margin:4px}}</style></head><body>
+table{{border-collapse:collapse;margin:8px 0 18px}} td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}
+img{{max-width:48%;margin:4px}}</style></head><body>
 <h1>Sweep of {base.name}</h1>
 <p>{len(rows)} runs; spec: <code>{json.dumps(asdict(spec))}</code>. Each run's scenario is in
 <code>runs/NNNNN.toml</code>: <code>formation-sim run runs/00017.toml --out DIR</code> replays it alone.</p>
