@@ -4,7 +4,6 @@ after an obstacle is let go in the team's way the new plan shows."""
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -14,20 +13,11 @@ import numpy as np
 import uvicorn
 
 from server.app import create_app
+from server.local import CHROMIUM, CHROMIUM_FLAGS, free_port
 from server.settings import Settings
 from sim.bench import team_scenario
 from sim.obstacles import Obstacle
 from sim.scenario import Scenario
-
-FLAGS = [
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--no-first-run",
-]
-
 
 FRAME_RATE_JS = """() => new Promise(done => {
     let n = 0; const t0 = performance.now();
@@ -36,15 +26,9 @@ FRAME_RATE_JS = """() => new Promise(done => {
 """The browser's own drawing rate over 2 s."""
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
 def _served(scenario: Scenario | None):
-    http, viser_port = _free_port(), _free_port()
+    http, viser_port = free_port(), free_port()
     app = create_app(Settings(port=http, viser_port=viser_port, autoplay=True, speed=1.0), scenario)
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
@@ -76,7 +60,7 @@ def run_web_bench(quick: bool = False) -> Iterator[str]:
     seconds = 4.0 if quick else 8.0
     yield "Web app (server, scene and headless Debian chromium on this machine)"
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=FLAGS)
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
         for label, scenario in (("3 robots (Example 1)", None), ("12 robots", team_scenario(12))):
             with _served(scenario) as (app, url):
                 page = _open(browser, url, app)

@@ -8,7 +8,9 @@ Reports medians and p95s (machines are noisy; no timing is asserted anywhere):
   (targets: >= 10 for Example 1's 3 robots, >= 1 for 12), and 1 vs 2 solver threads;
 - replanning (Problem 3): median and p95 time for Example 1, Example 2 and three
   obstacles, the MILP's binaries, growth with obstacles and horizon, and SCIP against
-  HiGHS on the same MILP (target: median within one sampling period, 0.5 s).
+  HiGHS on the same MILP (target: median within one sampling period, 0.5 s);
+- sweeps: runs of Example 1 per minute on local worker processes against one process
+  (target: close to linear in cores, at least 1.7x on 2).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import numpy as np
 from sim.controller import ControllerSettings
 from sim.formation import Formation
 from sim.obstacles import Obstacle
-from sim.planner import PlanRequest, replan
+from sim.planner import PlanRequest, replan, request_for
 from sim.reference import StraightLine
 from sim.scenario import Scenario, load_scenario
 from sim.sdp import RobotSdp
@@ -121,6 +123,7 @@ def run_bench(quick: bool = False) -> Iterator[str]:
     rtf2, _ = _loop(team_scenario(3, workers=2), duration / 2)
     yield f"  3 robots, 1 thread {rtf1:.1f}x vs 2 threads {rtf2:.1f}x: speed-up {rtf2 / rtf1:.2f}"
     yield from run_replan_bench(quick)
+    yield from run_sweep_bench(quick)
 
 
 def _box(x0: float, x1: float, y0: float, y1: float) -> Obstacle:
@@ -129,26 +132,7 @@ def _box(x0: float, x1: float, y0: float, y1: float) -> Obstacle:
 
 def _requests(scenario: Scenario, t_first: float, steps: int, count: int) -> list[PlanRequest]:
     """Problem 3 as the trigger poses it, from `count` consecutive samples on."""
-    out = []
-    for n in range(count):
-        t0 = t_first + n * scenario.period
-        out.append(
-            PlanRequest(
-                t0=t0,
-                period=scenario.period,
-                steps=steps,
-                start=scenario.reference.state(np.array([t0]))[0],
-                base=scenario.reference,
-                places=scenario.formation.places,
-                rotate=scenario.formation.rotate_with_heading,
-                radii=scenario.radii,
-                margin=scenario.planner.safety_margin,
-                obstacles=scenario.obstacles,
-                beta=scenario.params.beta_nominal,
-                u_max=scenario.params.u_max_array,
-            )
-        )
-    return out
+    return [request_for(scenario, t_first + n * scenario.period, steps) for n in range(count)]
 
 
 def run_replan_bench(quick: bool = False) -> Iterator[str]:
@@ -188,3 +172,32 @@ def run_replan_bench(quick: bool = False) -> Iterator[str]:
             f"  the same MILP (Example 1): HiGHS {highs.milp_time * 1e3:.0f} ms, SCIP {scip.milp_time * 1e3:.0f} ms; "
             f"plans' effort {np.sum(highs.inputs**2):.4f} vs {np.sum(scip.inputs**2):.4f}"
         )
+
+
+def run_sweep_bench(quick: bool = False) -> Iterator[str]:
+    import os
+    import tempfile
+
+    from sim.sweep import SweepSpec
+    from sim.sweep_runner import run_sweep
+
+    ex1 = load_scenario(str(SCENARIOS / "example1.toml"))
+    runs, duration = (4, 20.0) if quick else (8, 40.0)
+    cores = os.cpu_count() or 1
+    yield f"Sweeps: {runs} runs of Example 1 ({duration:.0f} s each, parameter errors at the corners)"
+    rates = {}
+    for workers in sorted({1, cores}):
+        with tempfile.TemporaryDirectory() as out:
+            start = time.perf_counter()
+            run_sweep(
+                ex1,
+                SweepSpec(runs=runs, seed=3, param_error="corners"),
+                Path(out),
+                workers=workers,
+                duration=duration,
+                progress=False,
+            )
+            rates[workers] = runs / (time.perf_counter() - start) * 60.0
+        yield f"  {workers} worker process{'es' if workers > 1 else ''}: {rates[workers]:.1f} runs/min"
+    if cores > 1:
+        yield f"  speed-up on {cores} cores: {rates[cores] / rates[1]:.2f}x (target >= 1.7x on 2)"

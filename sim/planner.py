@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cvxpy as cp
 import numpy as np
@@ -43,6 +44,9 @@ import scipy.sparse as sp
 from sim.obstacles import Obstacle, clearance
 from sim.reference import Reference, rotation
 from sim.robot import rk4_integrate
+
+if TYPE_CHECKING:  # scenario imports avoidance, which imports this module
+    from sim.scenario import Scenario
 
 PLAN_SUBSTEPS = 10
 """RK4 substeps per period of the nominal rollout (and of its dense check)."""
@@ -82,6 +86,27 @@ class PlanRequest:
     """Nominal [beta1, beta2]."""
     u_max: np.ndarray
     time_limit: float = 5.0
+
+
+def request_for(
+    scenario: Scenario, t0: float, steps: int, obstacles: tuple[Obstacle, ...] | None = None
+) -> PlanRequest:
+    """Problem 3 for a scenario's team, from its original reference's state at t0."""
+    return PlanRequest(
+        t0=t0,
+        period=scenario.period,
+        steps=steps,
+        start=scenario.reference.state(np.array([t0]))[0],
+        base=scenario.reference,
+        places=scenario.formation.places,
+        rotate=scenario.formation.rotate_with_heading,
+        radii=scenario.radii,
+        margin=scenario.planner.safety_margin,
+        obstacles=scenario.obstacles if obstacles is None else tuple(obstacles),
+        beta=scenario.params.beta_nominal,
+        u_max=scenario.params.u_max_array,
+        time_limit=scenario.planner.time_limit,
+    )
 
 
 @dataclass(frozen=True)

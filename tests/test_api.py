@@ -12,13 +12,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.app import create_app
+from server.local import free_port
 from server.settings import Settings
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import pytest
 
 from sim.log import log_arrays, metrics
 from sim.obstacles import Obstacle
-from sim.planner import PlanRequest, place_points, replan
+from sim.planner import place_points, replan, request_for
 from sim.robot import rk4_integrate
 from sim.simulation import Simulation
 from tests.geometry import disc_outside
@@ -57,23 +57,6 @@ def random_polygon(rng, centre, size):
     return pts[hull.vertices]
 
 
-def request_for(sc, t0, obstacles, steps=44):
-    return PlanRequest(
-        t0=t0,
-        period=sc.period,
-        steps=steps,
-        start=sc.reference.state(np.array([t0]))[0],
-        base=sc.reference,
-        places=sc.formation.places,
-        rotate=False,
-        radii=sc.radii,
-        margin=0.2,
-        obstacles=tuple(obstacles),
-        beta=sc.params.beta_nominal,
-        u_max=sc.params.u_max_array,
-    )
-
-
 def check_plan(sc, req, plan):
     """Every returned plan: within limits, what the nominal model does, clear densely."""
     assert np.all(np.abs(plan.inputs) <= sc.params.u_max_array + 1e-12)
@@ -95,7 +78,7 @@ def test_planner_on_random_obstacles(example1):
         centre = np.array([rng.uniform(-4, 4), rng.uniform(-2.5, 2.5)])
         velocity = rng.uniform(-0.15, 0.15, 2) if rng.random() < 0.4 else np.zeros(2)
         obstacle = Obstacle.from_vertices(random_polygon(rng, centre, rng.uniform(0.4, 1.5)), velocity)
-        req = request_for(example1, 36.0, [obstacle])
+        req = request_for(example1, 36.0, 44, (obstacle,))
         plan = replan(req)
         statuses.append(plan.status)
         assert isinstance(plan.status, str) and plan.status
