@@ -30,7 +30,6 @@ from sim.simulation import Simulation
 T = TypeVar("T")
 HISTORY = 240
 """Samples kept for the live plots (120 s at T = 0.5 s)."""
-MAX_SPEED = 100.0
 
 
 @dataclass(frozen=True)
@@ -88,7 +87,7 @@ class SimulationLoop:
         self.running = autoplay
         self.error: str | None = None
         self._wall_stepping = 0.0
-        self._load(scenario, keep_weights=False)
+        self._load(scenario)
 
     # -- lifecycle -------------------------------------------------------------------
     def start(self) -> None:
@@ -154,7 +153,7 @@ class SimulationLoop:
 
     def load_scenario(self, scenario: Scenario) -> Snapshot:
         self.sim.close()
-        self._load(scenario, keep_weights=False)
+        self._load(scenario)
         return self._snapshot
 
     def add_obstacle(self, obstacle: Obstacle) -> str:
@@ -176,7 +175,7 @@ class SimulationLoop:
         return log_arrays(self.sim), summary(self.sim, self._wall_stepping)
 
     # -- internals ---------------------------------------------------------------------
-    def _load(self, scenario: Scenario, keep_weights: bool) -> None:
+    def _load(self, scenario: Scenario) -> None:
         self.scenario = scenario
         self.scenario_version = next(self._scenario_versions)
         self._obstacle_ids = itertools.count(1)

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from sim.sdp import worst_disturbance
 from sim.simulation import Simulation
 
 
@@ -84,7 +85,7 @@ def certificate_arrays(sim: Simulation) -> dict[str, np.ndarray]:
     Per step and robot: Z, Y, alpha1, alpha2, u (the shifted input u~ the SDP chose),
     Ae (= A(theta) e~), vertices (the A_n used, NaN-padded to the most used; n_vertices
     says how many), Hbar, status, lo and hi (the bounds on u). Per step: gamma, r, q3 and
-    Q (the scalar q_i of Q_i = q_i I5). Constants: B1, B2.
+    Q (the scalar q_i of Q_i = q_i I5). Constants: B1, B2. Also P, K and w* (29) implied.
     """
     recs = sim.records
     ctl = sim.controller
@@ -113,6 +114,19 @@ def certificate_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "status": per(lambda res, d: res.status),
         "lo": per(lambda res, d: d.lo),
         "hi": per(lambda res, d: d.hi),
+        # What the solution implies (NaN where the solve failed): P = alpha2 Z^-1, K = Y Z^-1
+        # and the worst-case disturbance w* of (29).
+        "P": np.array([[res.p if res.ok else np.full((5, 5), np.nan) for res in r.decision.results] for r in recs]),
+        "K": np.array([[res.k if res.ok else np.full((2, 5), np.nan) for res in r.decision.results] for r in recs]),
+        "w_star": np.array(
+            [
+                [
+                    worst_disturbance(res.p, ctl.b1, d.ae + ctl.b2 @ res.u, r.weights) if res.ok else np.full(2, np.nan)
+                    for res, d in zip(r.decision.results, r.decision.inputs, strict=True)
+                ]
+                for r in recs
+            ]
+        ),
         "B1": ctl.b1,
         "B2": ctl.b2,
         "Q": np.array([sim.scenario.formation.q_scalar(r.weights.q1, r.weights.q2) for r in recs]),

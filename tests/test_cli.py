@@ -108,6 +108,15 @@ def test_certificates_pass_an_independent_check(run_dir):
             )
             worst = min(worst, min(eigs.values()))
     assert worst > -1e-6
+    # P, K and w* as (29) gives them from the solution.
+    k, i = 3, 1
+    p = c["alpha2"][k, i] * np.linalg.inv(c["Z"][k, i])
+    np.testing.assert_allclose(c["P"][k, i], p, rtol=1e-9)
+    np.testing.assert_allclose(c["K"][k, i], c["Y"][k, i] @ np.linalg.inv(c["Z"][k, i]), rtol=1e-9, atol=1e-12)
+    g2 = c["gamma"][k] ** -2
+    x = c["Ae"][k, i] + c["B2"] @ c["u"][k, i]
+    w = g2 * np.linalg.solve(c["r"][k] * np.eye(2) - g2 * c["B1"].T @ p @ c["B1"], c["B1"].T @ p @ x)
+    np.testing.assert_allclose(c["w_star"][k, i], w, rtol=1e-9, atol=1e-12)
     log = np.load(run_dir / "log.npz")
     # The torque applied is the place's feedforward plus the SDP's u (within the limits).
     np.testing.assert_allclose(log["u_tilde"], c["u"])
