@@ -194,7 +194,11 @@ class SimulationLoop:
     def _apply_obstacles(self) -> None:
         self.sim.set_obstacles(list(self.obstacles.values()))
         # Check the way at once, not at the next sample: a plan shows as soon as it is made.
-        self.sim.avoidance.update(self.sim.t, self.sim.obstacles)
+        try:
+            self.sim.avoidance.update(self.sim.t, self.sim.obstacles)
+        except Exception as exc:  # the next step tries again; say why meanwhile
+            self.error = f"replanning failed at t = {self.sim.t:.2f} s: {exc!r}"
+            traceback.print_exc()
         self._publish()
 
     def _step(self) -> None:

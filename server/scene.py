@@ -268,8 +268,11 @@ class SceneView:
             if np.linalg.norm(delta) > 1e-3:
                 for client in self.server.get_clients().values():
                     cam = client.camera
-                    cam.position = tuple(np.asarray(cam.position) + delta)
-                    cam.look_at = tuple(np.asarray(cam.look_at) + delta)
+                    try:
+                        cam.position = tuple(np.asarray(cam.position) + delta)
+                        cam.look_at = tuple(np.asarray(cam.look_at) + delta)
+                    except AssertionError:  # this client has not reported its camera yet
+                        continue
         self._followed = centre
 
     def _sync_obstacles(self, snap: Snapshot, t: float) -> None:

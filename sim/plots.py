@@ -68,7 +68,7 @@ def write_plots(
         ax.legend(loc="upper left", fontsize=8)
         fig.tight_layout()
         path = out / name
-        fig.savefig(path, dpi=120)
+        fig.savefig(path, dpi=120, bbox_inches="tight")
         plt.close(fig)
         written.append(path)
 

@@ -119,15 +119,15 @@ class RobotSdp:
         n, m = b2.shape
         w = b1.shape[1]
         bbt = b1 @ b1.T
-        self.hbar = cp.Parameter(nonneg=True)
+        # Few Parameters, since cvxpy checks each value on assignment: the vertices stacked
+        # in one, and the scalars [Hbar, sqrt(q3), sqrt(q_i), r, 1/gamma, 1/(gamma^2 r)] in one.
         self.ae = cp.Parameter(n)
-        self.vertices = [cp.Parameter((n, n)) for _ in range(n_vertices)]
+        self.stacked_vertices = cp.Parameter((n * n_vertices, n))
         self.lo, self.hi = cp.Parameter(m), cp.Parameter(m)
-        self.sqrt_q3 = cp.Parameter(nonneg=True)
-        self.sqrt_qi = cp.Parameter(nonneg=True)
-        self.r = cp.Parameter(nonneg=True)
-        self.g_inv = cp.Parameter(nonneg=True)
-        self.w_scale = cp.Parameter(nonneg=True)  # gamma^-2 r^-1
+        self.scalars = cp.Parameter(6, nonneg=True)
+        self.hbar, self.sqrt_q3, self.sqrt_qi = self.scalars[0], self.scalars[1], self.scalars[2]
+        self.r, self.g_inv, self.w_scale = self.scalars[3], self.scalars[4], self.scalars[5]
+        self.vertices = [self.stacked_vertices[n * k : n * (k + 1), :] for k in range(n_vertices)]
 
         self.alpha1, self.alpha2 = cp.Variable(), cp.Variable()
         self.u = cp.Variable(m)
@@ -172,19 +172,15 @@ class RobotSdp:
         if data.vertices.shape[0] != self.n_vertices:
             raise ValueError(f"built for {self.n_vertices} vertices, got {data.vertices.shape[0]}")
         scale = max(float(np.linalg.norm(data.ae)), np.sqrt(max(data.hbar, 0.0)), SCALE_FLOOR)
-        self.hbar.value = max(float(data.hbar), 0.0) / scale**2
         self.ae.value = data.ae / scale
-        for param, a_n in zip(self.vertices, data.vertices, strict=True):
-            param.value = a_n
+        self.stacked_vertices.value = data.vertices.reshape(-1, data.vertices.shape[-1])
         # Far-away bounds are capped: a normalised |u| of BOUND_CAP means a gain |K| of that
         # order, orders of magnitude above any solution seen, and huge bounds hurt accuracy.
         self.lo.value = np.maximum(data.lo / scale, -BOUND_CAP)
         self.hi.value = np.minimum(data.hi / scale, BOUND_CAP)
-        self.sqrt_q3.value = np.sqrt(weights.q3)
-        self.sqrt_qi.value = np.sqrt(q_i)
-        self.r.value = weights.r
-        self.g_inv.value = 1.0 / weights.gamma
-        self.w_scale.value = 1.0 / (weights.gamma**2 * weights.r)
+        self.scalars.value = np.array([
+            max(float(data.hbar), 0.0) / scale**2, np.sqrt(weights.q3), np.sqrt(q_i), weights.r,
+            1.0 / weights.gamma, 1.0 / (weights.gamma**2 * weights.r)])
         start = time.perf_counter()
         try:
             self.problem.solve(solver=cp.CLARABEL, **SOLVER_OPTS)
