@@ -22,6 +22,7 @@ from pathlib import Path
 
 import cvxpy as cp
 import numpy as np
+from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
 
 from sim.controller import ControllerSettings
 from sim.formation import Formation
@@ -75,19 +76,47 @@ def run_bench(quick: bool = False) -> Iterator[str]:
     rtf, sim = _loop(ex1, duration)
     results = [res for r in sim.records for res in r.decision.results]
     total = np.array([r.solve_time for r in results]) * 1e3
-    solver = np.array([r.solver_time for r in results]) * 1e3
-    overhead = (total - solver) / solver
     n_vertices = sorted({d.vertices.shape[0] for r in sim.records for d in r.decision.inputs})
     yield (
-        f"  per-robot SDP ({len(results)} solves, vertices {n_vertices}): median {np.median(total):.1f} ms, "
-        f"p95 {np.percentile(total, 95):.1f} ms"
-    )
-    yield (
-        f"  Clarabel's own time: median {np.median(solver):.1f} ms; its share {np.median(solver / total):.0%}; "
-        f"overhead outside the solver: median {np.median(overhead):.1%} of the solver's time "
-        f"(target <= 15%)"
+        f"  per-robot SDP in the loop ({len(results)} solves, 2 threads, vertices {n_vertices}): "
+        f"median {np.median(total):.1f} ms, p95 {np.percentile(total, 95):.1f} ms"
     )
     yield f"  real-time factor with 2 threads: {rtf:.1f}x (target >= 10x)"
+    # The same solves again on one thread, timing the solver call itself apart from cvxpy.
+    q_i = ex1.formation.q_scalar(ex1.weights.q1, ex1.weights.q2)
+    sdps: dict[int, RobotSdp] = {}
+    inside: list[float] = []
+    original = CLARABEL.solve_via_data
+
+    def timed(self, *args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return original(self, *args, **kwargs)
+        finally:
+            inside.append(time.perf_counter() - start)
+
+    CLARABEL.solve_via_data = timed
+    whole, own = [], []
+    try:
+        for d in [d for r in sim.records for d in r.decision.inputs]:
+            sdp = sdps.setdefault(
+                d.vertices.shape[0], RobotSdp(sim.controller.b1, sim.controller.b2, d.vertices.shape[0])
+            )
+            res = sdp.solve(d, ex1.weights, q_i)
+            whole.append(res.solve_time)
+            own.append(res.solver_time)
+    finally:
+        CLARABEL.solve_via_data = original
+    whole_a, call_a, own_a = np.array(whole), np.array(inside), np.array(own)
+    yield (
+        f"  one thread: per solve median {np.median(whole_a) * 1e3:.1f} ms; the Clarabel call (set-up and "
+        f"solve) {np.median(call_a) * 1e3:.1f} ms, of which its reported solve {np.median(own_a) * 1e3:.1f} ms"
+    )
+    yield (
+        f"  overhead outside the solver call (cvxpy: parameters in, solution out): median "
+        f"{np.median((whole_a - call_a) / call_a):.1%} of the solver's time (target <= 15%); counting "
+        f"Clarabel's set-up as overhead too: {np.median((whole_a - own_a) / own_a):.1%}"
+    )
 
     # The same SDPs with cvxpy's default solver (SCS for SDPs).
     inputs = [
@@ -105,7 +134,7 @@ def run_bench(quick: bool = False) -> Iterator[str]:
         default_times.append(time.perf_counter() - start)
         statuses.append(sdp.problem.status)
         default_name = sdp.problem.solver_stats.solver_name
-    clarabel_ms = np.median(total)
+    clarabel_ms = np.median(whole_a) * 1e3
     default_ms = np.median(default_times) * 1e3
     yield (
         f"  same SDP with cvxpy's default solver ({default_name}): median {default_ms:.1f} ms "
