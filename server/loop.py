@@ -149,6 +149,7 @@ class SimulationLoop:
         self.sim.close()
         self._new_simulation(scenario)
         self.obstacles = obstacles
+        self.scenario_version = next(self._scenario_versions)  # the scene starts afresh: no old trails
         return self._publish()
 
     def load_scenario(self, scenario: Scenario) -> Snapshot:

@@ -84,11 +84,7 @@ def test_scene_slider_and_drag(live, browser):
     page.goto(scene_url + "/")
     page.wait_for_selector("canvas", timeout=30000)
     client = wait_for(lambda: next(iter(scene.server.get_clients().values()), None), 30, "the scene's client")
-    wait_for(
-        lambda: client.camera.update_timestamp > 0 if hasattr(client.camera, "update_timestamp") else True,
-        10,
-        "the camera",
-    )
+    wait_for(lambda: client.camera.update_timestamp > 0, 10, "the client to report its camera")
     scene.follow.value = False
     client.camera.position = (-50.0, -7.0, 14.0)
     client.camera.look_at = (-50.0, 0.0, 0.0)
