@@ -83,8 +83,8 @@ def run_web_bench(quick: bool = False) -> Iterator[str]:
             latencies, replans = [], []
             for n in range(2 if quick else 5):
                 time.sleep(1.5)
-                lead = loop.snapshot.state[0]
-                centre = lead[:2] + np.array([8.0, 0.2 * (-1) ** n])  # let go right in the way
+                # Let go on the reference the team follows, 8 s ahead (reference_path spans -10..30 s).
+                centre = loop.snapshot.reference_path[int((10.0 + 8.0) / 0.25)] + np.array([0.0, 0.2 * (-1) ** n])
                 box = Obstacle.from_vertices(centre + np.array([[-0.6, -0.6], [0.6, -0.6], [0.6, 0.6], [-0.6, 0.6]]))
                 made = loop.snapshot.plans_made
                 let_go = time.monotonic()

@@ -45,7 +45,10 @@ BOUND_CAP = 1e4
 SCALE_FLOOR = 1e-6
 """Errors below this (m, rad, ...) are solved at this scale: 1e-9 made Clarabel fail."""
 OK_STATUSES = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
-SOLVER_OPTS: dict = {}
+SOLVER_OPTS: dict = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6, "tol_feas": 1e-7}
+"""Clarabel's tolerances on the normalised problem: the LMIs are kept to 1e-7 (what the
+certificates are checked against); the optimality gap to 1e-6, which saves ~10% of the
+iterations at no visible cost in u."""
 
 
 @dataclass(frozen=True)

@@ -53,7 +53,9 @@ COLUMNS = [
 def _local(jobs: list[tuple[str, int, int, float | None]], workers: int) -> Iterator[dict[str, Any]]:
     # Spawned workers: no threads or solver state inherited from this process.
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    from sim.cli import quiet_solvers
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=quiet_solvers) as pool:
         futures = [pool.submit(run_outcome, *job) for job in jobs]
         for fut in as_completed(futures):
             yield fut.result()
