@@ -181,9 +181,16 @@ class RobotSdp:
         # order, orders of magnitude above any solution seen, and huge bounds hurt accuracy.
         self.lo.value = np.maximum(data.lo / scale, -BOUND_CAP)
         self.hi.value = np.minimum(data.hi / scale, BOUND_CAP)
-        self.scalars.value = np.array([
-            max(float(data.hbar), 0.0) / scale**2, np.sqrt(weights.q3), np.sqrt(q_i), weights.r,
-            1.0 / weights.gamma, 1.0 / (weights.gamma**2 * weights.r)])
+        self.scalars.value = np.array(
+            [
+                max(float(data.hbar), 0.0) / scale**2,
+                np.sqrt(weights.q3),
+                np.sqrt(q_i),
+                weights.r,
+                1.0 / weights.gamma,
+                1.0 / (weights.gamma**2 * weights.r),
+            ]
+        )
         start = time.perf_counter()
         try:
             self.problem.solve(solver=cp.CLARABEL, **SOLVER_OPTS)
