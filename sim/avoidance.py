@@ -48,7 +48,7 @@ class AvoidanceSettings:
     time_limit: float = 5.0
     """s allowed for one regeneration."""
     retry_period: float = 2.0
-    """s between attempts while in a fallback."""
+    """s between attempts while stopped (while still moving on a last plan: every sample)."""
 
 
 @dataclass(frozen=True)
@@ -255,8 +255,10 @@ class Avoidance:
             action = "still stopped"
             self._next_attempt = t + s.retry_period
         elif hits.min() - t > self._stopping_time(start) + 2.0 * self.period:
-            action = "kept last plan"  # the conflict is further than the team needs to stop
-            self._next_attempt = t + s.retry_period
+            # The conflict is further ahead than the team needs to stop: keep going, and try
+            # again at the next sample (the situation changes as the team comes nearer).
+            action = "kept last plan"
+            self._next_attempt = t + self.period
         else:
             self._stop(start, t)
             self._stopped_since = t
