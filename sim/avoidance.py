@@ -217,11 +217,11 @@ class Avoidance:
         start = self.current.state(np.array([t]))[0]
         delay = self._resume_delay(t, start) if stopped else self.delay
         base = Delayed(self.original, delay) if delay else self.original
-        # The conflict episode on the original reference, and the time to get back up to
-        # speed after a stop, decide M.
-        span = s.max_steps * self.period
-        base_hits = self._conflicts(base, obstacles, t, span)
-        last = first_episode_end(base_hits, 2.0 * s.rejoin_time) if len(base_hits) else t
+        # The first run of conflicts, on the reference followed or on the original one (the
+        # plan ends on it), and the time to get back up to speed after a stop, decide M.
+        base_hits = self._conflicts(base, obstacles, t, s.max_steps * self.period)
+        all_hits = np.concatenate([hits, base_hits])
+        last = first_episode_end(all_hits, 2.0 * s.rejoin_time) if len(all_hits) else t
         last = max(last, t + 2.0 * self._stopping_time(base.state(np.array([t]))[0]))
         steps = int(np.clip(np.ceil((last - t + s.rejoin_time) / self.period), s.min_steps, s.max_steps))
         plan = None
