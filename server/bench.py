@@ -4,16 +4,14 @@ after an obstacle is let go in the team's way the new plan shows."""
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 import numpy as np
-import uvicorn
 
 from server.app import create_app
-from server.local import CHROMIUM, CHROMIUM_FLAGS, free_port
+from server.local import CHROMIUM, CHROMIUM_FLAGS, free_port, serving
 from server.settings import Settings
 from sim.bench import team_scenario
 from sim.obstacles import Obstacle
@@ -30,16 +28,8 @@ FRAME_RATE_JS = """() => new Promise(done => {
 def _served(scenario: Scenario | None):
     http, viser_port = free_port(), free_port()
     app = create_app(Settings(port=http, viser_port=viser_port, autoplay=True, speed=1.0), scenario)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started:
-        time.sleep(0.05)
-    try:
+    with serving(app, http):
         yield app, f"http://127.0.0.1:{viser_port}/"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=30)
 
 
 def _open(browser, url: str, app) -> object:

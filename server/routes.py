@@ -161,7 +161,7 @@ def move_obstacle(oid: str, body: ObstacleMove, loop: LoopDep) -> ObstaclePublic
         if body.delta is not None:
             delta = np.asarray(body.delta, float)
         else:
-            delta = np.asarray(body.position, float) - ob.polygon(loop.sim.t).mean(axis=0)
+            delta = np.asarray(body.position, float) - ob.centre(loop.sim.t)
         return ObstaclePublic.of(oid, loop.move_obstacle(oid, delta), loop.sim.t)
 
     return loop.call(move)

@@ -19,7 +19,7 @@ import viser.uplot as uplot
 
 from server.loop import SimulationLoop, Snapshot
 from server.settings import Settings
-from sim.obstacles import FAR, Obstacle, clip_polygon
+from sim.obstacles import Obstacle
 from sim.scenario import ScenarioError, load_scenario
 
 COLOURS = np.array(
@@ -39,8 +39,6 @@ COLOURS = np.array(
 BODY = np.array([[0.4, 0.0], [0.1, 0.25], [-0.3, 0.25], [-0.3, -0.25], [0.1, -0.25]])
 """The robots' outline (m), pointing along +x; scaled to each robot's radius / 0.3."""
 TRAIL = 600
-DISPLAY_HALF_WIDTH = 30.0
-"""Unbounded obstacles are drawn clipped to a box of this half-width (m)."""
 WEIGHT_RANGES = {"q1": (0.05, 20.0), "q2": (0.05, 20.0), "q3": (0.05, 20.0), "r": (0.05, 20.0), "gamma": (0.05, 5.0)}
 
 
@@ -72,19 +70,6 @@ def polyline(points: np.ndarray, z: float = 0.03) -> np.ndarray:
         points = np.zeros((2, 2)) if len(points) == 0 else np.repeat(points[:1], 2, axis=0)
     p3 = np.c_[points, np.full(len(points), z)]
     return np.stack([p3[:-1], p3[1:]], axis=1)
-
-
-def display_polygon(ob: Obstacle, t: float) -> np.ndarray:
-    """The obstacle at t; an unbounded one clipped to a box around its finite corners."""
-    poly = ob.polygon(t)
-    inner = poly[np.all(np.abs(poly - ob.velocity * t) < 0.5 * FAR, axis=1)]
-    if len(inner) == len(poly):
-        return poly
-    centre = inner.mean(axis=0) if len(inner) else ob.velocity * t
-    box = Obstacle.from_vertices(centre + DISPLAY_HALF_WIDTH * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]))
-    for a, r in zip(box.normals, box.offsets, strict=True):
-        poly = clip_polygon(poly, a, r)
-    return poly
 
 
 class SceneView:
@@ -285,7 +270,7 @@ class SceneView:
             if node is None or node[1] is not ob:
                 if node is not None:
                     node[0].remove()
-                poly = display_polygon(ob, t)
+                poly = ob.finite_polygon(t)
                 centre = poly.mean(axis=0)
                 control = scene.add_transform_controls(
                     f"/obstacles/{oid}",
@@ -311,7 +296,7 @@ class SceneView:
                 self._attach_drag(oid, control)
             control, ob = self._obstacle_nodes[oid]
             if np.any(ob.velocity) and oid not in self._dragging:
-                centre = display_polygon(ob, t).mean(axis=0)
+                centre = ob.centre(t)
                 control.position = (float(centre[0]), float(centre[1]), 0.0)
         ids = list(snap.obstacles) or ["-"]
         if tuple(self.obstacle_choice.options) != tuple(ids):
@@ -323,7 +308,7 @@ class SceneView:
         def move_to(position: np.ndarray) -> None:
             def apply() -> None:
                 if oid in loop.obstacles:
-                    now = display_polygon(loop.obstacles[oid], loop.sim.t).mean(axis=0)
+                    now = loop.obstacles[oid].centre(loop.sim.t)
                     loop.move_obstacle(oid, position - now)
 
             loop.submit(apply)

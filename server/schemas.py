@@ -118,14 +118,14 @@ class ObstaclePublic(BaseModel):
 
     @staticmethod
     def of(oid: str, ob: Obstacle, now: float) -> ObstaclePublic:
-        poly = ob.polygon(now)
+        poly = ob.finite_polygon(now)
         return ObstaclePublic(
             id=oid,
             normals=[tuple(n) for n in ob.normals.tolist()],
             offsets=ob.offsets.tolist(),
             velocity=tuple(ob.velocity.tolist()),
             vertices_now=[tuple(p) for p in poly.tolist()],
-            centre_now=tuple(poly.mean(axis=0).tolist()),
+            centre_now=tuple(ob.centre(now).tolist()),
         )
 
 

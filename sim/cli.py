@@ -52,7 +52,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     with Simulation(scenario) as sim:
         sim.run(args.duration)
         wall = time.perf_counter() - start
-        np.savez_compressed(out / "log.npz", **log_arrays(sim))
+        log = log_arrays(sim)
+        np.savez_compressed(out / "log.npz", **log)
         info = summary(sim, wall)
         (out / "summary.json").write_text(json.dumps(info, indent=2))
         written = [out / "log.npz", out / "summary.json"]
@@ -62,9 +63,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.plots:
             from sim.plots import write_plots
 
-            written += write_plots(
-                log_arrays(sim), sim.obstacles, scenario.formation.edges, scenario.params.u_max_array, out
-            )
+            written += write_plots(log, sim.obstacles, scenario.formation.edges, scenario.params.u_max_array, out)
     m = info["metrics"]
     print(
         f"{scenario.name}: {m['simulated_seconds']:.1f} s simulated in {wall:.1f} s "

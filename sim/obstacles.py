@@ -81,6 +81,23 @@ class Obstacle:
                 break
         return poly
 
+    def finite_polygon(self, t: float, half_width: float = 30.0) -> np.ndarray:
+        """O(t) as drawn and dragged: an unbounded obstacle clipped to a box of this half-width
+        around its finite corners (a bounded one is returned whole)."""
+        poly = self.polygon(t)
+        inner = poly[np.all(np.abs(poly - self.velocity * t) < 0.5 * FAR, axis=1)]
+        if len(inner) == len(poly):
+            return poly
+        centre = inner.mean(axis=0) if len(inner) else self.velocity * t
+        normals = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+        for a in normals:
+            poly = clip_polygon(poly, a, float(a @ centre) + half_width)
+        return poly
+
+    def centre(self, t: float) -> np.ndarray:
+        """The mean of `finite_polygon`'s corners: where the obstacle is, for people."""
+        return self.finite_polygon(t).mean(axis=0)
+
     def signed_distance(self, points: np.ndarray, t: float) -> np.ndarray:
         """Distance from points (..., 2) to O(t): positive outside, negative inside."""
         pts = np.asarray(points, float)

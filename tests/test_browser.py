@@ -5,18 +5,16 @@ A screenshot is saved in test-artifacts/."""
 
 import os
 import shutil
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-import uvicorn
 import viser.transforms as tf
 from PIL import Image
 
 from server.app import create_app
-from server.local import CHROMIUM, CHROMIUM_FLAGS, free_port
+from server.local import CHROMIUM, CHROMIUM_FLAGS, free_port, serving
 from server.settings import Settings
 from sim.obstacles import Obstacle
 
@@ -40,13 +38,8 @@ def wait_for(predicate, timeout: float, what: str):
 def live():
     http_port, viser_port = free_port(), free_port()
     app = create_app(Settings(port=http_port, viser_port=viser_port, autoplay=False))
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http_port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    wait_for(lambda: server.started, 30, "the server to start")
-    yield app, f"http://127.0.0.1:{http_port}", f"http://127.0.0.1:{viser_port}"
-    server.should_exit = True
-    thread.join(timeout=30)
+    with serving(app, http_port):
+        yield app, f"http://127.0.0.1:{http_port}", f"http://127.0.0.1:{viser_port}"
 
 
 @pytest.fixture(scope="module")

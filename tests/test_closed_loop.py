@@ -8,16 +8,11 @@ import numpy as np
 import pytest
 
 from sim.formation import Formation
-from sim.log import formation_error, log_arrays, metrics
+from sim.log import formation_error
 from sim.reference import Circle, WaypointPath
 from sim.simulation import Simulation
 from sim.theorem import check_theorem
-
-
-def run(scenario, duration):
-    with Simulation(scenario) as sim:
-        sim.run(duration)
-        return sim, metrics(sim, 1.0), log_arrays(sim)
+from tests.conftest import run
 
 
 def assert_within_limits(scenario, log):

@@ -6,18 +6,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim.log import log_arrays, metrics
+from sim.log import log_arrays
 from sim.obstacles import Obstacle
 from sim.planner import place_points, replan, request_for
 from sim.robot import rk4_integrate
 from sim.simulation import Simulation
+from tests.conftest import run
 from tests.geometry import disc_outside
-
-
-def run(scenario, duration=None):
-    with Simulation(scenario) as sim:
-        sim.run(duration)
-        return sim, metrics(sim, 1.0), log_arrays(sim)
 
 
 def assert_no_collision(scenario, obstacles, log):

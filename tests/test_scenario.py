@@ -120,3 +120,11 @@ def test_command_line_reports_bad_files_without_traceback(tmp_path: Path):
             [sys.executable, "-m", "sim", "run", str(bad), "--out", str(tmp_path / "o")], capture_output=True, text=True
         ).stderr
     )
+
+
+def test_where_an_obstacle_is_for_people(example1):
+    # The unbounded strip (44) is drawn and dragged as its finite part: 30 m up from y = 0.
+    strip = example1.obstacles[0]
+    np.testing.assert_allclose(strip.centre(0.0), [-0.25, 15.0], atol=1e-9)
+    box = Obstacle.from_vertices(np.array([[2, 1], [4, 1], [4, 2], [2, 2]], float), velocity=np.array([1.0, 0]))
+    np.testing.assert_allclose(box.centre(3.0), [6.0, 1.5])
