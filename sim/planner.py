@@ -591,3 +591,10 @@ class PlannedReference:
         inside, k, _ = self._split(t)
         out[inside] = self.plan.inputs[k] * self.plan.beta
         return out
+
+    def rate_derivatives(self, t: np.ndarray) -> np.ndarray:
+        """Zero inside the plan: its inputs are constant over each period."""
+        t = np.atleast_1d(np.asarray(t, float))
+        out = np.array(self.base.rate_derivatives(t), dtype=float)
+        out[self._split(t)[0]] = 0.0
+        return out

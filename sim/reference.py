@@ -1,10 +1,13 @@
 """Reference trajectories xi_d(t) = [x_d, y_d, phi_d, v_d, omega_d] and their rates.
 
-A reference gives the state and the rates [v_d', omega_d'] at any times; the nominal
-feedforward torque is u_d = [v_d' / beta1, omega_d' / beta2] (SPEC 2). The team follows
-one reference (the leader's); each robot's own desired state is its formation place,
-`place_states`. Any object with `state` and `rates` can be swapped in at run time: the
-trajectory planner does so with its regenerated references.
+A reference gives the state, the rates [v_d', omega_d'] and their derivatives
+[v_d'', omega_d''] at any times; the nominal feedforward torque is
+u_d = [v_d' / beta1, omega_d' / beta2] (SPEC 2). The team follows one reference (the
+leader's); each robot's own desired state is its formation place, `place_states`, computed
+from the reference's state and derivatives at the same instant (never by differences
+across time, which straddle the junctions of a regenerated reference). Any object with
+these three methods can be swapped in at run time: the trajectory planner does so with
+its regenerated references.
 """
 
 from __future__ import annotations
@@ -25,25 +28,40 @@ class Reference(Protocol):
         """[v_d', omega_d'] at times t (...,) -> (..., 2)."""
         ...
 
+    def rate_derivatives(self, t: np.ndarray) -> np.ndarray:
+        """[v_d'', omega_d''] at times t (...,) -> (..., 2)."""
+        ...
 
-def flat_state(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+
+def flat_state(
+    p1: np.ndarray, p2: np.ndarray, p3: np.ndarray, heading: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """State [phi, v, omega] and rates [v', omega'] of a unicycle from its path derivatives.
 
     p1, p2, p3: velocity, acceleration and jerk of the position, (..., 2). The model (1)
     is differentially flat in (x, y): phi = atan2(y', x'), v = |p'|,
     omega = (p' x p'') / v^2, v' = (p' . p'') / v, and omega' from differentiating omega.
+    With `heading` (...,) given, a point moving backwards relative to it (p' . e(heading)
+    < 0) gets the opposite heading and a negative speed, so that a formation place on the
+    inside of a tight turn reverses instead of spinning round; at rest it takes `heading`.
     """
     v2 = np.sum(p1**2, axis=-1)
-    v = np.sqrt(v2)
+    safe_v2 = np.maximum(v2, 1e-12)
+    speed = np.sqrt(v2)
+    phi = np.arctan2(p1[..., 1], p1[..., 0])
+    sign = np.ones_like(speed)
+    if heading is not None:
+        heading = np.broadcast_to(heading, speed.shape)
+        sign = np.where(p1[..., 0] * np.cos(heading) + p1[..., 1] * np.sin(heading) < 0.0, -1.0, 1.0)
+        phi = np.where(speed < 1e-6, heading, np.where(sign < 0, phi + np.pi, phi))
+        phi = heading + (phi - heading + np.pi) % (2 * np.pi) - np.pi
     cross12 = p1[..., 0] * p2[..., 1] - p1[..., 1] * p2[..., 0]
     cross13 = p1[..., 0] * p3[..., 1] - p1[..., 1] * p3[..., 0]
     dot12 = np.sum(p1 * p2, axis=-1)
-    safe_v2 = np.maximum(v2, 1e-12)
-    phi = np.arctan2(p1[..., 1], p1[..., 0])
     omega = cross12 / safe_v2
-    v_dot = dot12 / np.sqrt(safe_v2)
+    v_dot = sign * dot12 / np.sqrt(safe_v2)
     omega_dot = cross13 / safe_v2 - 2.0 * cross12 * dot12 / safe_v2**2
-    return np.stack([phi, v, omega], axis=-1), np.stack([v_dot, omega_dot], axis=-1)
+    return np.stack([phi, sign * speed, omega], axis=-1), np.stack([v_dot, omega_dot], axis=-1)
 
 
 @dataclass(frozen=True)
@@ -70,6 +88,9 @@ class StraightLine:
         )
 
     def rates(self, t: np.ndarray) -> np.ndarray:
+        return np.zeros((*np.shape(t), 2))
+
+    def rate_derivatives(self, t: np.ndarray) -> np.ndarray:
         return np.zeros((*np.shape(t), 2))
 
 
@@ -101,6 +122,9 @@ class Circle:
         )
 
     def rates(self, t: np.ndarray) -> np.ndarray:
+        return np.zeros((*np.shape(t), 2))
+
+    def rate_derivatives(self, t: np.ndarray) -> np.ndarray:
         return np.zeros((*np.shape(t), 2))
 
 
@@ -144,6 +168,20 @@ class WaypointPath:
         _, p1, p2, p3 = self._derivatives(np.asarray(t, float))
         return flat_state(p1, p2, p3)[1]
 
+    def rate_derivatives(self, t: np.ndarray) -> np.ndarray:
+        """[v'', omega''] by differentiating flat_state's v' and omega' once more, with the
+        fourth derivative of the cubic pieces zero (exact inside each piece)."""
+        _, p1, p2, p3 = self._derivatives(np.asarray(t, float))
+        v2 = np.maximum(np.sum(p1**2, axis=-1), 1e-12)
+        v = np.sqrt(v2)
+        dot12, dot22_13 = np.sum(p1 * p2, -1), np.sum(p2 * p2, -1) + np.sum(p1 * p3, -1)
+        c12 = p1[..., 0] * p2[..., 1] - p1[..., 1] * p2[..., 0]
+        c13 = p1[..., 0] * p3[..., 1] - p1[..., 1] * p3[..., 0]
+        c23 = p2[..., 0] * p3[..., 1] - p2[..., 1] * p3[..., 0]
+        v_dd = dot22_13 / v - dot12**2 / v**3
+        w_dd = c23 / v2 - 4.0 * c13 * dot12 / v2**2 - 2.0 * c12 * dot22_13 / v2**2 + 8.0 * c12 * dot12**2 / v2**3
+        return np.stack([v_dd, w_dd], axis=-1)
+
 
 @dataclass(frozen=True)
 class Delayed:
@@ -157,6 +195,9 @@ class Delayed:
 
     def rates(self, t: np.ndarray) -> np.ndarray:
         return self.base.rates(np.asarray(t, float) - self.delay)
+
+    def rate_derivatives(self, t: np.ndarray) -> np.ndarray:
+        return self.base.rate_derivatives(np.asarray(t, float) - self.delay)
 
 
 def rotation(phi: np.ndarray) -> np.ndarray:
@@ -172,28 +213,35 @@ def place_states(
 
     places: c_i relative to the leader, (Na, 2); t: (...,). Returns (..., Na, 5) and
     (..., Na, 2). World-frame offsets (the paper's case) translate the reference:
-    e_ic = [c_i, 0, 0, 0], u_cei = 0 (SPEC 4). Offsets turning with the heading give
-    places p_d + R(phi_d) c_i whose heading, speed and rates follow by flatness, with
-    the path derivatives taken by central differences (step 1e-2 s, error ~1e-5).
+    e_ic = [c_i, 0, 0, 0], u_cei = 0 (SPEC 4).
+
+    [gap] Offsets turning with the heading give places q_i = p + R(phi) c_i. Their path
+    derivatives follow from the reference at the same instant, with a = R(phi) c_i,
+    b = J a, e = (cos phi, sin phi), n = J e (J the quarter turn):
+        q'    = v e + w b
+        q''   = v' e + v w n + w' b - w^2 a
+        q^(3) = (v'' - v w^2) e + (2 v' w + v w') n + (w'' - w^3) b - 3 w w' a
+    and the place's heading, speed and rates by flatness (`flat_state`), a place that
+    moves backwards against the reference's heading reversing.
     """
     t = np.asarray(t, float)
+    xi = reference.state(t)
     if not rotate:
-        xi = reference.state(t)[..., None, :] + np.concatenate([places, np.zeros((len(places), 3))], axis=1)
+        xi = xi[..., None, :] + np.concatenate([places, np.zeros((len(places), 3))], axis=1)
         rates = np.broadcast_to(reference.rates(t)[..., None, :], (*t.shape, len(places), 2))
         return xi, rates.copy()
-
-    def position(tt: np.ndarray) -> np.ndarray:
-        xi = reference.state(tt)
-        return xi[..., None, :2] + np.einsum("...ij,nj->...ni", rotation(xi[..., 2]), places)
-
-    h = 1e-2
-    p = [position(t + k * h) for k in (-2, -1, 0, 1, 2)]
-    p1 = (p[3] - p[1]) / (2 * h)
-    p2 = (p[3] - 2 * p[2] + p[1]) / h**2
-    p3 = (p[4] - 2 * p[3] + 2 * p[1] - p[0]) / (2 * h**3)
-    pose, rates = flat_state(p1, p2, p3)
-    # A place at rest has no heading of its own: take the reference's.
-    slow = pose[..., 1] < 1e-6
-    ref_phi = np.broadcast_to(reference.state(t)[..., None, 2], slow.shape)
-    pose[..., 0] = np.where(slow, ref_phi, pose[..., 0])
-    return np.concatenate([p[2], pose], axis=-1), rates
+    rates, rate_dots = reference.rates(t), reference.rate_derivatives(t)
+    phi, v, w = (xi[..., k, None, None] for k in (2, 3, 4))  # (..., 1, 1): over robots and x, y
+    v1, w1 = rates[..., 0, None, None], rates[..., 1, None, None]
+    v2, w2 = rate_dots[..., 0, None, None], rate_dots[..., 1, None, None]
+    a = np.einsum("...ij,nj->...ni", rotation(xi[..., 2]), places)  # (..., Na, 2)
+    b = np.stack([-a[..., 1], a[..., 0]], axis=-1)
+    e = np.concatenate([np.cos(phi), np.sin(phi)], axis=-1)
+    n = np.concatenate([-np.sin(phi), np.cos(phi)], axis=-1)
+    p1 = v * e + w * b
+    p2 = v1 * e + v * w * n + w1 * b - w**2 * a
+    p3 = (v2 - v * w**2) * e + (2 * v1 * w + v * w1) * n + (w2 - w**3) * b - 3 * w * w1 * a
+    pose, place_rates = flat_state(p1, p2, p3, heading=xi[..., None, 2])
+    out = np.concatenate([xi[..., None, :2] + a, pose], axis=-1)
+    assert out.shape == (*t.shape, len(places), 5) and place_rates.shape == (*t.shape, len(places), 2)
+    return out, place_rates

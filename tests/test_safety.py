@@ -1,0 +1,66 @@
+"""The closed loop stays safe and live: regression tests for the cases that once collided,
+froze or stranded the team, each checked in continuous time (dense states, radius
+included) and against the torque limits."""
+
+from dataclasses import replace
+
+import numpy as np
+
+from sim.avoidance import stopping_plan
+from sim.formation import Formation
+from sim.planner import PlannedReference
+from sim.reference import StraightLine, place_states, rotation
+from sim.scenario import load_scenario
+from tests.conftest import SCENARIOS, run
+from tests.geometry import disc_outside
+
+
+def assert_safe(scenario, log):
+    """No disc ever overlaps an obstacle (independent check on every substep) and no
+    torque exceeds its limit."""
+    for o in scenario.obstacles:
+        assert disc_outside(o, log["dense_state"][..., :2], log["dense_t"], scenario.radii)
+    assert np.all(np.abs(log["input"]) <= scenario.params.u_max_array + 1e-12)
+
+
+def turning(scenario):
+    f = scenario.formation
+    return replace(scenario, formation=Formation(f.n_robots, f.edges, f.offsets, True))
+
+
+def test_place_rates_are_one_sided_at_a_junction(example1):
+    """Across the start of a regenerated reference the leader's input jumps. Each place's
+    rates must be those of its own piece: checked against forward differences of the
+    place's position taken inside the piece (never across the junction)."""
+    places = np.array([[0.0, 0.0], [-2.0, 1.0], [-2.0, -1.0]])
+    base = StraightLine((-50.0, 0.0), 0.0, 1.0)
+    start = base.state(np.array([10.0]))[0]
+    ref = PlannedReference(base, stopping_plan(start, example1.params, 0.5, 10.0, 8))
+    h = 1e-4
+
+    def position(t):
+        xi = ref.state(t)
+        return xi[..., None, :2] + np.einsum("...ij,nj->...ni", rotation(xi[..., 2]), places)
+
+    for t in (9.5, 10.0, 10.5, 11.0, 13.0, 14.0):
+        xi, rates = place_states(ref, places, np.array([t]), True)
+        p = [position(np.array([t + k * h]))[0] for k in range(4)]
+        v1 = (-11 * p[0] + 18 * p[1] - 9 * p[2] + 2 * p[3]) / (6 * h)
+        v2 = (2 * p[0] - 5 * p[1] + 4 * p[2] - p[3]) / h**2
+        speed = np.linalg.norm(v1, axis=1)
+        np.testing.assert_allclose(np.abs(xi[0, :, 3]), speed, atol=1e-5)
+        accel = np.sum(v1 * v2, axis=1) / np.maximum(speed, 1e-9) * np.sign(xi[0, :, 3])
+        np.testing.assert_allclose(rates[0, :, 0], accel, atol=1e-2)
+        # The braking leader asks its followers for torques of the same order, never ten times more.
+        assert np.all(np.abs(rates[0] / example1.params.beta_nominal) <= 2.5 * example1.params.u_max_array)
+
+
+def test_turning_offsets_round_an_obstacle_on_a_circle():
+    """scenarios/circle.toml with offsets that turn with the heading: once a robot inside
+    the box (clearance -0.19 m), 179 fallbacks, formation error 10.6 m."""
+    sc = turning(load_scenario(str(SCENARIOS / "circle.toml")))
+    _, m, log = run(sc, 60.0)
+    assert_safe(sc, log)
+    assert m["replans"] >= 1
+    assert m["sdp_fallbacks"] == 0
+    assert m["formation_error"] < 0.02 and m["tracking_error"] < 0.02
