@@ -8,17 +8,21 @@ feedforward u_p = u_d + u_cei is that place's nominal torque and e~_i = xi_i - x
 All robots are solved at once on a thread pool: Clarabel releases the GIL while it
 solves, so on 2 cores two SDPs run truly in parallel.
 
-[gap] Fallback. When robot i's SDP is infeasible or fails (a gamma far too small; a
-stopped reference, where v_d = 0 leaves the y-error uncontrollable, SPEC 2), it applies
-the feedback u~ = K_i e~ of its last successful solve (K = Y Z^-1), or u~ = 0 (pure
-feedforward) before any success, clipped to the shifted bounds (27e); the step is
-flagged. Either way the torque stays within its limits.
+[gap] Fallback. When robot i's SDP is infeasible or fails (a gamma too small for the
+weights; a stopped reference, where v_d = 0 leaves the y-error uncontrollable, SPEC 2; a
+heading error so large that Omega(k) holds an A with no control over the position), it
+applies the nonlinear tracking law of `sim.tracking`, which drives it towards its place
+from any heading, saturated to the limits. The step is flagged, and `diagnose` names the
+constraint that failed (one more solve of the same SDP, only on failures). A robot is
+never left with zero torque because its SDP cannot help it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TypeVar
 
 import numpy as np
 
@@ -26,6 +30,9 @@ from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation, hbar
 from sim.robot import RobotParams, saturate
 from sim.sdp import RobotSdp, SdpInput, SdpResult, Weights
+from sim.tracking import tracking_torques
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -51,6 +58,8 @@ class ControlDecision:
     fallback: np.ndarray
     inputs: list[SdpInput]
     results: list[SdpResult]
+    reasons: tuple[str, ...]
+    """Per robot: why its SDP gave no input ('' when it did), see `diagnose`."""
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -80,7 +89,6 @@ class TeamController:
         self.b2 = b2_matrix(period, params.beta_nominal)
         n = formation.n_robots
         self._sdps: list[dict[int, RobotSdp]] = [{} for _ in range(n)]
-        self._gains: list[np.ndarray | None] = [None] * n
         workers = min(settings.workers, n)
         self._pool = ThreadPoolExecutor(workers, thread_name_prefix="sdp") if workers > 1 else None
 
@@ -118,6 +126,28 @@ class TeamController:
             sdp = self._sdps[i][n_vertices] = RobotSdp(self.b1, self.b2, n_vertices)
         return sdp.solve(data, weights, q_i)
 
+    def diagnose(
+        self, i: int, data: SdpInput, result: SdpResult, place: np.ndarray, e3: float, weights: Weights
+    ) -> str:
+        """Which constraint of (27) made robot i's SDP fail, in words.
+
+        (27a) and (27b) can always be met (alpha1 and Z large: (27c)-(27d) are homogeneous
+        in Z, Y, alpha2), so an infeasible SDP has crossed bounds (27e) or no gain for
+        (27c)-(27d). Those two are told apart by solving again as gamma -> inf, where (27c)
+        holds and B1 drops out of (27d): if that solves, the H-infinity level gamma is too
+        small; if not, no gain stabilises Omega(k) at all."""
+        if np.any(data.lo > data.hi):
+            return "(27e): the place's feedforward torque is beyond the limit"
+        relaxed = self._solve(i, data, replace(weights, gamma=1e6), self.formation.q_scalar(weights.q1, weights.q2))
+        if relaxed.ok:
+            return (
+                f"(27c)-(27d): {result.status.split(':')[0]} at gamma = {weights.gamma:g}, solved as gamma -> inf: "
+                "gamma too small for these weights"
+            )
+        if abs(place[3]) < 1e-3:
+            return "(27d): the reference is at rest (v_d = 0): the sideways error is not controllable"
+        return f"(27d): no gain stabilises Omega(k) (heading error {e3:+.2f} rad leaves the position uncontrolled)"
+
     def decide(
         self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray, weights: Weights
     ) -> ControlDecision:
@@ -125,22 +155,31 @@ class TeamController:
         inputs = self.sdp_inputs(e_tilde, places_ahead, u_place, weights)
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
         n = len(inputs)
-        if self._pool is None:
-            results = [self._solve(i, inputs[i], weights, q_i) for i in range(n)]
-        else:
-            results = list(self._pool.map(lambda i: self._solve(i, inputs[i], weights, q_i), range(n)))
+        results = self._map(lambda i: self._solve(i, inputs[i], weights, q_i), range(n))
+        solved = np.array([res.ok and bool(np.all(np.isfinite(res.u))) for res in results])
+        fallback = ~solved
         u_tilde = np.zeros((n, 2))
-        fallback = np.zeros(n, dtype=bool)
-        for i, (data, res) in enumerate(zip(inputs, results, strict=True)):
-            if res.ok and np.all(np.isfinite(res.u)):
-                u_tilde[i] = res.u
-                gain = res.k
-                if np.all(np.isfinite(gain)):
-                    self._gains[i] = gain
-            else:
-                fallback[i] = True
-                gain = self._gains[i]
-                u_tilde[i] = gain @ e_tilde[i] if gain is not None else 0.0
-            u_tilde[i] = np.clip(u_tilde[i], data.lo, data.hi)
+        for i in np.flatnonzero(solved):
+            u_tilde[i] = np.clip(results[i].u, inputs[i].lo, inputs[i].hi)
         u = saturate(u_place + u_tilde, self.params.u_max_array)
-        return ControlDecision(u=u, u_tilde=u_tilde, fallback=fallback, inputs=inputs, results=results)
+        reasons = [""] * n
+        if fallback.any():
+            beta, u_max = self.params.beta_nominal, self.params.u_max_array
+            state = places_ahead[0] + e_tilde
+            u[fallback] = tracking_torques(
+                state[fallback], places_ahead[0, fallback], u_place[fallback] * beta, beta, self.period, u_max
+            )
+            u_tilde[fallback] = u[fallback] - u_place[fallback]
+            failed = np.flatnonzero(fallback)
+            diagnoses = self._map(
+                lambda i: self.diagnose(i, inputs[i], results[i], places_ahead[0, i], e_tilde[i, 2], weights), failed
+            )
+            for i, reason in zip(failed, diagnoses, strict=True):
+                reasons[i] = reason
+        return ControlDecision(
+            u=u, u_tilde=u_tilde, fallback=fallback, inputs=inputs, results=results, reasons=tuple(reasons)
+        )
+
+    def _map(self, fn: Callable[[int], T], items: Iterable[int]) -> list[T]:
+        """fn over the robots, on the pool when there is one."""
+        return [fn(i) for i in items] if self._pool is None else list(self._pool.map(fn, items))

@@ -8,12 +8,14 @@ Metrics, all over the whole run:
 - formation_error (m): at the end, max over edges (i, j) of
   |(p_i - p_j) - (place_i - place_j)|.
 - tracking_error (m): at the end, max over robots of |p_i - place_i|.
-- sdp_fallbacks: robot-steps that used the fallback input instead of an SDP solution.
+- sdp_fallbacks: robot-steps that used the fallback input instead of an SDP solution;
+  sdp_fallback_reasons: how many for each reason (the constraint that failed).
 - replans: plans adopted; replan_failures: attempts that found none (see the events).
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from typing import Any
 
 import numpy as np
@@ -47,6 +49,7 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "dense_state": np.concatenate([first.state[None], *[r.dense_state for r in recs]]),
         "fallback": np.stack([r.decision.fallback for r in recs]),
         "sdp_status": np.array([[res.status for res in r.decision.results] for r in recs]),
+        "sdp_reason": np.array([r.decision.reasons for r in recs], dtype=str),
         "sdp_time": np.array([[res.solve_time for res in r.decision.results] for r in recs]),
         "solver_time": np.array([[res.solver_time for res in r.decision.results] for r in recs]),
         "clearance": np.stack([r.clearance for r in recs]),
@@ -159,6 +162,7 @@ def metrics(sim: Simulation, wall_time: float) -> dict[str, Any]:
         "formation_error": formation_error(last_state[:, :2], last_place[:, :2], sim.scenario.formation.edges),
         "tracking_error": float(np.max(np.linalg.norm(last_state[:, :2] - last_place[:, :2], axis=1))),
         "sdp_fallbacks": int(np.sum(log["fallback"])),
+        "sdp_fallback_reasons": dict(Counter(str(x) for x in log["sdp_reason"].ravel() if x)),
         "sdp_not_optimal": int(np.sum(log["sdp_status"] != "optimal")),
         "sdp_time_median_ms": float(np.median(times)),
         "sdp_time_p95_ms": float(np.percentile(times, 95)),

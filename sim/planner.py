@@ -49,6 +49,7 @@ import scipy.sparse as sp
 from sim.obstacles import Obstacle, clearance
 from sim.reference import Reference, rotation
 from sim.robot import rk4_integrate
+from sim.tracking import tracking_torques
 
 if TYPE_CHECKING:  # scenario imports avoidance, which imports this module
     from sim.scenario import Scenario
@@ -457,8 +458,8 @@ class _Linearisation:
 
 def first_guess(req: PlanRequest) -> np.ndarray:
     """Inputs that bring the nominal model onto the original reference, obstacles ignored:
-    the reference's feedforward plus a unicycle tracking law (errors in the reference's
-    frame), clipped to the limits. From a start on the reference this is the reference
+    the reference's feedforward plus the tracking law of `sim.tracking` (aimed at the next
+    sample's reference), within the limits. From a start on the reference this is the reference
     itself; from rest or from the middle of a detour it gives the linearisation speed and
     heading to work with (at v = 0 the linearised model cannot move sideways)."""
     times = req.t0 + req.period * np.arange(req.steps + 1)
@@ -466,14 +467,7 @@ def first_guess(req: PlanRequest) -> np.ndarray:
     x = req.start.copy()
     inputs = np.zeros((req.steps, 2))
     for k in range(req.steps):
-        c, s = np.cos(ref[k + 1, 2]), np.sin(ref[k + 1, 2])
-        dx, dy = x[0] - ref[k + 1, 0], x[1] - ref[k + 1, 1]
-        ex, ey = c * dx + s * dy, -s * dx + c * dy  # the model's offset ahead of / left of the reference
-        ephi = (x[2] - ref[k + 1, 2] + np.pi) % (2 * np.pi) - np.pi
-        v_des = ref[k + 1, 3] * np.cos(ephi) - 0.5 * ex
-        w_des = ref[k + 1, 4] - ref[k + 1, 3] * (0.3 * ey + 1.0 * np.sin(ephi))
-        u = rates[k] / req.beta + 0.5 * (np.array([v_des - x[3], w_des - x[4]]) / (req.period * req.beta))
-        inputs[k] = np.clip(u, -req.u_max, req.u_max)
+        inputs[k] = tracking_torques(x, ref[k + 1], rates[k], req.beta, req.period, req.u_max)
         x = rollout(x, inputs[k : k + 1], req.beta, req.period)[0][-1]
     return inputs
 

@@ -64,3 +64,34 @@ def test_turning_offsets_round_an_obstacle_on_a_circle():
     assert m["replans"] >= 1
     assert m["sdp_fallbacks"] == 0
     assert m["formation_error"] < 0.02 and m["tracking_error"] < 0.02
+
+
+def with_robot(scenario, i, initial):
+    init = np.array(scenario.initial_states)
+    init[i] = initial
+    return replace(scenario, initial_states=init)
+
+
+def test_a_robot_facing_away_is_driven_to_its_place(example1):
+    """Robot 2 facing away, 1.4 m from its place: its SDP is infeasible (Omega(k) spans a
+    heading error of 3.1 rad); it once sat still for ever (formation error 61.9 m)."""
+    sc = with_robot(replace(example1, obstacles=()), 1, [-53.0, 2.0, 3.1, 0.0, 0.0])
+    _, m, log = run(sc, 40.0)
+    assert_safe(sc, log)
+    assert log["fallback"][0, 1]
+    assert "(27d)" in log["sdp_reason"][0, 1]
+    assert np.any(np.abs(log["input"][:4, 1]) > 0.5)  # it moves at once
+    # The fallback hands back to the SDP once the robot has turned round.
+    assert not log["fallback"][-20:, 1].any()
+    assert m["formation_error"] < 1e-3 and m["tracking_error"] < 1e-3
+
+
+def test_weights_the_sdp_cannot_meet_still_move_the_team(example1):
+    """q1 = q2 = 20 at gamma = 1.2: no SDP solves; the team once sat still while its error
+    grew. It tracks on the fallback, and the log says gamma is too small."""
+    sc = replace(example1, obstacles=(), weights=replace(example1.weights, q1=20.0, q2=20.0))
+    _, m, log = run(sc, 30.0)
+    assert_safe(sc, log)
+    assert log["fallback"].all()
+    assert all("gamma too small" in r for r in log["sdp_reason"].ravel())
+    assert m["formation_error"] < 0.05 and m["tracking_error"] < 0.05
