@@ -185,7 +185,7 @@ class SimulationLoop:
         self._apply_obstacles()
 
     def _new_simulation(self, scenario: Scenario) -> None:
-        self.sim = Simulation(scenario, max_records=self.max_records)
+        self.sim = Simulation(scenario, max_records=self.max_records, live=True)
         self._wall_stepping = 0.0
         self._step_t = np.array([0.0])
         self._step_state = self.sim.state[None].copy()

@@ -45,8 +45,11 @@ class AvoidanceSettings:
     max_steps: int = 80
     """The longest plan, M (samples)."""
     min_steps: int = 12
+    max_nodes: int = 5000
+    """Branch-and-bound nodes of one regeneration's MILP: the planner's work limit."""
     time_limit: float = 5.0
-    """s allowed for one regeneration."""
+    """s of wall clock for one regeneration, applied only in live runs (the server):
+    headless runs are bounded by work alone, so that they are the same under any load."""
     retry_period: float = 2.0
     """s between attempts while stopped (while still moving on a last plan: every sample)."""
 
@@ -138,8 +141,10 @@ class Avoidance:
         radii: np.ndarray,
         period: float,
         base: Reference,
+        live: bool = False,
     ) -> None:
         self.settings, self.params, self.formation = settings, params, formation
+        self.live = live
         self.radii, self.period = radii, period
         self.original: Reference = base
         self.delay = 0.0
@@ -239,7 +244,8 @@ class Avoidance:
                 obstacles=tuple(obstacles),
                 beta=self.params.beta_nominal,
                 u_max=self.params.u_max_array,
-                time_limit=s.time_limit,
+                max_nodes=s.max_nodes,
+                time_limit=s.time_limit if self.live else None,
             )
             plan = replan(request)
             if plan.ok:

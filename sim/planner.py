@@ -91,7 +91,11 @@ class PlanRequest:
     beta: np.ndarray
     """Nominal [beta1, beta2]."""
     u_max: np.ndarray
-    time_limit: float = 5.0
+    max_nodes: int = 5000
+    """Branch-and-bound nodes of the MILP: the planner's work limit, the same on any
+    machine under any load (headless runs are deterministic)."""
+    time_limit: float | None = None
+    """s of wall clock, on top of the work limits; only for live runs (the server)."""
 
 
 def request_for(
@@ -111,7 +115,7 @@ def request_for(
         obstacles=scenario.obstacles if obstacles is None else tuple(obstacles),
         beta=scenario.params.beta_nominal,
         u_max=scenario.params.u_max_array,
-        time_limit=scenario.planner.time_limit,
+        max_nodes=scenario.planner.max_nodes,
     )
 
 
@@ -136,8 +140,10 @@ class Plan:
     iterations: int
     n_binaries: int
     solve_time: float
+    """Wall time (s): reported, never used to decide anything in a headless run."""
     milp_time: float
     beta: np.ndarray
+    milp_nodes: int = 0
     """The nominal betas of the rollout."""
 
     @property
@@ -257,6 +263,8 @@ class _Linearisation:
         self.rows, self.rhs, self.groups, self.blocked = self._obstacle_rows()
         self.n_binaries = 0
         """Binaries of the MILP, once solve_milp has built it."""
+        self.milp_nodes = 0
+        """Branch-and-bound nodes the MILP took."""
 
     def _obstacle_rows(self) -> tuple[sp.csr_matrix, np.ndarray, list[_Group], bool]:
         """Rows a_p . q_j >= r_p(t_j) + rho (- Mbig pi_p) for the intervals that need them.
@@ -333,7 +341,9 @@ class _Linearisation:
         ]
         return cons, cp.norm1(x[-5:] - self.end)
 
-    def solve_milp(self, time_limit: float, solver: str = cp.HIGHS) -> tuple[str, np.ndarray | None, dict]:
+    def solve_milp(
+        self, max_nodes: int, time_limit: float | None, solver: str = cp.HIGHS
+    ) -> tuple[str, np.ndarray | None, dict]:
         """Choose the faces: a MILP on HiGHS with the L1 effort. Returns the status, z and
         the face that holds for each group.
 
@@ -377,12 +387,18 @@ class _Linearisation:
         prob = cp.Problem(cp.Minimize(cp.norm1(z[self.nx :]) + PENALTY * miss), cons)
         try:
             if solver == cp.HIGHS:
-                prob.solve(solver=solver, time_limit=time_limit, mip_rel_gap=MIP_GAP)
+                # One thread: HiGHS's MIP is then deterministic on any machine.
+                opts = {"mip_rel_gap": MIP_GAP, "mip_max_nodes": max_nodes, "threads": 1}
+                prob.solve(solver=solver, **opts, **({} if time_limit is None else {"time_limit": time_limit}))
             else:
                 prob.solve(solver=solver)
         except cp.SolverError as exc:
             return f"solver_error: {exc}", None, {}
-        if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or z.value is None:
+        stats = prob.solver_stats.extra_stats if prob.solver_stats else None
+        self.milp_nodes = int(getattr(stats, "mip_node_count", 0) or 0)
+        # At the node limit HiGHS returns its best solution so far (USER_LIMIT): the faces it
+        # picks are as good a start for the QPs as any.
+        if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE, cp.USER_LIMIT) or z.value is None:
             return str(prob.status), None, {}
         chosen = {g.key: int(g.faces[col]) for g, col in hard}
         values = np.round(pi.value).astype(int) if pi is not None else np.zeros(0, int)
@@ -488,16 +504,18 @@ def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIG
     lin = _Linearisation(req, end, xb, ub, MILP_TRUST)
     iterations = 1
     t_milp = time.perf_counter()
-    status, z, faces = ("blocked", None, {}) if lin.blocked else lin.solve_milp(req.time_limit, milp_solver)
+    status, z, faces = (
+        ("blocked", None, {}) if lin.blocked else lin.solve_milp(req.max_nodes, req.time_limit, milp_solver)
+    )
     milp_time = time.perf_counter() - t_milp
-    n_binaries = lin.n_binaries
+    n_binaries, milp_nodes = lin.n_binaries, lin.milp_nodes
     if status == "optimal" and z is not None:
         ub = np.clip(z[lin.nx :].reshape(m, 2), -req.u_max, req.u_max)
         xb, _ = rollout(req.start, ub, req.beta, req.period)
         trust = QP_TRUST.copy()
         current = merit(req, end, xb, ub)
         while iterations < max_iterations:
-            if time.perf_counter() - start_time > req.time_limit:
+            if req.time_limit is not None and time.perf_counter() - start_time > req.time_limit:
                 status = "time_limit"
                 break
             iterations += 1
@@ -548,6 +566,7 @@ def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIG
         end_error=end_err,
         iterations=iterations,
         n_binaries=n_binaries,
+        milp_nodes=milp_nodes,
         solve_time=time.perf_counter() - start_time,
         milp_time=milp_time,
         beta=req.beta,

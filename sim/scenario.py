@@ -370,7 +370,16 @@ class _Parser:
         self.keys(
             tbl,
             "[planner]",
-            {"enabled", "lookahead", "safety_margin", "rejoin_time", "max_steps", "time_limit", "retry_period"},
+            {
+                "enabled",
+                "lookahead",
+                "safety_margin",
+                "rejoin_time",
+                "max_steps",
+                "max_nodes",
+                "time_limit",
+                "retry_period",
+            },
         )
         d = AvoidanceSettings()
         return AvoidanceSettings(
@@ -379,6 +388,7 @@ class _Parser:
             safety_margin=self.number(tbl, "safety_margin", "planner", d.safety_margin, lo=0.0, hi=10.0),
             rejoin_time=self.number(tbl, "rejoin_time", "planner", d.rejoin_time, lo=0.0, hi=1e3),
             max_steps=self.integer(tbl, "max_steps", "planner", d.max_steps, 4, 400),
+            max_nodes=self.integer(tbl, "max_nodes", "planner", d.max_nodes, 1, 10**6),
             time_limit=self.number(tbl, "time_limit", "planner", d.time_limit, lo=0.0, hi=600.0, lo_open=True),
             retry_period=self.number(tbl, "retry_period", "planner", d.retry_period, lo=0.0, hi=1e3),
         )

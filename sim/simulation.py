@@ -4,7 +4,8 @@ Each step (Steps 3 and 5 of the paper's algorithm): measure the states, take eac
 formation place along the current reference, solve the robots' SDPs (`TeamController`),
 hold the torques over the period and integrate the true nonlinear model with RK4 on
 substeps. Weights, the reference and the obstacles may be replaced between steps.
-Runs are deterministic for a given scenario (its seed fixes any drawn parameters).
+Headless runs are deterministic for a given scenario (its seed fixes any drawn
+parameters; the planner is limited by work, not time), on any machine under any load.
 """
 
 from __future__ import annotations
@@ -52,6 +53,10 @@ class Simulation:
     scenario: Scenario
     max_records: int | None = None
     """Keep only the latest records (a long-running server); None keeps them all."""
+    live: bool = False
+    """A run watched live (the server): the planner may also stop on its wall-clock
+    time_limit. Headless runs never let the clock decide anything, so the same scenario
+    gives the same log on any machine under any load."""
     team: Team = field(init=False)
     state: np.ndarray = field(init=False)
     k: int = field(init=False, default=0)
@@ -70,7 +75,9 @@ class Simulation:
         self.weights = sc.weights
         self.obstacles = list(sc.obstacles)
         self.controller = TeamController(sc.params, sc.formation, sc.period, sc.controller)
-        self.avoidance = Avoidance(sc.planner, sc.params, sc.formation, sc.radii, sc.period, sc.reference)
+        self.avoidance = Avoidance(
+            sc.planner, sc.params, sc.formation, sc.radii, sc.period, sc.reference, live=self.live
+        )
 
     def close(self) -> None:
         self.controller.close()

@@ -266,7 +266,16 @@ def scenario_toml(sc: Scenario) -> str:
         },
         "planner": {
             k: getattr(sc.planner, k)
-            for k in ("enabled", "lookahead", "safety_margin", "rejoin_time", "max_steps", "time_limit", "retry_period")
+            for k in (
+                "enabled",
+                "lookahead",
+                "safety_margin",
+                "rejoin_time",
+                "max_steps",
+                "max_nodes",
+                "time_limit",
+                "retry_period",
+            )
         },
     }
     if f.edges:

@@ -95,3 +95,24 @@ def test_weights_the_sdp_cannot_meet_still_move_the_team(example1):
     assert log["fallback"].all()
     assert all("gamma too small" in r for r in log["sdp_reason"].ravel())
     assert m["formation_error"] < 0.05 and m["tracking_error"] < 0.05
+
+
+def test_a_run_is_the_same_under_load(example1):
+    """The planner once stopped on wall-clock time: two runs of one file gave 42 and 25
+    failed attempts. With a time limit that binds when the machine is busy, a quiet run
+    and one beside two spinning processes must still give the same log, bit for bit."""
+    import subprocess
+    import sys
+
+    sc = replace(example1, planner=replace(example1.planner, time_limit=0.3))
+    quiet = run(sc, 40.0)[2]
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        busy = run(sc, 40.0)[2]
+    finally:
+        for p in spinners:
+            p.kill()
+            p.wait()
+    assert len(quiet["replan_t"]) >= 1
+    for key in ("state", "input", "dense_state", "reference", "replan_t", "replan_status", "plan_state"):
+        np.testing.assert_array_equal(quiet[key], busy[key], err_msg=key)
