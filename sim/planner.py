@@ -61,7 +61,9 @@ MIP_GAP = 0.2
 MILP_BLOCK = 4
 """Consecutive intervals that share one set of binaries in the MILP."""
 MILP_TRUST = np.array([3.0, 3.0, 0.6, 1.0, 0.6])
-"""Trust region |X - Xb| of the MILP iteration: x, y (m), phi (rad), v (m/s), omega (rad/s)."""
+"""Least trust region |X - Xb| of the MILP iteration: x, y (m), phi (rad), v (m/s),
+omega (rad/s). The position part grows to what the obstacles in the way need
+(`milp_trust`), so no constant cuts off a detour."""
 QP_TRUST = np.array([1.5, 1.5, 0.3, 0.5, 0.3])
 """Initial trust region of the QP iterations (it grows up to MILP_TRUST and shrinks)."""
 PENALTY = 1e3
@@ -488,6 +490,32 @@ def first_guess(req: PlanRequest) -> np.ndarray:
     return inputs
 
 
+def trust_for_detour(req: PlanRequest, xb: np.ndarray) -> np.ndarray:
+    """The MILP's trust region: MILP_TRUST, widened to reach round every obstacle that the
+    rollout's places run into.
+
+    Pushing the places that are inside an inflated obstacle out through one of its faces
+    takes a move of max (r_p(t) + rho - a_p . q) along a_p. The region holds that move for
+    every face of every such obstacle (so the MILP may choose any way round, not only the
+    nearest), plus a metre for the path to curve; the heading and turn-rate parts grow
+    with it (a quarter of a radian per metre, at most 1.5), since a path that moves d
+    sideways within a few metres must turn."""
+    pts = place_points(xb, req.places, req.rotate)  # (M+1, Na, 2)
+    times = req.t0 + req.period * np.arange(len(xb))
+    rho = req.radii + req.margin
+    need = 0.0
+    for o in req.obstacles:
+        offs = np.stack([o.offsets_at(t) for t in times])  # (M+1, R)
+        slack = np.einsum("kni,pi->knp", pts, o.normals) - offs[:, None, :] - rho[None, :, None]
+        inside = np.all(slack < 0.0, axis=-1)  # (M+1, Na)
+        if inside.any():
+            need = max(need, float(np.max(-slack[inside])))
+    trust = MILP_TRUST.copy()
+    trust[:2] = np.maximum(trust[:2], need + 1.0)
+    trust[[2, 4]] = np.maximum(trust[[2, 4]], min(1.5, 0.25 * need))
+    return trust
+
+
 def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIGHS) -> Plan:
     """Solve Problem 3 by the sequential scheme above and check the result densely.
 
@@ -501,7 +529,8 @@ def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIG
     end = req.base.state(np.array([times[-1]]))[0]
     ub = first_guess(req)
     xb, _ = rollout(req.start, ub, req.beta, req.period)
-    lin = _Linearisation(req, end, xb, ub, MILP_TRUST)
+    milp_trust = trust_for_detour(req, xb)
+    lin = _Linearisation(req, end, xb, ub, milp_trust)
     iterations = 1
     t_milp = time.perf_counter()
     status, z, faces = (
@@ -534,7 +563,7 @@ def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIG
                 change = np.max(np.abs(new_x - xb))
                 xb, ub, current = new_x, new_u, new
                 if actual >= 0.7 * gain:
-                    trust = np.minimum(trust * 1.5, MILP_TRUST)
+                    trust = np.minimum(trust * 1.5, milp_trust)
                 # Done when the rollout stops moving, or when it is feasible to within
                 # TOLERANCE (m, rad: far inside the margin). The effort is by then the QP's
                 # optimum to within the linearisation error.

@@ -8,6 +8,7 @@ import numpy as np
 
 from sim.avoidance import stopping_plan
 from sim.formation import Formation
+from sim.obstacles import Obstacle
 from sim.planner import PlannedReference
 from sim.reference import StraightLine, place_states, rotation
 from sim.scenario import load_scenario
@@ -116,3 +117,16 @@ def test_a_run_is_the_same_under_load(example1):
     assert len(quiet["replan_t"]) >= 1
     for key in ("state", "input", "dense_state", "reference", "replan_t", "replan_status", "plan_state"):
         np.testing.assert_array_equal(quiet[key], busy[key], err_msg=key)
+
+
+def test_a_way_round_further_aside_than_three_metres_is_found(example1):
+    """A 7 m wide box across the path: the nearest way round is 4.5 m aside, beyond the
+    MILP's old fixed 3 m trust region; the team stopped short and waited for ever."""
+    box = Obstacle.from_vertices(np.array([[-1.0, -4.0], [1.0, -4.0], [1.0, 3.0], [-1.0, 3.0]]))
+    sc = replace(example1, obstacles=(box,))
+    _, m, log = run(sc, 70.0)
+    assert_safe(sc, log)
+    assert m["replans"] >= 1 and m["replan_failures"] == 0
+    assert "stopping" not in set(log["replan_action"])
+    assert log["state"][-1, :, 0].min() > 10.0  # past the box, on schedule
+    assert m["formation_error"] < 0.02 and m["tracking_error"] < 0.02
