@@ -217,7 +217,7 @@ class SimulationLoop:
         self._step_state = np.concatenate([rec.state[None], rec.dense_state])
         h = self._history
         h["t"].append(rec.t)
-        h["u"].append(rec.decision.u)
+        h["u"].append(rec.u)
         h["track"].append(np.linalg.norm(rec.state[:, :2] - rec.place[:, :2], axis=1))
         h["formation"].append(formation_error(rec.state[:, :2], rec.place[:, :2], self.scenario.formation.edges))
         h["sdp_ms"].append(1e3 * max(r.solve_time for r in rec.decision.results))

@@ -28,6 +28,7 @@ from sim.obstacles import Obstacle, clearance
 from sim.planner import PLAN_SUBSTEPS, Plan, PlannedReference, PlanRequest, replan, rollout
 from sim.reference import Delayed, Reference, place_states
 from sim.robot import RobotParams
+from sim.safety import braking_torques
 
 STOP_HOLD = 60.0
 """s a stopping plan lasts before it is renewed from where the team rests."""
@@ -106,7 +107,7 @@ def stopping_plan(start: np.ndarray, params: RobotParams, period: float, t0: flo
     x = start.copy()
     inputs = []
     for _ in range(steps):
-        u = np.clip(-x[3:5] / (period * beta), -u_max, u_max)
+        u = braking_torques(x, beta, period, u_max)
         inputs.append(u)
         x = rollout(x, u[None], beta, period)[0][-1]
     inputs_arr = np.array(inputs)

@@ -45,6 +45,8 @@ class ControllerSettings:
     """rad: Omega_i(k) covers e3 in [min(e3, 0) - margin, max(e3, 0) + margin]."""
     workers: int = 2
     """Threads solving the robots' SDPs concurrently (1: one after another)."""
+    safety_filter: bool = True
+    """Check every input against the obstacles before it is applied (`sim.safety`)."""
 
 
 @dataclass(frozen=True)

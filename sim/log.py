@@ -42,7 +42,8 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
     return {
         "t": np.array([r.t for r in recs]),
         "state": np.stack([r.state for r in recs]),
-        "input": np.stack([r.decision.u for r in recs]),
+        "input": np.stack([r.u for r in recs]),
+        "safety_intervention": np.stack([r.safety_intervention for r in recs]),
         "reference": np.stack([r.place for r in recs]),
         "u_tilde": np.stack([r.decision.u_tilde for r in recs]),
         "dense_t": np.concatenate([[first.t], *[r.dense_t for r in recs]]),
@@ -161,6 +162,7 @@ def metrics(sim: Simulation, wall_time: float) -> dict[str, Any]:
         "max_input_ratio": float(np.max(np.abs(log["input"]) / u_max)),
         "formation_error": formation_error(last_state[:, :2], last_place[:, :2], sim.scenario.formation.edges),
         "tracking_error": float(np.max(np.linalg.norm(last_state[:, :2] - last_place[:, :2], axis=1))),
+        "safety_interventions": int(np.sum(log["safety_intervention"])),
         "sdp_fallbacks": int(np.sum(log["fallback"])),
         "sdp_fallback_reasons": dict(Counter(str(x) for x in log["sdp_reason"].ravel() if x)),
         "sdp_not_optimal": int(np.sum(log["sdp_status"] != "optimal")),

@@ -358,12 +358,13 @@ class _Parser:
         return Weights(**vals)
 
     def controller(self, tbl: dict[str, Any]) -> ControllerSettings:
-        self.keys(tbl, "[controller]", {"lookahead", "e3_margin", "workers"})
+        self.keys(tbl, "[controller]", {"lookahead", "e3_margin", "workers", "safety_filter"})
         d = ControllerSettings()
         return ControllerSettings(
             lookahead=self.integer(tbl, "lookahead", "controller", d.lookahead, 0, 200),
             e3_margin=self.number(tbl, "e3_margin", "controller", d.e3_margin, lo=0.0, hi=1.0),
             workers=self.integer(tbl, "workers", "controller", d.workers, 1, 64),
+            safety_filter=self.boolean(tbl, "safety_filter", "controller", d.safety_filter),
         )
 
     def planner(self, tbl: dict[str, Any]) -> AvoidanceSettings:

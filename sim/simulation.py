@@ -20,6 +20,7 @@ from sim.controller import ControlDecision, TeamController, shifted_error
 from sim.obstacles import Obstacle, clearance
 from sim.reference import Reference, place_states
 from sim.robot import Team, rk4_integrate
+from sim.safety import filter_inputs
 from sim.scenario import Scenario
 from sim.sdp import Weights
 
@@ -36,6 +37,11 @@ class StepRecord:
     original: np.ndarray
     """(5,): the original (not regenerated) reference at t."""
     decision: ControlDecision
+    u: np.ndarray
+    """(Na, 2): the torques applied over the period (the controller's, or the safety
+    filter's where it intervened)."""
+    safety_intervention: np.ndarray
+    """(Na,): where the safety filter replaced the controller's input."""
     weights: Weights
     dense_t: np.ndarray
     """(S,) substep end times in (t, t + T]."""
@@ -112,7 +118,11 @@ class Simulation:
         places, u_place = self.places_ahead(t, sc.controller.lookahead)
         e_tilde = shifted_error(self.state, places[0])
         decision = self.controller.decide(e_tilde, places, u_place[0], self.weights)
-        dense = rk4_integrate(self.state, decision.u, self.team.beta_true, sc.period, sc.substeps)
+        u, intervened = decision.u, np.zeros(sc.n_robots, bool)
+        if sc.controller.safety_filter:
+            checked = filter_inputs(self.state, u, self.obstacles, t, sc.params, sc.radii, sc.period)
+            u, intervened = checked.u, checked.intervened
+        dense = rk4_integrate(self.state, u, self.team.beta_true, sc.period, sc.substeps)
         dense_t = t + sc.period * np.arange(1, sc.substeps + 1) / sc.substeps
         positions = np.concatenate([self.state[None, :, :2], dense[:, :, :2]])
         times = np.concatenate([[t], dense_t])
@@ -123,6 +133,8 @@ class Simulation:
             place=places[0],
             original=self.avoidance.base.state(np.array([t]))[0],
             decision=decision,
+            u=u,
+            safety_intervention=intervened,
             weights=self.weights,
             dense_t=dense_t,
             dense_state=dense,

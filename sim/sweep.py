@@ -169,7 +169,7 @@ def hinf_ratio(sim: Simulation) -> float:
         e[:, 2] = (e[:, 2] + np.pi) % (2 * np.pi) - np.pi
         stacked = stack_eta_sigma(e)
         z2 += float(stacked @ f.qf(wt.q1, wt.q2) @ stacked + wt.q3 * np.sum(r.decision.u_tilde**2))
-        w2 += float(wt.gamma**2 * wt.r * np.sum((w_frac * r.decision.u) ** 2))
+        w2 += float(wt.gamma**2 * wt.r * np.sum((w_frac * r.u) ** 2))
     j0 = float(sum(res.alpha1 + res.alpha2 for res in recs[0].decision.results if res.ok))
     return z2 / (w2 + j0) if w2 + j0 > 0 else float("nan")
 
@@ -263,6 +263,7 @@ def scenario_toml(sc: Scenario) -> str:
             "lookahead": sc.controller.lookahead,
             "e3_margin": sc.controller.e3_margin,
             "workers": sc.controller.workers,
+            "safety_filter": sc.controller.safety_filter,
         },
         "planner": {
             k: getattr(sc.planner, k)

@@ -5,6 +5,7 @@ included) and against the torque limits."""
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from sim.avoidance import stopping_plan
 from sim.formation import Formation
@@ -130,3 +131,24 @@ def test_a_way_round_further_aside_than_three_metres_is_found(example1):
     assert "stopping" not in set(log["replan_action"])
     assert log["state"][-1, :, 0].min() > 10.0  # past the box, on schedule
     assert m["formation_error"] < 0.02 and m["tracking_error"] < 0.02
+
+
+@pytest.mark.parametrize("moving", [False, True])
+def test_the_safety_filter_stops_a_robot_short_of_an_obstacle(example1, moving):
+    """With replanning off, the reference leads robot 2 into Example 1's strip (or into a
+    box sliding across the path). The paper's method alone collides; the filter brakes in
+    time, says so, and the controller's inputs are what it applies elsewhere."""
+    obstacles = example1.obstacles
+    if moving:
+        box = Obstacle.from_vertices(np.array([[-3.0, 3.0], [-1.0, 3.0], [-1.0, 5.0], [-3.0, 5.0]]), [0.0, -0.1])
+        obstacles = (box,)
+    off = replace(example1, obstacles=obstacles, planner=replace(example1.planner, enabled=False))
+    unfiltered = replace(off, controller=replace(off.controller, safety_filter=False))
+    m0 = run(unfiltered, 56.0)[1]
+    assert m0["min_clearance"] < 0.0 and m0["safety_interventions"] == 0
+    _, m, log = run(off, 56.0)
+    assert_safe(off, log)
+    assert m["min_clearance"] > 0.0
+    assert m["safety_interventions"] > 0
+    first = int(np.argmax(log["safety_intervention"].any(axis=1)))
+    assert first > 0 and not log["safety_intervention"][:first].any()  # nothing until it matters

@@ -1,0 +1,96 @@
+"""A last line of defence: no robot is sent into an obstacle, whatever its reference.
+
+[gap] The paper keeps the reference clear of obstacles (Problem 3) and the robots near it
+(Theorem 1), but nothing stops a robot that is far off its reference (a start off
+formation, a fallback, an obstacle dropped or dragged onto the team) from driving into an
+obstacle. So each robot's input is checked before it is applied, in the manner of a
+backup-policy safety filter: the candidate torques held over the coming period, then
+braking at the torque limits until the robot rests, must keep the robot's disc at least
+`CLEARANCE` from every obstacle (moving ones at their future positions). The motion is
+predicted on the model (1) at the nominal parameters and at both ends of the uncertainty
+bound (3), densely. When the candidate fails and braking at once does better, the robot
+brakes (a turn in place stays possible, since braking is checked afresh every period).
+
+On by default; `[controller] safety_filter = false` switches it off so that the paper's
+method alone can be studied. Every intervention is recorded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.obstacles import Obstacle, clearance
+from sim.robot import RobotParams, rk4_integrate
+
+CLEARANCE = 0.05
+"""m between a robot's disc and an obstacle that the filter keeps."""
+SUBSTEPS = 4
+"""RK4 substeps per period of the prediction (a point every 0.125 s at T = 0.5 s)."""
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """Shapes: u (Na, 2), intervened (Na,), predicted_clearance (Na,)."""
+
+    u: np.ndarray
+    intervened: np.ndarray
+    predicted_clearance: np.ndarray
+    """Least clearance of what is applied, followed by braking (inf with no obstacle)."""
+
+
+def braking_torques(state: np.ndarray, beta: np.ndarray, period: float, u_max: np.ndarray) -> np.ndarray:
+    """Torques (..., 2) that bring v and omega towards 0 as fast as the limits allow."""
+    return np.clip(-state[..., 3:5] / (period * beta), -u_max, u_max)
+
+
+def predicted_clearance(
+    state: np.ndarray,
+    u_first: np.ndarray | None,
+    obstacles: list[Obstacle],
+    t: float,
+    params: RobotParams,
+    radii: np.ndarray,
+    period: float,
+) -> np.ndarray:
+    """Least clearance (Na,) of each robot under u_first over one period (None: braking
+    from the start), then braking to rest, for the nominal betas and both bounds."""
+    u_max, nominal = params.u_max_array, params.beta_nominal
+    slowest = nominal - params.dbeta_max
+    steps = 1 + int(np.ceil(np.max(np.abs(state[:, 3:5]) / (slowest * u_max), initial=0.0) / period))
+    worst = np.full(len(state), np.inf)
+    for beta in (nominal, slowest, nominal + params.dbeta_max):
+        x, points = state, [state[:, :2]]
+        for k in range(steps):
+            u = u_first if (k == 0 and u_first is not None) else braking_torques(x, nominal, period, u_max)
+            dense = rk4_integrate(x, u, np.broadcast_to(beta, u.shape), period, SUBSTEPS)
+            points += list(dense[..., :2])
+            x = dense[-1]
+        times = t + period / SUBSTEPS * np.arange(len(points))
+        worst = np.minimum(worst, clearance(obstacles, np.stack(points), times, radii).min(axis=0))
+    return worst
+
+
+def filter_inputs(
+    state: np.ndarray,
+    u: np.ndarray,
+    obstacles: list[Obstacle],
+    t: float,
+    params: RobotParams,
+    radii: np.ndarray,
+    period: float,
+) -> FilterResult:
+    """The inputs to apply (Na, 2): u where it keeps CLEARANCE, else braking where that does
+    better. state (Na, 5) at time t."""
+    if not obstacles:
+        return FilterResult(u, np.zeros(len(u), bool), np.full(len(u), np.inf))
+    candidate = predicted_clearance(state, u, obstacles, t, params, radii, period)
+    unsafe = candidate < CLEARANCE
+    if not unsafe.any():
+        return FilterResult(u, unsafe, candidate)
+    brake = predicted_clearance(state, None, obstacles, t, params, radii, period)
+    intervene = unsafe & (brake > candidate)
+    out = u.copy()
+    out[intervene] = braking_torques(state[intervene], params.beta_nominal, period, params.u_max_array)
+    return FilterResult(out, intervene, np.where(intervene, brake, candidate))
