@@ -21,11 +21,11 @@ from typing import Any, TypeVar
 import numpy as np
 
 from sim.avoidance import ReplanEvent
-from sim.log import formation_error, log_arrays, summary
+from sim.log import collisions, formation_error, log_arrays, summary
 from sim.obstacles import Obstacle
 from sim.scenario import Scenario
 from sim.sdp import Weights
-from sim.simulation import Simulation
+from sim.simulation import Simulation, StepRecord
 
 T = TypeVar("T")
 HISTORY = 240
@@ -63,6 +63,12 @@ class Snapshot:
     plans_made: int
     fallback: np.ndarray
     statuses: tuple[str, ...]
+    fallback_reasons: tuple[str, ...]
+    """Per robot: why its SDP gave no input at the last step ('' when it did)."""
+    safety_interventions: int
+    """Robot-periods the safety filter braked, since the start."""
+    collisions: tuple[dict, ...]
+    """Every time a disc overlapped an obstacle since the start (`sim.log.collisions`)."""
     real_time_factor: float
     replans: int
     replan_failures: int
@@ -190,6 +196,9 @@ class SimulationLoop:
         self._step_t = np.array([0.0])
         self._step_state = self.sim.state[None].copy()
         self._history: dict[str, list] = {"t": [], "u": [], "track": [], "formation": [], "sdp_ms": []}
+        # Counted as the run goes: the records are trimmed, these never are.
+        self._interventions = 0
+        self._collision_steps: list[StepRecord] = []
         self.error = None
 
     def _apply_obstacles(self) -> None:
@@ -213,6 +222,10 @@ class SimulationLoop:
             self._publish()
             return
         self._wall_stepping += time.perf_counter() - start
+        self._interventions += int(rec.safety_intervention.sum())
+        if np.any(rec.clearance < 0.0):
+            self._collision_steps.append(rec)
+            del self._collision_steps[:-HISTORY]
         self._step_t = np.concatenate([[rec.t], rec.dense_t])
         self._step_state = np.concatenate([rec.state[None], rec.dense_state])
         h = self._history
@@ -259,6 +272,9 @@ class SimulationLoop:
             plans_made=len(sim.avoidance.plans),
             fallback=last.decision.fallback.copy() if last else np.zeros(self.scenario.n_robots, bool),
             statuses=tuple(r.status for r in last.decision.results) if last else (),
+            fallback_reasons=last.decision.reasons if last else (),
+            safety_interventions=self._interventions,
+            collisions=tuple(collisions(self._collision_steps)),
             real_time_factor=t / self._wall_stepping if self._wall_stepping > 0 else float("nan"),
             replans=sum(e.action == "new plan" for e in sim.avoidance.events),
             replan_failures=sum(e.status != "optimal" for e in sim.avoidance.events),

@@ -376,8 +376,16 @@ class SceneView:
             + f", scene {rate or 0:.0f} updates/s  ",
             f"replans {snap.replans}, failed attempts {snap.replan_failures}  ",
         ]
-        falls = [str(i + 1) for i, f in enumerate(snap.fallback) if f]
-        lines.append(f"SDP fallback on robots {', '.join(falls)} (gamma too small?)  " if falls else "SDPs solved  ")
+        if snap.collisions:
+            c = snap.collisions[-1]
+            lines.append(
+                f"**COLLISION** ({len(snap.collisions)}): robot {c['robot']} overlapped an obstacle at "
+                f"t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep  "
+            )
+        if snap.safety_interventions:
+            lines.append(f"safety filter braked {snap.safety_interventions} robot-periods short of an obstacle  ")
+        falls = [(i + 1, r) for i, (f, r) in enumerate(zip(snap.fallback, snap.fallback_reasons, strict=False)) if f]
+        lines += [f"robot {i} on the fallback law: {r}  " for i, r in falls] or ["SDPs solved  "]
         for e in snap.events[-3:]:
             lines.append(f"t = {e.t:.1f} s: {e.reason}: {e.status}, {e.action} ({1e3 * e.solve_time:.0f} ms)  ")
         if snap.error:

@@ -175,6 +175,9 @@ class StatePublic(BaseModel):
     obstacles: list[str]
     fallback: list[bool]
     sdp_status: list[str]
+    fallback_reasons: list[str] = Field(description="per robot, why its SDP gave no input ('' when it did)")
+    safety_interventions: int
+    collisions: list[dict] = Field(description="{robot, t_start, t_end, depth} for every overlap so far")
     real_time_factor: float | None
     replans: int
     replan_failures: int

@@ -19,6 +19,9 @@ import numpy as np
 
 from sim.scenario import ScenarioError
 
+EXIT_COLLISION = 3
+"""`run`'s exit status when a robot touched an obstacle (2 is a scenario error)."""
+
 
 def quiet_solvers() -> None:
     """cvxpy warns on every "almost solved" step (the status is logged per solve instead),
@@ -88,8 +91,18 @@ def cmd_run(args: argparse.Namespace) -> int:
                 f"    t = {e['t']:.1f} s: {e['reason']}: {e['status']} -> {e['action']} "
                 f"({e['solve_time_ms']:.0f} ms, {e['binaries']} binaries, M = {e['steps']})"
             )
+    if m["safety_interventions"]:
+        print(f"  safety filter braked {m['safety_interventions']} robot-periods short of an obstacle")
     for path in written:
         print(f"  wrote {path}")
+    for c in m["collisions"]:
+        print(
+            f"formation-sim: COLLISION: robot {c['robot']} overlapped an obstacle from t = {c['t_start']:.2f} "
+            f"to {c['t_end']:.2f} s, {c['depth']:.3f} m deep",
+            file=sys.stderr,
+        )
+    if m["collisions"] and not args.allow_collision:
+        return EXIT_COLLISION
     return 0
 
 
@@ -218,6 +231,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--certificates", action="store_true", help="also write certificates.npz")
     run.add_argument("--plots", action="store_true", help="also write PNG figures")
     run.add_argument("--duration", type=_positive, default=None, help="simulated seconds (default: the scenario's)")
+    run.add_argument(
+        "--allow-collision",
+        action="store_true",
+        help=f"exit 0 even when a robot touched an obstacle (else {EXIT_COLLISION}; the log is written either way)",
+    )
     run.set_defaults(fn=cmd_run)
     th = sub.add_parser("theorem", help="check Theorem 1 on the LPV error model")
     th.add_argument("scenario")

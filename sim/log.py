@@ -4,6 +4,8 @@ Pure functions of a `Simulation`'s records; the command line and the server writ
 Metrics, all over the whole run:
 - min_clearance (m): least distance from any robot's disc to any obstacle, over the
   dense (substep) states; negative means a collision; null with no obstacles.
+- collided, collisions: whether any disc overlapped an obstacle, and each episode
+  (which robot, from when to when, how deep).
 - max_input_ratio: max over robots, channels and steps of |u_j| / u_j,max (<= 1).
 - formation_error (m): at the end, max over edges (i, j) of
   |(p_i - p_j) - (place_i - place_j)|.
@@ -140,6 +142,27 @@ def certificate_arrays(sim: Simulation) -> dict[str, np.ndarray]:
     }
 
 
+def collisions(records: list) -> list[dict[str, Any]]:
+    """Every time a robot's disc overlapped an obstacle: one episode per robot and run of
+    consecutive periods with negative clearance, as {robot (from 1), t_start, t_end (s),
+    depth (m, the deepest overlap)}, in order of time."""
+    out: list[dict[str, Any]] = []
+    open_: dict[int, dict[str, Any]] = {}
+    for rec in records:
+        for i in range(len(rec.clearance)):
+            c = float(rec.clearance[i])
+            if c < 0.0:
+                ep = open_.get(i)
+                if ep is None or rec.t > ep["t_end"] + 1e-9:  # a new episode (records may have gaps)
+                    ep = open_[i] = {"robot": i + 1, "t_start": rec.t, "t_end": rec.t, "depth": 0.0}
+                    out.append(ep)
+                ep["t_end"] = float(rec.dense_t[-1])
+                ep["depth"] = max(ep["depth"], -c)
+            else:
+                open_.pop(i, None)
+    return out
+
+
 def formation_error(positions: np.ndarray, places: np.ndarray, edges: tuple[tuple[int, int], ...]) -> float:
     """max over edges of |(p_i - p_j) - (place_i - place_j)|; positions, places (Na, 2)."""
     err = positions - places
@@ -159,6 +182,7 @@ def metrics(sim: Simulation, wall_time: float) -> dict[str, Any]:
         "steps": len(log["t"]),
         "min_clearance": clear if np.isfinite(clear) else None,
         "collided": bool(np.isfinite(clear) and clear < 0.0),
+        "collisions": collisions(sim.records),
         "max_input_ratio": float(np.max(np.abs(log["input"]) / u_max)),
         "formation_error": formation_error(last_state[:, :2], last_place[:, :2], sim.scenario.formation.edges),
         "tracking_error": float(np.max(np.linalg.norm(last_state[:, :2] - last_place[:, :2], axis=1))),

@@ -196,6 +196,11 @@ def run_outcome(scenario_text: str, run: int, seed: int, duration: float | None 
                     "status": "ok",
                     "error": "",
                     "collided": m["collided"],
+                    "collision": "; ".join(
+                        f"robot {c['robot']} at t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep"
+                        for c in m["collisions"]
+                    ),
+                    "safety_interventions": m["safety_interventions"],
                     "min_clearance": m["min_clearance"],
                     "max_input_ratio": m["max_input_ratio"],
                     "formation_error": m["formation_error"],

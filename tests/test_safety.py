@@ -152,3 +152,31 @@ def test_the_safety_filter_stops_a_robot_short_of_an_obstacle(example1, moving):
     assert m["safety_interventions"] > 0
     first = int(np.argmax(log["safety_intervention"].any(axis=1)))
     assert first > 0 and not log["safety_intervention"][:first].any()  # nothing until it matters
+
+
+def test_a_collision_is_never_silent(tmp_path):
+    """`formation-sim run` once printed a collision as an ordinary line and exited 0. Now it
+    names the robot, the time and the depth, and exits 3 unless --allow-collision."""
+    import json
+    import subprocess
+    import sys
+
+    text = (SCENARIOS / "example1.toml").read_text()
+    text = text.replace("[weights]", "[planner]\nenabled = false\n\n[controller]\nsafety_filter = false\n\n[weights]")
+    scenario = tmp_path / "into_the_strip.toml"
+    scenario.write_text(text)
+
+    def cli(*extra):
+        cmd = [sys.executable, "-m", "sim", "run", str(scenario), "--out", str(tmp_path / "out"), "--duration", "56"]
+        return subprocess.run([*cmd, *extra], capture_output=True, text=True)
+
+    proc = cli()
+    assert proc.returncode == 3, proc.stderr
+    assert "COLLISION: robot 2 overlapped an obstacle from t = " in proc.stderr and "m deep" in proc.stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())  # the log is kept
+    episodes = summary["metrics"]["collisions"]
+    # The leader (on y = 0, the strip's edge) and robot 2 (at y = 1) go in; robot 3 (y = -1) does not.
+    assert summary["metrics"]["collided"] and sorted(c["robot"] for c in episodes) == [1, 2]
+    assert all(45.0 < c["t_start"] < 52.0 for c in episodes)
+    assert np.isclose(max(c["depth"] for c in episodes), -summary["metrics"]["min_clearance"])
+    assert cli("--allow-collision").returncode == 0
