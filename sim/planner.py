@@ -47,7 +47,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from sim.obstacles import Obstacle, clearance
-from sim.reference import Reference, rotation
+from sim.reference import Reference, rotation, turning_places
 from sim.robot import rk4_integrate
 from sim.tracking import tracking_torques
 
@@ -229,9 +229,27 @@ def interval_violation(req: PlanRequest, states: np.ndarray) -> float:
     return total
 
 
+def place_torques(req: PlanRequest, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """The nominal torques (..., Na, 2) each robot's place asks for at the samples, for
+    leader states (..., 5) under inputs (..., 2) (constant over the period, so the
+    reference's rate derivatives are zero). The leader's own, for world-frame offsets."""
+    rates = inputs * req.beta
+    if not req.rotate:
+        return np.broadcast_to(inputs[..., None, :], (*inputs.shape[:-1], len(req.places), 2))
+    return turning_places(states, rates, np.zeros_like(rates), req.places)[1] / req.beta
+
+
+def torque_violation(req: PlanRequest, states: np.ndarray, inputs: np.ndarray) -> float:
+    """How far the places' torques exceed the limits, summed (0 when every place's are within)."""
+    return float(np.sum(np.maximum(np.abs(place_torques(req, states[:-1], inputs)) - req.u_max, 0.0)))
+
+
 def merit(req: PlanRequest, end: np.ndarray, states: np.ndarray, inputs: np.ndarray) -> float:
     """The exact-penalty merit the trust-region iterations decrease."""
-    return float(np.sum(inputs**2) + PENALTY * (np.sum(np.abs(states[-1] - end)) + interval_violation(req, states)))
+    miss = np.sum(np.abs(states[-1] - end)) + interval_violation(req, states)
+    if req.rotate:
+        miss += torque_violation(req, states, inputs)
+    return float(np.sum(inputs**2) + PENALTY * miss)
 
 
 @dataclass(frozen=True)
@@ -263,6 +281,7 @@ class _Linearisation:
         self.dyn_rhs = (fb - np.einsum("kij,kj->ki", a, xb[:-1]) - np.einsum("kij,kj->ki", b, ub)).ravel()
         self.zb = np.concatenate([xb.ravel(), ub.ravel()])
         self.rows, self.rhs, self.groups, self.blocked = self._obstacle_rows()
+        self.torque_rows, self.torque_rhs = self._torque_rows() if req.rotate else (None, np.zeros(0))
         self.n_binaries = 0
         """Binaries of the MILP, once solve_milp has built it."""
         self.milp_nodes = 0
@@ -328,6 +347,37 @@ class _Linearisation:
             else sp.csr_matrix((0, self.nx + self.nu))
         )
         return mat, np.concatenate(rhs) if rhs else np.zeros(0), groups, blocked
+
+    def _torque_rows(self) -> tuple[sp.csr_matrix, np.ndarray]:
+        """Rows T z >= t that keep every place's torques within the limits, linearised
+        about the rollout (central differences in the leader's state and input at each
+        sample): tau_b + J (z_k - zb_k) within [-u_max, u_max], both sides as >= rows.
+
+        [gap] With offsets that turn with the heading, a place's torques are not the
+        leader's (an outer robot speeds up as the leader turns); bounding the leader's
+        alone let sharp detours ask followers for ten times their limits."""
+        req = self.req
+        m, n_places = req.steps, len(req.places)
+        h = 1e-6
+        pert = np.concatenate([np.zeros((1, 7)), h * np.eye(7), -h * np.eye(7)])  # (15, 7)
+        xs = self.xb[:-1, None, :] + pert[None, :, :5]
+        us = self.ub[:, None, :] + pert[None, :, 5:]
+        tau = place_torques(req, xs, us)  # (M, 15, Na, 2)
+        jac = (tau[:, 1:8] - tau[:, 8:15]) / (2 * h)  # (M, 7, Na, 2)
+        base = tau[:, 0]  # (M, Na, 2)
+        cols = np.concatenate(
+            [5 * np.arange(m)[:, None] + np.arange(5), self.nx + 2 * np.arange(m)[:, None] + np.arange(2)], axis=1
+        )  # (M, 7): z indices of x_k and u_k
+        zb_k = self.zb[cols]  # (M, 7)
+        coef = np.transpose(jac, (0, 2, 3, 1)).reshape(m, n_places * 2, 7)  # row (k, i, j) over the 7 columns
+        lin = base.reshape(m, -1) - np.einsum("krc,kc->kr", coef, zb_k)  # tau = lin + coef . z_k
+        u_max = np.tile(req.u_max, n_places)
+        rows = np.concatenate([-coef, coef], axis=1).reshape(-1, 7)  # -tau >= -u_max and tau >= -u_max
+        rhs = np.concatenate([lin - u_max, -u_max - lin], axis=1).ravel()
+        r_idx = np.repeat(np.arange(len(rows)), 7)
+        c_idx = np.repeat(cols, 4 * n_places, axis=0).ravel()
+        mat = sp.csr_matrix((rows.ravel(), (r_idx, c_idx)), shape=(len(rows), self.nx + self.nu))
+        return mat, rhs
 
     def _common(self, z: cp.Variable) -> tuple[list, cp.Expression]:
         """Dynamics, start, trust region and torque limits; and the end-state miss
@@ -433,15 +483,18 @@ class _Linearisation:
                 col = int(np.argmax(np.min(slack.reshape(2, -1), axis=0)))
                 faces[g.key] = int(g.faces[col])
             keep += [g.rows[0, col], g.rows[1, col]]
-        k = len(keep)
-        total = n + 5 + k  # z, end slack e, face slack s
+        soft_rows, soft_rhs = self.rows[np.array(keep, dtype=int)], self.rhs[np.array(keep, dtype=int)]
+        if self.torque_rows is not None:  # the places' torque limits, soft like the faces
+            soft_rows, soft_rhs = sp.vstack([soft_rows, self.torque_rows]), np.concatenate([soft_rhs, self.torque_rhs])
+        k = soft_rows.shape[0]
+        total = n + 5 + k  # z, end slack e, soft-row slack s
         eye_x = sp.eye(self.nx, total, format="csr")
         eye_u = sp.eye(self.nu, total, k=self.nx, format="csr")
         end_x = sp.eye(5, total, k=self.nx - 5, format="csr")
         end_e = sp.eye(5, total, k=n, format="csr")
         face_s = sp.eye(k, total, k=n + 5, format="csr")
         pad = sp.csr_matrix((0, 0))
-        face_rows = sp.hstack([self.rows[np.array(keep, dtype=int)], sp.csr_matrix((k, 5 + k))]) if k else pad
+        face_rows = sp.hstack([soft_rows, sp.csr_matrix((k, 5 + k))]) if k else pad
         blocks = [
             (sp.hstack([self.dyn, sp.csr_matrix((self.dyn.shape[0], 5 + k))]), self.dyn_rhs),
             (sp.eye(5, total, format="csr"), req.start),
@@ -459,7 +512,7 @@ class _Linearisation:
             (-end_e, np.zeros(5)),
         ]
         if k:
-            blocks += [(-face_rows - face_s, -self.rhs[np.array(keep, dtype=int)]), (-face_s, np.zeros(k))]
+            blocks += [(-face_rows - face_s, -soft_rhs), (-face_s, np.zeros(k))]
         a_mat = sp.vstack([b for b, _ in blocks]).tocsc()
         b_vec = np.concatenate([v for _, v in blocks])
         p_mat = sp.diags(np.concatenate([np.zeros(self.nx), 2.0 * np.ones(self.nu), np.zeros(5 + k)])).tocsc()
@@ -583,6 +636,8 @@ def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIG
             status = "does_not_rejoin"
         elif clear < 0.5 * req.margin:
             status = "unsafe"
+        elif np.max(np.abs(place_torques(req, states[:-1], ub)) / req.u_max) > 1.0 + 1e-3:
+            status = "beyond_a_place_torque_limit"
     return Plan(
         status=status,
         t0=req.t0,

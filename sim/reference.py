@@ -230,7 +230,16 @@ def place_states(
         xi = xi[..., None, :] + np.concatenate([places, np.zeros((len(places), 3))], axis=1)
         rates = np.broadcast_to(reference.rates(t)[..., None, :], (*t.shape, len(places), 2))
         return xi, rates.copy()
-    rates, rate_dots = reference.rates(t), reference.rate_derivatives(t)
+    out, place_rates = turning_places(xi, reference.rates(t), reference.rate_derivatives(t), places)
+    assert out.shape == (*t.shape, len(places), 5) and place_rates.shape == (*t.shape, len(places), 2)
+    return out, place_rates
+
+
+def turning_places(
+    xi: np.ndarray, rates: np.ndarray, rate_dots: np.ndarray, places: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The places p + R(phi) c_i of a leader in state xi (..., 5) with rates and rate
+    derivatives (..., 2): states (..., Na, 5) and rates (..., Na, 2), as in `place_states`."""
     phi, v, w = (xi[..., k, None, None] for k in (2, 3, 4))  # (..., 1, 1): over robots and x, y
     v1, w1 = rates[..., 0, None, None], rates[..., 1, None, None]
     v2, w2 = rate_dots[..., 0, None, None], rate_dots[..., 1, None, None]
@@ -242,6 +251,4 @@ def place_states(
     p2 = v1 * e + v * w * n + w1 * b - w**2 * a
     p3 = (v2 - v * w**2) * e + (2 * v1 * w + v * w1) * n + (w2 - w**3) * b - 3 * w * w1 * a
     pose, place_rates = flat_state(p1, p2, p3, heading=xi[..., None, 2])
-    out = np.concatenate([xi[..., None, :2] + a, pose], axis=-1)
-    assert out.shape == (*t.shape, len(places), 5) and place_rates.shape == (*t.shape, len(places), 2)
-    return out, place_rates
+    return np.concatenate([xi[..., None, :2] + a, pose], axis=-1), place_rates

@@ -180,3 +180,25 @@ def test_a_collision_is_never_silent(tmp_path):
     assert all(45.0 < c["t_start"] < 52.0 for c in episodes)
     assert np.isclose(max(c["depth"] for c in episodes), -summary["metrics"]["min_clearance"])
     assert cli("--allow-collision").returncode == 0
+
+
+@pytest.mark.parametrize("t0", [36.0, 38.0])
+def test_plans_keep_every_place_within_its_torque_limits(example1, t0):
+    """With offsets that turn with the heading, an outer robot's place speeds up as the
+    leader turns. Round a 7 m wide box the planner bounded the leader's torques alone and
+    asked robot 3's place for 2.3 times its limit. Checked independently: the places'
+    speeds along the plan, differentiated, against beta u_max."""
+    from sim.planner import replan, request_for
+
+    box = Obstacle.from_vertices(np.array([[-1.0, -4.0], [1.0, -4.0], [1.0, 3.0], [-1.0, 3.0]]))
+    sc = turning(example1)
+    plan = replan(request_for(sc, t0, 46, (box,)))
+    assert plan.ok, plan.status
+    ref = PlannedReference(sc.reference, plan)
+    beta, u_max = sc.params.beta_nominal, sc.params.u_max_array
+    samples = plan.t0 + plan.period * np.arange(len(plan.inputs))
+    h = 1e-4
+    for t in samples:  # one-sided differences, inside each period
+        xi = [place_states(ref, sc.formation.places, np.array([t + k * h]), True)[0][0] for k in range(3)]
+        accel = (-3 * xi[0][:, 3:5] + 4 * xi[1][:, 3:5] - xi[2][:, 3:5]) / (2 * h)
+        assert np.all(np.abs(accel / beta) <= u_max * 1.01), (t, accel / beta)
