@@ -10,7 +10,9 @@ Reports medians and p95s (machines are noisy; no timing is asserted anywhere):
   obstacles, the MILP's binaries, growth with obstacles and horizon, and SCIP against
   HiGHS on the same MILP (target: median within one sampling period, 0.5 s);
 - sweeps: runs of Example 1 per minute on local worker processes against one process
-  (target: close to linear in cores, at least 1.7x on 2).
+  (target: close to linear in cores, at least 1.7x on 2);
+- the safety property over random set-ups (`sim.random_setups`, 50 seeds, 8 with
+  --quick): pass rate, collisions, torques, arrivals.
 """
 
 from __future__ import annotations
@@ -153,6 +155,31 @@ def run_bench(quick: bool = False) -> Iterator[str]:
     yield f"  3 robots, 1 thread {rtf1:.1f}x vs 2 threads {rtf2:.1f}x: speed-up {rtf2 / rtf1:.2f}"
     yield from run_replan_bench(quick)
     yield from run_sweep_bench(quick)
+    yield from run_property_bench(quick)
+
+
+def run_property_bench(quick: bool = False) -> Iterator[str]:
+    """The closed loop's safety and liveness over random set-ups (not timed)."""
+    from sim.random_setups import check_setup
+
+    seeds = range(8 if quick else 50)
+    yield f"Safety property over {len(seeds)} random set-ups (3-8 robots, any heading, 1-3 obstacles)"
+    outcomes = [check_setup(s) for s in seeds]
+    passed = [o for o in outcomes if o.passed]
+    yield (
+        f"  passed {len(passed)}/{len(outcomes)}: collisions {sum(o.min_clearance <= 0 for o in outcomes)}, "
+        f"beyond a torque limit {sum(o.max_input_ratio > 1 + 1e-9 for o in outcomes)}, "
+        f"not at their places with room {sum(not o.arrived for o in outcomes)}; "
+        f"worst clearance {min(o.min_clearance for o in outcomes):.3f} m"
+    )
+    yield (
+        f"  fallback robot-steps {sum(o.fallbacks for o in outcomes)}, safety interventions "
+        f"{sum(o.interventions for o in outcomes)}, replans {sum(o.replans for o in outcomes)}, "
+        f"failed attempts {sum(o.replan_failures for o in outcomes)}"
+    )
+    for o in outcomes:
+        if not o.passed:
+            yield f"  failed: seed {o.seed}: {o}"
 
 
 def _box(x0: float, x1: float, y0: float, y1: float) -> Obstacle:

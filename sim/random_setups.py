@@ -1,0 +1,139 @@
+"""Random set-ups for the closed loop's safety and liveness property: random teams,
+formations, headings and obstacles, each a `Scenario` drawn from one seed.
+
+The property (`check_setup`): no robot's disc ever overlaps an obstacle (densely), no
+torque beyond its limit, and every robot within `ARRIVAL` of its place at the end whenever
+the obstacles leave room there. The benchmark runs it over many seeds, the tests over a few.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from sim.formation import Formation
+from sim.obstacles import Obstacle
+from sim.reference import StraightLine
+from sim.scenario import Scenario, load_scenario
+from sim.simulation import Simulation
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+ARRIVAL = 0.1
+"""m: how near its place each robot must be at the end."""
+START = -20.0
+"""m: where the reference starts (the obstacles lie between x = -6 and 10 m)."""
+ROOM = 1.0
+"""m: the end places must be this clear of every obstacle for ARRIVAL to be required."""
+
+
+def random_setup(seed: int) -> Scenario:
+    """3-8 robots on a random tree formation (world or turning offsets), starting near
+    their places with any heading (facing away included), 1-3 random convex obstacles
+    ahead of them on the way, a third of them moving."""
+    rng = np.random.default_rng(seed)
+    base = load_scenario(str(SCENARIOS / "example1.toml"))
+    n = int(rng.integers(3, 9))
+    places = np.zeros((n, 2))
+    edges = []
+    for j in range(1, n):
+        while True:  # a place at least 1.2 m from every other, within 4 m of the leader
+            cand = rng.uniform([-4.0, -3.0], [0.5, 3.0])
+            if np.min(np.linalg.norm(places[:j] - cand, axis=1)) >= 1.2:
+                break
+        places[j] = cand
+        edges.append((int(rng.integers(0, j)), j))
+    offsets = np.array([places[j] - places[i] for i, j in edges])
+    rotate = bool(rng.random() < 0.5)
+    speed = float(rng.uniform(0.5, 1.0))
+    reference = StraightLine((START, 0.0), 0.0, speed)
+    initial = np.zeros((n, 5))
+    initial[:, :2] = np.array([START, 0.0]) + places + rng.uniform(-0.7, 0.7, (n, 2))
+    initial[:, 2] = rng.uniform(-np.pi, np.pi, n)
+    obstacles = []
+    for _ in range(int(rng.integers(1, 4))):
+        centre = np.array([rng.uniform(-6.0, 10.0), rng.uniform(-3.0, 3.0)])
+        size = rng.uniform(0.4, 1.5)
+        angles = np.sort(rng.uniform(0.0, 2 * np.pi, 6))
+        corners = centre + size * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        velocity = rng.uniform(-0.1, 0.1, 2) if rng.random() < 1 / 3 else np.zeros(2)
+        try:
+            obstacles.append(Obstacle.from_vertices(_hull(corners), velocity))
+        except ValueError:
+            continue
+    f = Formation(n, tuple(edges), offsets, rotate)
+    return replace(
+        base,
+        name=f"random set-up {seed}",
+        initial_states=initial,
+        param_error=rng.uniform(-1.0, 1.0, (n, 2)),
+        radii=np.full(n, 0.3),
+        reference=reference,
+        formation=f,
+        obstacles=tuple(obstacles),
+        duration=float(np.ceil((20.0 - START) / speed)),
+    )
+
+
+def _hull(points: np.ndarray) -> np.ndarray:
+    from scipy.spatial import ConvexHull
+
+    return points[ConvexHull(points).vertices]
+
+
+@dataclass(frozen=True)
+class SetupOutcome:
+    seed: int
+    n_robots: int
+    rotate: bool
+    n_obstacles: int
+    min_clearance: float
+    max_input_ratio: float
+    end_error: float
+    """max over robots of |p_i - place_i| at the end (m)."""
+    room: bool
+    """Whether the end places were clear of every obstacle by ROOM."""
+    fallbacks: int
+    interventions: int
+    replans: int
+    replan_failures: int
+
+    @property
+    def safe(self) -> bool:
+        return self.min_clearance > 0.0 and self.max_input_ratio <= 1.0 + 1e-9
+
+    @property
+    def arrived(self) -> bool:
+        return self.end_error < ARRIVAL or not self.room
+
+    @property
+    def passed(self) -> bool:
+        return self.safe and self.arrived
+
+
+def check_setup(seed: int) -> SetupOutcome:
+    from sim.log import metrics
+
+    sc = random_setup(seed)
+    with Simulation(sc) as sim:
+        sim.run()
+        m = metrics(sim, 1.0)
+        places = sim.places_ahead(sim.t, 0)[0][0]
+        end = float(np.max(np.linalg.norm(sim.state[:, :2] - places[:, :2], axis=1)))
+        room = bool(np.all([o.signed_distance(places[:, :2], sim.t) > ROOM + sc.radii for o in sim.obstacles]))
+    clear = m["min_clearance"]
+    return SetupOutcome(
+        seed=seed,
+        n_robots=sc.n_robots,
+        rotate=sc.formation.rotate_with_heading,
+        n_obstacles=len(sc.obstacles),
+        min_clearance=np.inf if clear is None else clear,
+        max_input_ratio=m["max_input_ratio"],
+        end_error=end,
+        room=room,
+        fallbacks=m["sdp_fallbacks"],
+        interventions=m["safety_interventions"],
+        replans=m["replans"],
+        replan_failures=m["replan_failures"],
+    )
