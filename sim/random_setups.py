@@ -28,13 +28,13 @@ ROOM = 1.0
 """m: the end places must be this clear of every obstacle for ARRIVAL to be required."""
 
 
-def random_setup(seed: int) -> Scenario:
-    """3-8 robots on a random tree formation (world or turning offsets), starting near
-    their places with any heading (facing away included), 1-3 random convex obstacles
-    ahead of them on the way, a third of them moving."""
+def random_setup(seed: int, max_robots: int = 8, max_obstacles: int = 3) -> Scenario:
+    """3 to max_robots robots on a random tree formation (world or turning offsets),
+    starting near their places with any heading (facing away included), 1 to max_obstacles
+    random convex obstacles ahead of them on the way, a third of them moving."""
     rng = np.random.default_rng(seed)
     base = load_scenario(str(SCENARIOS / "example1.toml"))
-    n = int(rng.integers(3, 9))
+    n = int(rng.integers(3, max_robots + 1))
     places = np.zeros((n, 2))
     edges = []
     for j in range(1, n):
@@ -52,7 +52,7 @@ def random_setup(seed: int) -> Scenario:
     initial[:, :2] = np.array([START, 0.0]) + places + rng.uniform(-0.7, 0.7, (n, 2))
     initial[:, 2] = rng.uniform(-np.pi, np.pi, n)
     obstacles = []
-    for _ in range(int(rng.integers(1, 4))):
+    for _ in range(int(rng.integers(1, max_obstacles + 1))):
         centre = np.array([rng.uniform(-6.0, 10.0), rng.uniform(-3.0, 3.0)])
         size = rng.uniform(0.4, 1.5)
         angles = np.sort(rng.uniform(0.0, 2 * np.pi, 6))
@@ -112,10 +112,10 @@ class SetupOutcome:
         return self.safe and self.arrived
 
 
-def check_setup(seed: int) -> SetupOutcome:
+def check_setup(seed: int, max_robots: int = 8, max_obstacles: int = 3) -> SetupOutcome:
     from sim.log import metrics
 
-    sc = random_setup(seed)
+    sc = random_setup(seed, max_robots, max_obstacles)
     with Simulation(sc) as sim:
         sim.run()
         m = metrics(sim, 1.0)

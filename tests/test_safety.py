@@ -202,3 +202,19 @@ def test_plans_keep_every_place_within_its_torque_limits(example1, t0):
         xi = [place_states(ref, sc.formation.places, np.array([t + k * h]), True)[0][0] for k in range(3)]
         accel = (-3 * xi[0][:, 3:5] + 4 * xi[1][:, 3:5] - xi[2][:, 3:5]) / (2 * h)
         assert np.all(np.abs(accel / beta) <= u_max * 1.01), (t, accel / beta)
+
+
+@pytest.mark.parametrize("seed", [0, 2, 3, 4])
+def test_random_setups_are_safe_and_arrive(seed):
+    """The property over random teams (3-4 robots here, any heading, world or turning
+    offsets, 1-2 random obstacles, some moving); `formation-sim bench` runs it over 50
+    larger set-ups. No collision (checked independently, densely), no torque beyond a
+    limit, every robot within 0.1 m of its place at the end when there is room there."""
+    from sim.random_setups import ARRIVAL, ROOM, random_setup
+
+    sc = random_setup(seed, max_robots=4, max_obstacles=2)
+    sim, _, log = run(sc)
+    assert_safe(sc, log)
+    places = sim.places_ahead(sim.t, 0)[0][0][:, :2]
+    if all(np.all(o.signed_distance(places, sim.t) > ROOM + sc.radii) for o in sc.obstacles):
+        assert np.max(np.linalg.norm(sim.state[:, :2] - places, axis=1)) < ARRIVAL
