@@ -213,17 +213,25 @@ def plan_clearance(req: PlanRequest, dense_t: np.ndarray, dense: np.ndarray) -> 
     return float(np.min(clearance(list(req.obstacles), pts, dense_t, req.radii)))
 
 
+def face_slacks(req: PlanRequest, states: np.ndarray) -> list[np.ndarray]:
+    """For each obstacle, a_p . q - r_p(t) - rho of every face at every place of a rollout
+    (M+1, 5): (M+1, Na, R), negative where the inflated place is on the obstacle's side."""
+    pts = place_points(states, req.places, req.rotate)  # (M+1, Na, 2)
+    times = req.t0 + req.period * np.arange(len(states))
+    rho = req.radii + req.margin
+    out = []
+    for o in req.obstacles:
+        offs = np.stack([o.offsets_at(t) for t in times])  # (M+1, R)
+        out.append(np.einsum("kni,pi->knp", pts, o.normals) - offs[:, None, :] - rho[None, :, None])
+    return out
+
+
 def interval_violation(req: PlanRequest, states: np.ndarray) -> float:
     """How far the rollout breaks (11b)-(11c) with the no-corner-cutting rule: for every
     obstacle, robot and sampling interval, the best face's smaller slack at the two ends,
     a_p . q - r_p(t) - rho; the sum of the negative ones (0 when the plan is safe)."""
-    pts = place_points(states, req.places, req.rotate)  # (M+1, Na, 2)
-    times = req.t0 + req.period * np.arange(len(states))
-    rho = req.radii + req.margin
     total = 0.0
-    for o in req.obstacles:
-        offs = np.stack([o.offsets_at(t) for t in times])  # (M+1, R)
-        slack = np.einsum("kni,pi->knp", pts, o.normals) - offs[:, None, :] - rho[None, :, None]
+    for slack in face_slacks(req, states):
         best = np.max(np.minimum(slack[:-1], slack[1:]), axis=-1)  # (M, Na)
         total += float(np.sum(np.maximum(-best, 0.0)))
     return total
@@ -553,13 +561,8 @@ def trust_for_detour(req: PlanRequest, xb: np.ndarray) -> np.ndarray:
     nearest), plus a metre for the path to curve; the heading and turn-rate parts grow
     with it (a quarter of a radian per metre, at most 1.5), since a path that moves d
     sideways within a few metres must turn."""
-    pts = place_points(xb, req.places, req.rotate)  # (M+1, Na, 2)
-    times = req.t0 + req.period * np.arange(len(xb))
-    rho = req.radii + req.margin
     need = 0.0
-    for o in req.obstacles:
-        offs = np.stack([o.offsets_at(t) for t in times])  # (M+1, R)
-        slack = np.einsum("kni,pi->knp", pts, o.normals) - offs[:, None, :] - rho[None, :, None]
+    for slack in face_slacks(req, xb):
         inside = np.all(slack < 0.0, axis=-1)  # (M+1, Na)
         if inside.any():
             need = max(need, float(np.max(-slack[inside])))

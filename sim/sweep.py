@@ -21,7 +21,7 @@ import itertools
 import math
 import time
 import traceback
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -270,19 +270,8 @@ def scenario_toml(sc: Scenario) -> str:
             "workers": sc.controller.workers,
             "safety_filter": sc.controller.safety_filter,
         },
-        "planner": {
-            k: getattr(sc.planner, k)
-            for k in (
-                "enabled",
-                "lookahead",
-                "safety_margin",
-                "rejoin_time",
-                "max_steps",
-                "max_nodes",
-                "time_limit",
-                "retry_period",
-            )
-        },
+        # Every planner setting a scenario file has (all but the internal min_steps).
+        "planner": {f.name: getattr(sc.planner, f.name) for f in fields(sc.planner) if f.name != "min_steps"},
     }
     if f.edges:
         data["formation"] = {
