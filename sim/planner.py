@@ -585,13 +585,18 @@ def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIG
     end = req.base.state(np.array([times[-1]]))[0]
     ub = first_guess(req)
     xb, _ = rollout(req.start, ub, req.beta, req.period)
-    milp_trust = trust_for_detour(req, xb)
-    lin = _Linearisation(req, end, xb, ub, milp_trust)
     iterations = 1
     t_milp = time.perf_counter()
-    status, z, faces = (
-        ("blocked", None, {}) if lin.blocked else lin.solve_milp(req.max_nodes, req.time_limit, milp_solver)
-    )
+    # The MILP at the usual trust region first (fewer binaries, fast); only when no way is
+    # found within it, again with the region widened to reach round what is in the way.
+    for milp_trust in dict.fromkeys([tuple(MILP_TRUST), tuple(trust_for_detour(req, xb))]):
+        milp_trust = np.array(milp_trust)
+        lin = _Linearisation(req, end, xb, ub, milp_trust)
+        status, z, faces = (
+            ("blocked", None, {}) if lin.blocked else lin.solve_milp(req.max_nodes, req.time_limit, milp_solver)
+        )
+        if status == "optimal":
+            break
     milp_time = time.perf_counter() - t_milp
     n_binaries, milp_nodes = lin.n_binaries, lin.milp_nodes
     if status == "optimal" and z is not None:

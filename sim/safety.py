@@ -8,8 +8,10 @@ backup-policy safety filter: the candidate torques held over the coming period, 
 braking at the torque limits until the robot rests, must keep the robot's disc at least
 `CLEARANCE` from every obstacle (moving ones at their future positions). The motion is
 predicted on the model (1) at the nominal parameters and at both ends of the uncertainty
-bound (3), densely. When the candidate fails and braking at once does better, the robot
-brakes (a turn in place stays possible, since braking is checked afresh every period).
+bound (3), densely. When the controller's input fails, the robot applies the input nearest
+to it (scaled by the limits) that passes, among braking, braking with the controller's
+turn, and a grid of torques; so a robot stopped against an obstacle can still turn away
+and go round instead of freezing. When none passes, it takes the one that stays clearest.
 
 On by default; `[controller] safety_filter = false` switches it off so that the paper's
 method alone can be studied. Every intervention is recorded.
@@ -45,6 +47,10 @@ def braking_torques(state: np.ndarray, beta: np.ndarray, period: float, u_max: n
     return np.clip(-state[..., 3:5] / (period * beta), -u_max, u_max)
 
 
+GRID = np.array([[a, b] for a in (-1.0, -0.5, 0.0, 0.5, 1.0) for b in (-1.0, -0.5, 0.0, 0.5, 1.0)])
+"""Torques tried (as fractions of the limits) when the controller's input fails, (25, 2)."""
+
+
 def predicted_clearance(
     state: np.ndarray,
     u_first: np.ndarray | None,
@@ -54,8 +60,9 @@ def predicted_clearance(
     radii: np.ndarray,
     period: float,
 ) -> np.ndarray:
-    """Least clearance (Na,) of each robot under u_first over one period (None: braking
-    from the start), then braking to rest, for the nominal betas and both bounds."""
+    """Least clearance (B,) of each of B robot states (B, 5) under u_first (B, 2) over one
+    period (None: braking from the start), then braking to rest, for the nominal betas and
+    both bounds."""
     u_max, nominal = params.u_max_array, params.beta_nominal
     slowest = nominal - params.dbeta_max
     steps = 1 + int(np.ceil(np.max(np.abs(state[:, 3:5]) / (slowest * u_max), initial=0.0) / period))
@@ -81,16 +88,30 @@ def filter_inputs(
     radii: np.ndarray,
     period: float,
 ) -> FilterResult:
-    """The inputs to apply (Na, 2): u where it keeps CLEARANCE, else braking where that does
-    better. state (Na, 5) at time t."""
+    """The inputs to apply (Na, 2): u where it keeps CLEARANCE, else the nearest that does
+    (or the clearest). state (Na, 5) at time t."""
     if not obstacles:
         return FilterResult(u, np.zeros(len(u), bool), np.full(len(u), np.inf))
     candidate = predicted_clearance(state, u, obstacles, t, params, radii, period)
     unsafe = candidate < CLEARANCE
-    if not unsafe.any():
-        return FilterResult(u, unsafe, candidate)
-    brake = predicted_clearance(state, None, obstacles, t, params, radii, period)
-    intervene = unsafe & (brake > candidate)
-    out = u.copy()
-    out[intervene] = braking_torques(state[intervene], params.beta_nominal, period, params.u_max_array)
-    return FilterResult(out, intervene, np.where(intervene, brake, candidate))
+    out, clear = u.copy(), candidate.copy()
+    u_max = params.u_max_array
+    for i in np.flatnonzero(unsafe):
+        brake = braking_torques(state[i], params.beta_nominal, period, u_max)
+        options = np.vstack([brake, [brake[0], u[i, 1]], GRID * u_max])  # (C, 2)
+        c = predicted_clearance(
+            np.repeat(state[i : i + 1], len(options), 0),
+            options,
+            obstacles,
+            t,
+            params,
+            np.full(len(options), radii[i]),
+            period,
+        )
+        distance = np.linalg.norm((options - u[i]) / u_max, axis=1)
+        ok = c >= CLEARANCE
+        best = int(np.argmin(np.where(ok, distance, np.inf))) if ok.any() else int(np.argmax(c))
+        if ok.any() or c[best] > candidate[i]:
+            out[i], clear[i] = options[best], c[best]
+    intervened = np.any(out != u, axis=1)
+    return FilterResult(out, intervened, clear)

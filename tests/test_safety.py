@@ -218,3 +218,23 @@ def test_random_setups_are_safe_and_arrive(seed):
     places = sim.places_ahead(sim.t, 0)[0][0][:, :2]
     if all(np.all(o.signed_distance(places, sim.t) > ROOM + sc.radii) for o in sc.obstacles):
         assert np.max(np.linalg.norm(sim.state[:, :2] - places, axis=1)) < ARRIVAL
+
+
+def test_a_robot_stopped_against_an_obstacle_turns_away(example1):
+    """A robot that faces a box from 0.1 m away, its place beside the box: the filter once
+    could only brake (v and omega), and the robot stood there for ever. Now it may apply
+    the safe input nearest the controller's (turning in place, reversing) and goes round."""
+    box = Obstacle.from_vertices(np.array([[0.4, -1.0], [2.0, -1.0], [2.0, 1.0], [0.4, 1.0]]))
+    sc = replace(
+        example1,
+        initial_states=np.array([[0.0, 0.0, 0.0, 0.0, 0.0]]),
+        param_error=np.zeros((1, 2)),
+        radii=np.array([0.3]),
+        formation=Formation(1, (), np.zeros((0, 2))),
+        reference=StraightLine((0.0, 2.0), 0.0, 0.3),
+        obstacles=(box,),
+    )
+    _, m, log = run(sc, 40.0)
+    assert_safe(sc, log)
+    assert m["safety_interventions"] > 0
+    assert m["tracking_error"] < 0.1
