@@ -15,11 +15,13 @@ import time
 import traceback
 from collections.abc import Callable
 from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
 
 import numpy as np
 
+from server.rules import MAX_OBSTACLES, RuleError, check_speed
 from sim.avoidance import ReplanEvent
 from sim.log import collisions, formation_error, log_arrays, summary
 from sim.obstacles import Obstacle
@@ -28,6 +30,16 @@ from sim.sdp import Weights
 from sim.simulation import Simulation, StepRecord
 
 T = TypeVar("T")
+COMMAND_TIMEOUT = 10.0
+"""s a caller waits for the loop to take a command before it gets LoopBusyError (HTTP 503)."""
+IDLE_WAIT = 0.1
+"""s the loop waits at most for a command before it looks at the clock again."""
+
+
+class LoopBusyError(RuntimeError):
+    """The loop could not take a command in time; the command was withdrawn."""
+
+
 HISTORY = 240
 """Samples kept for the live plots (120 s at T = 0.5 s)."""
 
@@ -89,10 +101,11 @@ class SimulationLoop:
         self._versions = itertools.count()
         self._scenario_versions = itertools.count()
         self.max_records = max_records
-        self.speed = speed
+        self.speed = check_speed(speed)
         self.running = autoplay
         self.error: str | None = None
         self._wall_stepping = 0.0
+        self._next_step = time.monotonic()
         self._load(scenario)
 
     # -- lifecycle -------------------------------------------------------------------
@@ -118,11 +131,20 @@ class SimulationLoop:
         self._commands.put((fn, fut))
         return fut
 
-    def call(self, fn: Callable[[], T], timeout: float = 60.0) -> T:
-        """submit and wait; before the thread starts (or after it stops) fn runs here."""
+    def call(self, fn: Callable[[], T], timeout: float = COMMAND_TIMEOUT) -> T:
+        """submit and wait; before the thread starts (or after it stops) fn runs here.
+
+        Raises LoopBusyError when the loop could not take the command within `timeout`: the
+        command is then withdrawn, never applied later."""
         if not self.alive:
             return fn()
-        return self.submit(fn).result(timeout=timeout)
+        fut = self.submit(fn)
+        try:
+            return fut.result(timeout=timeout)
+        except FutureTimeout:
+            if fut.cancel():
+                raise LoopBusyError(f"the simulation was busy for {timeout:g} s; the request was not applied") from None
+            return fut.result()  # already being applied: it finishes soon
 
     @property
     def snapshot(self) -> Snapshot:
@@ -140,7 +162,8 @@ class SimulationLoop:
         return self._publish()
 
     def set_speed(self, speed: float) -> Snapshot:
-        self.speed = speed
+        self.speed = check_speed(speed)
+        self._next_step = time.monotonic()  # at once, whatever the old pace was
         return self._publish()
 
     def step_once(self) -> Snapshot:
@@ -164,6 +187,8 @@ class SimulationLoop:
         return self._snapshot
 
     def add_obstacle(self, obstacle: Obstacle) -> str:
+        if len(self.obstacles) >= MAX_OBSTACLES:
+            raise RuleError(f"at most {MAX_OBSTACLES} obstacles")
         oid = f"obstacle-{next(self._obstacle_ids)}"
         self.obstacles[oid] = obstacle
         self._apply_obstacles()
@@ -291,30 +316,35 @@ class SimulationLoop:
         return self._snapshot
 
     def _run(self) -> None:
-        next_step = time.monotonic()
+        self._next_step = time.monotonic()
         while not self._stop.is_set():
-            now = time.monotonic()
-            wait = max(0.0, next_step - now) if self.running else 0.1
-            self._drain(wait)
-            if self.running and time.monotonic() >= next_step:
-                self._step()
-                period = self.scenario.period / self.speed if np.isfinite(self.speed) else 0.0
-                # Behind schedule (a slow replan): carry on from now, do not race to catch up.
-                next_step = max(next_step + period, time.monotonic() - period)
+            try:
+                self._drain(self._next_step if self.running else time.monotonic() + IDLE_WAIT)
+                if self.running and time.monotonic() >= self._next_step:
+                    self._step()
+                    period = self.scenario.period / self.speed
+                    # Behind schedule (a slow replan): carry on from now, do not race to catch up.
+                    self._next_step = max(self._next_step + period, time.monotonic() - period)
+            except Exception as exc:  # nothing ends the loop: say what happened and go on
+                self.error = f"loop error at t = {self.sim.t:.2f} s: {exc!r}"
+                traceback.print_exc()
+                self._next_step = time.monotonic() + IDLE_WAIT
 
-    def _drain(self, wait: float) -> None:
-        try:
-            item = self._commands.get(timeout=wait) if wait > 0 else self._commands.get_nowait()
-        except queue.Empty:
-            return
-        while True:
-            fn, fut = item
+    def _drain(self, until: float) -> None:
+        """Run queued commands until the time `until` (monotonic) comes, and no longer: a
+        flood of commands never holds up the next step."""
+        while not self._stop.is_set():
+            left = until - time.monotonic()
+            try:
+                fn, fut = self._commands.get(timeout=min(left, IDLE_WAIT)) if left > 0 else self._commands.get_nowait()
+            except queue.Empty:
+                if left <= 0:
+                    return
+                continue
             if fut.set_running_or_notify_cancel():
                 try:
                     fut.set_result(fn())
                 except Exception as exc:  # the caller gets it; the loop goes on
                     fut.set_exception(exc)
-            try:
-                item = self._commands.get_nowait()
-            except queue.Empty:
+            if time.monotonic() >= until:
                 return

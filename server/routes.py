@@ -12,6 +12,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 
 from server.loop import SimulationLoop, Snapshot
+from server.rules import RuleError, check_weights, scenario_file, scenario_names
 from server.schemas import (
     ObstacleCreate,
     ObstacleMove,
@@ -25,8 +26,6 @@ from server.schemas import (
 )
 from sim.obstacles import ObstacleError
 from sim.scenario import ScenarioError, load_scenario, parse_scenario
-
-MAX_OBSTACLES = 50
 
 
 def get_loop(request: Request) -> SimulationLoop:
@@ -114,7 +113,7 @@ def read_weights(loop: LoopDep) -> WeightsModel:
 @weights_router.put("", response_model=WeightsModel)
 def update_weights(body: WeightsUpdate, loop: LoopDep) -> WeightsModel:
     # Read-modify-write on the loop's thread, so two clients' partial updates both land.
-    snap = loop.call(lambda: loop.set_weights(body.apply(loop.sim.weights)))
+    snap = loop.call(lambda: loop.set_weights(check_weights(loop.sim.weights, **body.changes())))
     return WeightsModel.of(snap.weights)
 
 
@@ -139,12 +138,7 @@ def add_obstacle(body: ObstacleCreate, loop: LoopDep) -> ObstaclePublic:
     except ObstacleError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
 
-    def add() -> str:
-        if len(loop.obstacles) >= MAX_OBSTACLES:
-            raise HTTPException(status.HTTP_409_CONFLICT, f"at most {MAX_OBSTACLES} obstacles")
-        return loop.add_obstacle(ob)
-
-    oid = loop.call(add)
+    oid = loop.call(lambda: loop.add_obstacle(ob))
     return ObstaclePublic.of(oid, ob, loop.snapshot.t)
 
 
@@ -184,10 +178,6 @@ def remove_obstacle(oid: str, loop: LoopDep) -> Response:
 control_router = APIRouter(prefix="/api", tags=["control"])
 
 
-def scenario_names(directory: Path) -> list[str]:
-    return sorted(p.stem for p in directory.glob("*.toml"))
-
-
 @control_router.get("/scenarios", response_model=list[str])
 def list_scenarios(request: Request) -> list[str]:
     return scenario_names(request.app.state.settings.scenarios_dir)
@@ -198,12 +188,11 @@ def load(body: ScenarioLoad, loop: LoopDep, request: Request) -> StatePublic:
     directory: Path = request.app.state.settings.scenarios_dir
     try:
         if body.name is not None:
-            if body.name not in scenario_names(directory):
-                raise HTTPException(
-                    status.HTTP_404_NOT_FOUND,
-                    f"no scenario {body.name!r}; known: {', '.join(scenario_names(directory))}",
-                )
-            scenario = load_scenario(str(directory / f"{body.name}.toml"))
+            try:
+                path = scenario_file(body.name, directory)
+            except RuleError as exc:
+                raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+            scenario = load_scenario(str(path))
         else:
             assert body.toml is not None
             scenario = parse_scenario(body.toml)

@@ -11,13 +11,15 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from dataclasses import replace
+from collections.abc import Callable
+from concurrent.futures import Future
 
 import numpy as np
 import viser
 import viser.uplot as uplot
 
 from server.loop import SimulationLoop, Snapshot
+from server.rules import RuleError, check_speed, check_weights, scenario_file
 from server.settings import Settings
 from sim.obstacles import Obstacle
 from sim.scenario import ScenarioError, load_scenario
@@ -39,7 +41,10 @@ COLOURS = np.array(
 BODY = np.array([[0.4, 0.0], [0.1, 0.25], [-0.3, 0.25], [-0.3, -0.25], [0.1, -0.25]])
 """The robots' outline (m), pointing along +x; scaled to each robot's radius / 0.3."""
 TRAIL = 600
-WEIGHT_RANGES = {"q1": (0.05, 20.0), "q2": (0.05, 20.0), "q3": (0.05, 20.0), "r": (0.05, 20.0), "gamma": (0.05, 5.0)}
+# The sliders' span; what a weight may be is `sim.sdp.WEIGHT_RANGES`, checked by server.rules.
+NOTICE_SECONDS = 8.0
+"""s a refusal stays at the top of the status."""
+SLIDER_RANGES = {"q1": (0.05, 20.0), "q2": (0.05, 20.0), "q3": (0.05, 20.0), "r": (0.05, 20.0), "gamma": (0.05, 5.0)}
 
 
 def extrude(polygon: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
@@ -86,6 +91,7 @@ class SceneView:
         self._scenario_version = -1
         self._obstacle_nodes: dict[str, tuple[viser.TransformControlsHandle, Obstacle]] = {}
         self._dragging: dict[str, float] = {}
+        self._notice, self._notice_until = "", 0.0
         self._last_plot_version = -1
         self._last_status = 0.0
         self._last_follow = 0.0
@@ -132,7 +138,7 @@ class SceneView:
                 name: gui.add_slider(
                     name, min=lo, max=hi, step=0.01, initial_value=float(np.clip(getattr(snap.weights, name), lo, hi))
                 )
-                for name, (lo, hi) in WEIGHT_RANGES.items()
+                for name, (lo, hi) in SLIDER_RANGES.items()
             }
         with gui.add_folder("Obstacles"):
             add = gui.add_button("Add a box ahead of the team")
@@ -146,39 +152,52 @@ class SceneView:
             self.plot_err = gui.add_uplot(*self._empty_series("error (m)"), title="Errors", aspect=1.6)
             self.plot_sdp = gui.add_uplot(*self._empty_series("ms"), title="SDP time (slowest robot)", aspect=1.6)
 
+        # Every value from the browser goes through server.rules, as the HTTP API's do: a
+        # refused one is put back (the controls follow the snapshot) and the reason shown.
         @self.play.on_click
         def _(_: object) -> None:
-            loop.submit(lambda: loop.set_running(not loop.running))
+            self._submit(lambda: loop.set_running(not loop.running))
 
         @step.on_click
         def _(_: object) -> None:
-            loop.submit(loop.step_once)
+            self._submit(loop.step_once)
 
         @reset.on_click
         def _(_: object) -> None:
-            loop.submit(loop.reset)
+            self._submit(loop.reset)
 
         @self.speed.on_update
         def _(_: object) -> None:
-            value = float(self.speed.value)
-            loop.submit(lambda: loop.set_speed(value))
+            try:
+                value = check_speed(self.speed.value)
+            except RuleError as exc:
+                self._refuse(str(exc))
+                return
+            if value != loop.snapshot.speed:
+                self._submit(lambda: loop.set_speed(value))
 
         @load.on_click
         def _(_: object) -> None:
             name = self.scenario.value
             try:
-                scenario = load_scenario(str(self.settings.scenarios_dir / f"{name}.toml"))
-            except ScenarioError as exc:
-                self.status.content = f"**Cannot load {name}:** {exc}"
+                scenario = load_scenario(str(scenario_file(name, self.settings.scenarios_dir)))
+            except (RuleError, ScenarioError) as exc:
+                self._refuse(f"cannot load that scenario: {exc}")
                 return
-            loop.submit(lambda: loop.load_scenario(scenario))
+            self._submit(lambda: loop.load_scenario(scenario))
 
         for name, slider in self.weights.items():
 
             def changed(_: object, name: str = name, slider: viser.GuiSliderHandle = slider) -> None:
-                value = float(slider.value)
-                if getattr(loop.snapshot.weights, name) != value:
-                    loop.submit(lambda: loop.set_weights(replace(loop.sim.weights, **{name: value})))
+                value = slider.value
+                if getattr(loop.snapshot.weights, name) == value:
+                    return
+                try:
+                    check_weights(loop.snapshot.weights, **{name: value})
+                except RuleError as exc:
+                    self._refuse(str(exc))
+                    return
+                self._submit(lambda: loop.set_weights(check_weights(loop.sim.weights, **{name: value})))
 
             slider.on_update(changed)
 
@@ -188,12 +207,26 @@ class SceneView:
             centre = lead[:2] + 10.0 * np.array([np.cos(lead[2]), np.sin(lead[2])])
             box = np.array([[-0.75, -0.75], [0.75, -0.75], [0.75, 0.75], [-0.75, 0.75]]) + centre
             ob = Obstacle.from_vertices(box)
-            loop.submit(lambda: loop.add_obstacle(ob))
+            self._submit(lambda: loop.add_obstacle(ob))
 
         @remove.on_click
         def _(_: object) -> None:
             oid = self.obstacle_choice.value
-            loop.submit(lambda: loop.remove_obstacle(oid) if oid in loop.obstacles else None)
+            self._submit(lambda: loop.remove_obstacle(oid) if oid in loop.obstacles else None)
+
+    def _refuse(self, message: str) -> None:
+        """Show why a control's value was refused, for a while, at the top of the status."""
+        self._notice, self._notice_until = message, time.monotonic() + NOTICE_SECONDS
+        self._last_status = 0.0  # at the next frame
+
+    def _submit(self, fn: Callable[[], object]) -> None:
+        """Queue fn on the loop; what it raises is shown, never lost."""
+
+        def done(fut: Future) -> None:
+            if not fut.cancelled() and fut.exception() is not None:
+                self._refuse(str(fut.exception()))
+
+        self.loop.submit(fn).add_done_callback(done)
 
     def _empty_series(self, label: str) -> tuple[tuple[np.ndarray, ...], tuple[uplot.Series, ...]]:
         return (np.zeros(2), np.zeros(2)), (uplot.Series(label="t (s)"), uplot.Series(label=label, stroke="gray"))
@@ -365,7 +398,9 @@ class SceneView:
 
     def _status_text(self, snap: Snapshot, t_shown: float) -> str:
         rate = self.updates_per_second
+        notice = [f"**Refused:** {self._notice}  "] if time.monotonic() < self._notice_until else []
         lines = [
+            *notice,
             f"**{snap.scenario_name}**  ",
             f"t = {t_shown:.1f} s ({'running' if snap.running else 'paused'}, speed {snap.speed:g}x)  ",
             (
@@ -422,9 +457,12 @@ class SceneView:
                 self._plan.points = polyline(snap.plan_path, 0.05)
                 self._update_plots(snap)
                 self.play.label = "Pause" if snap.running else "Play"
+                lo, hi = self.speed.min, self.speed.max
+                if abs(self.speed.value - snap.speed) > 1e-9 and lo <= snap.speed <= hi:
+                    self.speed.value = snap.speed
                 for name, slider in self.weights.items():
                     value = getattr(snap.weights, name)
-                    lo, hi = WEIGHT_RANGES[name]
+                    lo, hi = SLIDER_RANGES[name]
                     if abs(slider.value - value) > 1e-9 and lo <= value <= hi:
                         slider.value = value
             if time.monotonic() - self._last_status > 0.5:

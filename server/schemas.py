@@ -3,18 +3,17 @@
 from __future__ import annotations
 
 import math
+from typing import Annotated
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
+from server.rules import check_speed
 from sim.obstacles import Obstacle
-from sim.sdp import Weights
+from sim.sdp import WEIGHT_RANGES, Weights
 
-
-def _positive(value: float | None) -> float | None:
-    if value is not None and not (math.isfinite(value) and 0 < value <= 1e6):
-        raise ValueError("must be a finite number > 0 and <= 1e6")
-    return value
+Number = Annotated[float, Field(strict=True)]
+"""A JSON number: true, false or "1.5" are refused, not converted."""
 
 
 class WeightsModel(BaseModel):
@@ -30,30 +29,29 @@ class WeightsModel(BaseModel):
 
 
 class WeightsUpdate(BaseModel):
-    """Any subset of the weights; the others keep their values."""
+    """Any subset of the weights, each within its range (`sim.sdp.WEIGHT_RANGES`); the
+    others keep their values."""
 
     model_config = ConfigDict(extra="forbid")
-    q1: float | None = None
-    q2: float | None = None
-    q3: float | None = None
-    r: float | None = None
-    gamma: float | None = None
+    q1: Number | None = None
+    q2: Number | None = None
+    q3: Number | None = None
+    r: Number | None = None
+    gamma: Number | None = None
 
     @field_validator("q1", "q2", "q3", "r", "gamma")
     @classmethod
-    def _check(cls, v: float | None) -> float | None:
-        return _positive(v)
+    def _check(cls, v: float | None, info: ValidationInfo) -> float | None:
+        lo, hi = WEIGHT_RANGES[info.field_name]
+        if v is not None and not (math.isfinite(v) and lo <= v <= hi):
+            raise ValueError(f"must be a number from {lo:g} to {hi:g}")
+        return v
 
-    def apply(self, w: Weights) -> Weights:
-        return Weights(
-            **{
-                k: (getattr(self, k) if getattr(self, k) is not None else getattr(w, k))
-                for k in ("q1", "q2", "q3", "r", "gamma")
-            }
-        )
+    def changes(self) -> dict[str, float]:
+        return {k: v for k, v in self.model_dump().items() if v is not None}
 
 
-Point = tuple[float, float]
+Point = tuple[Number, Number]
 
 
 class ObstacleCreate(BaseModel):
@@ -63,9 +61,9 @@ class ObstacleCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     vertices: list[Point] | None = Field(None, max_length=64)
     normals: list[Point] | None = Field(None, max_length=64)
-    offsets: list[float] | None = Field(None, max_length=64)
+    offsets: list[Number] | None = Field(None, max_length=64)
     velocity: Point = (0.0, 0.0)
-    at_time: float | None = None
+    at_time: Number | None = None
 
     @model_validator(mode="after")
     def _one_form(self) -> ObstacleCreate:
@@ -143,14 +141,12 @@ class ScenarioLoad(BaseModel):
 
 class SpeedModel(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    speed: float = Field(..., description="simulated seconds per wall second, in (0, 100]")
+    speed: Number = Field(..., description="simulated seconds per wall second, from 0.01 to 100")
 
     @field_validator("speed")
     @classmethod
     def _range(cls, v: float) -> float:
-        if not (math.isfinite(v) and 0 < v <= 100):
-            raise ValueError("speed must be > 0 and <= 100")
-        return v
+        return check_speed(v)
 
 
 class ReplanEventModel(BaseModel):

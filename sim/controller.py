@@ -29,10 +29,12 @@ import numpy as np
 from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation, hbar
 from sim.robot import RobotParams, saturate
-from sim.sdp import RobotSdp, SdpInput, SdpResult, Weights
+from sim.sdp import WEIGHT_RANGES, RobotSdp, SdpInput, SdpResult, Weights
 from sim.tracking import tracking_torques
 
 T = TypeVar("T")
+GAMMA_LARGE = WEIGHT_RANGES["gamma"][1]
+"""The diagnosis's gamma -> inf: at 1e3 the disturbance terms of (27c)-(27d) are ~1e-6."""
 
 
 @dataclass(frozen=True)
@@ -140,10 +142,12 @@ class TeamController:
         small; if not, no gain stabilises Omega(k) at all."""
         if np.any(data.lo > data.hi):
             return "(27e): the place's feedforward torque is beyond the limit"
-        relaxed = self._solve(i, data, replace(weights, gamma=1e6), self.formation.q_scalar(weights.q1, weights.q2))
+        q_i = self.formation.q_scalar(weights.q1, weights.q2)
+        relaxed = self._solve(i, data, replace(weights, gamma=GAMMA_LARGE), q_i)
         if relaxed.ok:
             return (
-                f"(27c)-(27d): {result.status.split(':')[0]} at gamma = {weights.gamma:g}, solved as gamma -> inf: "
+                f"(27c)-(27d): {result.status.split(':')[0]} at gamma = {weights.gamma:g}, "
+                f"solved at gamma = {GAMMA_LARGE:g}: "
                 "gamma too small for these weights"
             )
         if abs(place[3]) < 1e-3:

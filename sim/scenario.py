@@ -20,7 +20,7 @@ from sim.formation import Formation, FormationError
 from sim.obstacles import Obstacle, ObstacleError
 from sim.reference import Circle, Reference, StraightLine, WaypointPath
 from sim.robot import RobotParams
-from sim.sdp import Weights
+from sim.sdp import WEIGHT_RANGES, Weights
 
 
 class ScenarioError(ValueError):
@@ -351,10 +351,7 @@ class _Parser:
     def weights(self, tbl: dict[str, Any]) -> Weights:
         self.keys(tbl, "[weights]", {"q1", "q2", "q3", "r", "gamma"})
         d = Weights()
-        vals = {
-            k: self.number(tbl, k, "weights", getattr(d, k), lo=0.0, hi=1e6, lo_open=True)
-            for k in ("q1", "q2", "q3", "r", "gamma")
-        }
+        vals = {k: self.number(tbl, k, "weights", getattr(d, k), lo=lo, hi=hi) for k, (lo, hi) in WEIGHT_RANGES.items()}
         return Weights(**vals)
 
     def controller(self, tbl: dict[str, Any]) -> ControllerSettings:

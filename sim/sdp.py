@@ -51,6 +51,16 @@ certificates are checked against); the optimality gap to 1e-6, which saves ~10% 
 iterations at no visible cost in u."""
 
 
+WEIGHT_RANGES: dict[str, tuple[float, float]] = {
+    "q1": (1e-3, 1e3),
+    "q2": (1e-3, 1e3),
+    "q3": (1e-3, 1e3),
+    "r": (1e-3, 1e3),
+    "gamma": (1e-3, 1e3),
+}
+"""Each weight's valid range, wherever a weight comes from (scenario file, API, slider)."""
+
+
 @dataclass(frozen=True)
 class Weights:
     """The paper's weights (q1, q2, q3, r, gamma) of (16)-(17)."""
@@ -62,10 +72,13 @@ class Weights:
     gamma: float = 1.2
 
     def __post_init__(self) -> None:
-        for name in ("q1", "q2", "q3", "r", "gamma"):
+        for name, (lo, hi) in WEIGHT_RANGES.items():
             value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"weight {name} must be a positive finite number, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, int | float) or not (lo <= value <= hi):
+                raise ValueError(f"weight {name} must be a number from {lo:g} to {hi:g}, got {value!r}")
+
+    def as_dict(self) -> dict[str, float]:
+        return {name: getattr(self, name) for name in WEIGHT_RANGES}
 
 
 @dataclass(frozen=True)

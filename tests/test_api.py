@@ -57,12 +57,15 @@ def test_infeasible_gamma_shows_the_fallback(client):
 @pytest.mark.parametrize(
     ("method", "url", "body", "code", "match"),
     [
-        ("put", "/api/weights", {"gamma": -1}, 422, "must be a finite number > 0"),
+        ("put", "/api/weights", {"gamma": -1}, 422, "must be a number from 0.001 to 1000"),
         ("put", "/api/weights", {"gamma": "abc"}, 422, "valid number"),
-        ("put", "/api/weights", {"gamma": 1e9}, 422, "<= 1e6"),
+        ("put", "/api/weights", {"gamma": 1e9}, 422, "from 0.001 to 1000"),
+        ("put", "/api/weights", {"gamma": True}, 422, "valid number"),
+        ("put", "/api/weights", {"gamma": "1.5"}, 422, "valid number"),
         ("put", "/api/weights", {"delta": 1}, 422, "Extra inputs"),
-        ("put", "/api/speed", {"speed": 0}, 422, "speed must be > 0"),
-        ("put", "/api/speed", {"speed": 1000}, 422, "<= 100"),
+        ("put", "/api/speed", {"speed": 0}, 422, "speed must be a number from 0.01 to 100"),
+        ("put", "/api/speed", {"speed": 1e-12}, 422, "from 0.01 to 100"),
+        ("put", "/api/speed", {"speed": 1000}, 422, "from 0.01 to 100"),
         ("post", "/api/obstacles", {"vertices": [[0, 0], [1, 1], [1, 0], [0, 1]]}, 422, "convex"),
         ("post", "/api/obstacles", {"vertices": [[0, 0], [1, 0]]}, 422, "at least 3"),
         (

@@ -1,0 +1,50 @@
+"""The rules every request to the live simulation obeys, whether it comes over HTTP or from
+the scene's GUI over its websocket: one home, so that neither path can bypass the other.
+
+A broken rule raises RuleError with a message for people; the app answers it with 422 and
+the GUI shows it in the status and puts the control back."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from sim.sdp import Weights
+
+SPEED_RANGE = (0.01, 100.0)
+"""Simulated seconds per wall second the loop can be asked for."""
+MAX_OBSTACLES = 50
+"""Obstacles the live simulation holds at most (scenario files obey the same cap)."""
+
+
+class RuleError(ValueError):
+    """A request that the live simulation refuses; the message says why."""
+
+
+def check_speed(speed: object) -> float:
+    lo, hi = SPEED_RANGE
+    number = isinstance(speed, int | float) and not isinstance(speed, bool)
+    if not (number and math.isfinite(speed) and lo <= speed <= hi):  # type: ignore[arg-type]
+        raise RuleError(f"speed must be a number from {lo:g} to {hi:g}, got {speed!r}")
+    return float(speed)
+
+
+def check_weights(current: Weights, **changes: object) -> Weights:
+    """current with some weights changed, each checked against its range."""
+    try:
+        return Weights(**{**current.as_dict(), **changes})
+    except (TypeError, ValueError) as exc:
+        raise RuleError(str(exc)) from None
+
+
+def scenario_names(directory: Path) -> list[str]:
+    return sorted(p.stem for p in directory.glob("*.toml"))
+
+
+def scenario_file(name: object, directory: Path) -> Path:
+    """The file of a scenario known by name; only names listed in the folder are valid, so
+    no path ever reaches the file system from a request."""
+    names = scenario_names(directory)
+    if not isinstance(name, str) or name not in names:
+        raise RuleError(f"no scenario {name!r}; known: {', '.join(names)}")
+    return directory / f"{name}.toml"
