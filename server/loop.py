@@ -101,6 +101,7 @@ class SimulationLoop:
         self._versions = itertools.count()
         self._scenario_versions = itertools.count()
         self.max_records = max_records
+        self.command_timeout = COMMAND_TIMEOUT
         self.speed = check_speed(speed)
         self.running = autoplay
         self.error: str | None = None
@@ -131,13 +132,14 @@ class SimulationLoop:
         self._commands.put((fn, fut))
         return fut
 
-    def call(self, fn: Callable[[], T], timeout: float = COMMAND_TIMEOUT) -> T:
+    def call(self, fn: Callable[[], T], timeout: float | None = None) -> T:
         """submit and wait; before the thread starts (or after it stops) fn runs here.
 
         Raises LoopBusyError when the loop could not take the command within `timeout`: the
         command is then withdrawn, never applied later."""
         if not self.alive:
             return fn()
+        timeout = self.command_timeout if timeout is None else timeout
         fut = self.submit(fn)
         try:
             return fut.result(timeout=timeout)
@@ -156,6 +158,8 @@ class SimulationLoop:
         return self._publish()
 
     def set_running(self, running: bool) -> Snapshot:
+        if running and not self.running:
+            self._next_step = time.monotonic()
         self.running = running
         if running:
             self.error = None
@@ -319,7 +323,7 @@ class SimulationLoop:
         self._next_step = time.monotonic()
         while not self._stop.is_set():
             try:
-                self._drain(self._next_step if self.running else time.monotonic() + IDLE_WAIT)
+                self._drain()
                 if self.running and time.monotonic() >= self._next_step:
                     self._step()
                     period = self.scenario.period / self.speed
@@ -330,10 +334,13 @@ class SimulationLoop:
                 traceback.print_exc()
                 self._next_step = time.monotonic() + IDLE_WAIT
 
-    def _drain(self, until: float) -> None:
-        """Run queued commands until the time `until` (monotonic) comes, and no longer: a
-        flood of commands never holds up the next step."""
+    def _drain(self) -> None:
+        """Run queued commands until the next step is due (or IDLE_WAIT has passed while
+        paused), and no longer: a flood of commands never holds up stepping. The step time
+        is read afresh after every command, so a change of speed or play applies at once."""
+        idle_until = time.monotonic() + IDLE_WAIT
         while not self._stop.is_set():
+            until = self._next_step if self.running else idle_until
             left = until - time.monotonic()
             try:
                 fn, fut = self._commands.get(timeout=min(left, IDLE_WAIT)) if left > 0 else self._commands.get_nowait()
@@ -346,5 +353,5 @@ class SimulationLoop:
                     fut.set_result(fn())
                 except Exception as exc:  # the caller gets it; the loop goes on
                     fut.set_exception(exc)
-            if time.monotonic() >= until:
+            if time.monotonic() >= (self._next_step if self.running else idle_until):
                 return

@@ -132,7 +132,7 @@ class SceneView:
             )
             names = sorted(p.stem for p in self.settings.scenarios_dir.glob("*.toml"))
             self.scenario = gui.add_dropdown("Scenario", names, initial_value=names[0] if names else None)
-            load = gui.add_button("Load scenario")
+            self._load_button = load = gui.add_button("Load scenario")
         with gui.add_folder("Weights"):
             self.weights = {
                 name: gui.add_slider(

@@ -1,0 +1,178 @@
+"""Hard to break: the cases an outside probe found, each kept as a test. The loop cannot
+die or freeze, bad numbers never give a 500, the scene's GUI obeys the API's rules, and
+request bodies are bounded however they arrive."""
+
+import asyncio
+import threading
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server.app import create_app
+from server.local import free_port
+from server.settings import Settings
+
+
+def make_app(**overrides):
+    settings = dict(viser=False, autoplay=False, port=free_port(), viser_port=free_port())
+    return create_app(Settings(**{**settings, **overrides}))
+
+
+@pytest.fixture
+def client():
+    with TestClient(make_app()) as c:
+        yield c
+
+
+def wait_for(predicate, seconds=5.0):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_a_failing_command_or_step_does_not_end_the_loop(client):
+    loop = client.app.state.loop
+
+    def boom():
+        raise ZeroDivisionError("as a speed of 0 once did")
+
+    with pytest.raises(ZeroDivisionError):
+        loop.call(boom)
+    original = loop._step
+
+    def bad_step():
+        loop._step = original
+        raise OverflowError("as a wait of 5e11 s once did")
+
+    loop.call(lambda: setattr(loop, "_step", bad_step))
+    loop.call(lambda: loop.set_running(True))
+    assert loop.alive
+    t0 = client.get("/api/state").json()["t"]
+    assert wait_for(lambda: client.get("/api/state").json()["t"] > t0 + 1.0)
+
+
+def test_a_speed_change_applies_at_once(client):
+    """speed 0.01 then 2 once left the loop waiting ~500 s for its next step."""
+    assert client.put("/api/speed", json={"speed": 0.01}).status_code == 200
+    client.post("/api/play")
+    time.sleep(0.3)
+    t0 = client.get("/api/state").json()["t"]
+    assert client.put("/api/speed", json={"speed": 2}).status_code == 200
+    assert wait_for(lambda: client.get("/api/state").json()["t"] >= t0 + 1.0, 3.0)
+
+
+def test_a_command_the_loop_cannot_take_in_time_is_503_and_never_applied(client):
+    from server.loop import LoopBusyError
+
+    loop = client.app.state.loop
+    loop.command_timeout = 0.3
+    loop.submit(lambda: time.sleep(1.5))  # the loop is busy
+    time.sleep(0.05)
+    r = client.put("/api/weights", json={"gamma": 3.0})
+    assert r.status_code == 503 and "not applied" in r.json()["detail"]
+    time.sleep(1.6)
+    assert client.get("/api/weights").json()["gamma"] == 1.2
+    with pytest.raises(LoopBusyError):
+        loop.submit(lambda: time.sleep(1.0))
+        loop.call(lambda: None, timeout=0.1)
+
+
+def test_sustained_writes_do_not_starve_stepping(client):
+    """40 clients writing once advanced the simulation 0.5 s in 60 s at speed 2."""
+    loop = client.app.state.loop
+    client.put("/api/speed", json={"speed": 2})
+    client.post("/api/play")
+    stop = threading.Event()
+
+    def writer():
+        while not stop.is_set():
+            loop.submit(lambda: loop.set_weights(loop.sim.weights))
+
+    threads = [threading.Thread(target=writer) for _ in range(8)]
+    for th in threads:
+        th.start()
+    try:
+        t0, w0 = loop.snapshot.t, time.monotonic()
+        time.sleep(3.0)
+        advanced, wall = loop.snapshot.t - t0, time.monotonic() - w0
+    finally:
+        stop.set()
+        for th in threads:
+            th.join()
+    assert advanced >= 0.5 * 2 * wall  # at least half the pace asked for, with the queue flooded
+
+
+@pytest.mark.parametrize(
+    ("url", "text"),
+    [
+        ("/api/weights", '{"gamma": NaN}'),
+        ("/api/weights", '{"q1": Infinity}'),
+        ("/api/weights", '{"r": 1e309}'),
+        ("/api/speed", '{"speed": NaN}'),
+        ("/api/speed", '{"speed": -Infinity}'),
+        ("/api/obstacles/obstacle-1", '{"position": [NaN, 0]}'),
+        ("/api/obstacles/obstacle-1", '{"delta": [1e309, 0]}'),
+    ],
+)
+def test_non_finite_numbers_are_422_never_500(client, url, text):
+    before = client.get("/api/state").json()
+    r = client.put(url, content=text, headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert client.get("/api/state").json()["weights"] == before["weights"]
+
+
+def test_non_finite_obstacle_velocity_is_422(client):
+    body = '{"vertices": [[0, 0], [1, 0], [0, 1]], "velocity": [NaN, 0]}'
+    r = client.post("/api/obstacles", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+
+
+def test_a_chunked_body_is_bounded_as_it_streams(client):
+    """Without Content-Length the 1 MB check once let three 300 MB bodies through."""
+    sent = 0
+
+    def chunks():
+        nonlocal sent
+        for _ in range(300):
+            sent += 100_000
+            yield b" " * 100_000
+
+    r = client.post("/api/scenario", content=chunks(), headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    assert "over 1000000 bytes" in r.text
+
+
+def test_the_gui_obeys_the_api_rules():
+    """Values sent over the scene's websocket once bypassed validation: the scenario
+    dropdown set to a path loaded any TOML on disk, r = 1e300 and speed -3 were applied.
+    Each message goes in here by the path a websocket message takes."""
+    from viser._messages import GuiUpdateMessage
+
+    app = make_app(viser=True)
+    with TestClient(app) as c:
+        scene = app.state.scene
+        loop = app.state.loop
+        scene.server.gui._resolve_client = lambda client_id: object()  # a client, as if connected
+
+        def send(handle, value):
+            message = GuiUpdateMessage(handle._impl.uuid, {"value": value})
+            asyncio.run(scene.server.gui._handle_gui_updates("test-client", message))
+
+        name = loop.snapshot.scenario_name
+        send(scene.scenario, "../../../../tmp/evil")
+        send(scene._load_button, None)
+        time.sleep(0.3)
+        assert loop.snapshot.scenario_name == name
+        assert "no scenario '../../../../tmp/evil'" in scene._notice
+        assert "/tmp" not in scene._notice.split("known:")[1]
+        send(scene.weights["r"], 1e300)
+        send(scene.speed, -3.0)
+        send(scene.speed, float("nan"))
+        time.sleep(0.3)
+        state = c.get("/api/state").json()
+        assert state["weights"]["r"] == 1.0 and state["speed"] == 1.0
+        assert "speed must be" in scene._notice
