@@ -23,9 +23,9 @@ import numpy as np
 
 from server.rules import MAX_OBSTACLES, RuleError, check_speed
 from sim.avoidance import ReplanEvent
-from sim.log import collisions, formation_error, log_arrays, summary
+from sim.log import collisions, formation_error
 from sim.obstacles import Obstacle
-from sim.scenario import Scenario
+from sim.scenario import Scenario, ScenarioError, check_budget
 from sim.sdp import Weights
 from sim.simulation import Simulation, StepRecord
 
@@ -193,6 +193,10 @@ class SimulationLoop:
     def add_obstacle(self, obstacle: Obstacle) -> str:
         if len(self.obstacles) >= MAX_OBSTACLES:
             raise RuleError(f"at most {MAX_OBSTACLES} obstacles")
+        try:
+            check_budget(replace(self.scenario, obstacles=(*self.obstacles.values(), obstacle)))
+        except ScenarioError as exc:
+            raise RuleError(str(exc)) from None
         oid = f"obstacle-{next(self._obstacle_ids)}"
         self.obstacles[oid] = obstacle
         self._apply_obstacles()
@@ -207,8 +211,10 @@ class SimulationLoop:
         del self.obstacles[oid]
         self._apply_obstacles()
 
-    def log_files(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        return log_arrays(self.sim), summary(self.sim, self._wall_stepping)
+    def log_view(self) -> tuple[Simulation, float]:
+        """What the downloads are built from, off this thread: a view of the run so far and
+        the wall time spent stepping."""
+        return self.sim.view(), self._wall_stepping
 
     # -- internals ---------------------------------------------------------------------
     def _load(self, scenario: Scenario) -> None:

@@ -24,6 +24,7 @@ from server.schemas import (
     WeightsModel,
     WeightsUpdate,
 )
+from sim.log import log_arrays, summary
 from sim.obstacles import ObstacleError
 from sim.scenario import ScenarioError, load_scenario, parse_scenario
 
@@ -82,7 +83,8 @@ def read_state(loop: LoopDep, request: Request) -> StatePublic:
 
 @state_router.get("/log.npz", response_class=Response)
 def download_log(loop: LoopDep) -> Response:
-    arrays, _ = loop.call(loop.log_files)
+    view, _ = loop.call(loop.log_view)
+    arrays = log_arrays(view)  # here, on the request's thread: the loop steps on meanwhile
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     return Response(
@@ -94,7 +96,8 @@ def download_log(loop: LoopDep) -> Response:
 
 @state_router.get("/summary.json")
 def download_summary(loop: LoopDep) -> Response:
-    _, info = loop.call(loop.log_files)
+    view, wall = loop.call(loop.log_view)
+    info = summary(view, wall)
     return Response(
         json.dumps(info, indent=2),
         media_type="application/json",

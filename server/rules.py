@@ -9,12 +9,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from sim.scenario import MAX_OBSTACLES
 from sim.sdp import Weights
+
+__all__ = ["MAX_OBSTACLES", "RuleError", "check_speed", "check_weights", "scenario_file", "scenario_names"]
 
 SPEED_RANGE = (0.01, 100.0)
 """Simulated seconds per wall second the loop can be asked for."""
-MAX_OBSTACLES = 50
-"""Obstacles the live simulation holds at most (scenario files obey the same cap)."""
 
 
 class RuleError(ValueError):

@@ -168,6 +168,10 @@ class Avoidance:
         self.plan = None
         self._next_attempt = -np.inf
 
+    def trim(self, keep: int) -> None:
+        """Keep only the latest `keep` events and plans (a long-running server)."""
+        del self.events[:-keep], self.plans[:-keep]
+
     def obstacles_changed(self) -> None:
         self._next_attempt = -np.inf
 

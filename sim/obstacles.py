@@ -11,8 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-FAR = 1e4
-"""Half-width (m) of the box that closes unbounded obstacles for distance queries."""
+FAR = 1e7
+"""Half-width (m) of the box that closes unbounded obstacles for distance queries: far
+beyond anywhere a team goes (at 1e4, corners 5 km out were taken for the box's own)."""
 
 
 class ObstacleError(ValueError):

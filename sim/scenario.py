@@ -27,6 +27,39 @@ class ScenarioError(ValueError):
     """A scenario that cannot be run; the message names the field and the problem."""
 
 
+MAX_OBSTACLES = 50
+MAX_CORNERS = 64
+"""Half-planes (or vertices) of one obstacle."""
+MAX_STEP_WORK = 200_000
+"""robots x substeps x (1 + the obstacles' corners): what one period costs to integrate
+and check (Example 1: 150). Above it a step would take seconds to minutes."""
+MAX_TRIGGER_POINTS = 200_000
+"""robots x the samples of the trigger's look-ahead (4 a period): its arrays' size."""
+MAX_STEP_BYTES = 1_000_000
+"""The dense states one step records (robots x substeps x 5 numbers)."""
+
+
+def check_budget(sc: Scenario) -> None:
+    """Refuse a scenario whose one step would cost too much time or memory: checked
+    wherever a scenario is read (files, the API, the GUI), with the numbers in the message."""
+    corners = sum(len(o.normals) for o in sc.obstacles)
+    work = sc.n_robots * sc.substeps * (1 + corners)
+    if work > MAX_STEP_WORK:
+        raise ScenarioError(
+            f"cost: one step is {sc.n_robots} robots x {sc.substeps} substeps x (1 + {corners} obstacle corners)"
+            f" = {work} units of work, at most {MAX_STEP_WORK}: use fewer substeps, robots or obstacles"
+        )
+    points = sc.n_robots * int(np.ceil(sc.planner.lookahead / (0.25 * sc.period)))
+    if sc.planner.enabled and points > MAX_TRIGGER_POINTS:
+        raise ScenarioError(
+            f"cost: planner.lookahead = {sc.planner.lookahead:g} s at simulation.period = {sc.period:g} s checks "
+            f"{points} robot-samples, at most {MAX_TRIGGER_POINTS}: a shorter look-ahead or a longer period"
+        )
+    step_bytes = sc.n_robots * sc.substeps * 5 * 8
+    if step_bytes > MAX_STEP_BYTES:
+        raise ScenarioError(f"cost: one step records {step_bytes} bytes, at most {MAX_STEP_BYTES}: fewer substeps")
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -76,7 +109,11 @@ def parse_scenario(text: str) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"not valid TOML: {exc}") from None
-    return _Parser().scenario(data)
+    except RecursionError:
+        raise ScenarioError("not valid TOML: nested too deeply") from None
+    scenario = _Parser().scenario(data)
+    check_budget(scenario)
+    return scenario
 
 
 class _Parser:
@@ -203,7 +240,7 @@ class _Parser:
 
         simt = self.table(data, "simulation")
         self.keys(simt, "[simulation]", {"period", "duration", "seed", "substeps"})
-        period = self.number(simt, "period", "simulation", 0.5, lo=0.0, hi=10.0, lo_open=True)
+        period = self.number(simt, "period", "simulation", 0.5, lo=0.01, hi=10.0)
         duration = self.number(simt, "duration", "simulation", 60.0, lo=0.0, hi=1e5, lo_open=True)
         seed = self.integer(simt, "seed", "simulation", 0, 0, 2**63 - 1)
         substeps = self.integer(simt, "substeps", "simulation", 10, 1, 1000)
@@ -274,7 +311,6 @@ class _Parser:
 
     def reference(self, tbl: dict[str, Any]) -> Reference:
         kind = tbl.get("kind", "line")
-        pos = dict(lo=0.0, lo_open=True)
         if kind == "line":
             self.keys(tbl, "[reference]", {"kind", "start", "heading", "speed"})
             start = self.vector(tbl, "start", "reference", 2, [0.0, 0.0])
@@ -288,7 +324,7 @@ class _Parser:
             center = self.vector(tbl, "center", "reference", 2, [0.0, 0.0])
             return Circle(
                 center=(float(center[0]), float(center[1])),
-                radius=self.number(tbl, "radius", "reference", 10.0, **pos),
+                radius=self.number(tbl, "radius", "reference", 10.0, lo=0.5, hi=1e5),
                 speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0),
                 start_angle=self.number(tbl, "start_angle", "reference", -math.pi / 2),
                 ccw=self.boolean(tbl, "ccw", "reference", True),
@@ -327,12 +363,14 @@ class _Parser:
     def obstacles(self, items: Any) -> tuple[Obstacle, ...]:
         if not isinstance(items, list) or not all(isinstance(o, dict) for o in items):
             raise ScenarioError("obstacles: expected [[obstacles]] tables")
+        if len(items) > MAX_OBSTACLES:
+            raise ScenarioError(f"obstacles: at most {MAX_OBSTACLES}, got {len(items)}")
         out = []
         for n, tbl in enumerate(items):
             path = f"obstacles[{n + 1}]"
             self.keys(tbl, path, {"normals", "offsets", "vertices", "velocity", "at_time"})
             velocity = self.vector(tbl, "velocity", path, 2, [0.0, 0.0])
-            at_time = self.number(tbl, "at_time", path, 0.0)
+            at_time = self.number(tbl, "at_time", path, 0.0, lo=-1e5, hi=1e5)
             try:
                 if "vertices" in tbl:
                     if "normals" in tbl or "offsets" in tbl:
@@ -342,10 +380,12 @@ class _Parser:
                     normals = self.matrix(tbl, "normals", path, 2)
                     offsets = self.vector(tbl, "offsets", path, len(normals))
                     obs = Obstacle(normals, offsets, velocity)
+                if len(obs.normals) > MAX_CORNERS:
+                    raise ScenarioError(f"{path}: at most {MAX_CORNERS} corners or half-planes")
+                # The polygon as written holds at t = at_time; store it at t = 0.
+                out.append(obs.translated(-velocity * at_time))
             except ObstacleError as exc:
                 raise ScenarioError(f"{path}: {exc}") from None
-            # The polygon as written holds at t = at_time; store it at t = 0.
-            out.append(obs.translated(-velocity * at_time))
         return tuple(out)
 
     def weights(self, tbl: dict[str, Any]) -> Weights:
@@ -387,6 +427,6 @@ class _Parser:
             rejoin_time=self.number(tbl, "rejoin_time", "planner", d.rejoin_time, lo=0.0, hi=1e3),
             max_steps=self.integer(tbl, "max_steps", "planner", d.max_steps, 4, 400),
             max_nodes=self.integer(tbl, "max_nodes", "planner", d.max_nodes, 1, 10**6),
-            time_limit=self.number(tbl, "time_limit", "planner", d.time_limit, lo=0.0, hi=600.0, lo_open=True),
+            time_limit=self.number(tbl, "time_limit", "planner", d.time_limit, lo=0.0, hi=60.0, lo_open=True),
             retry_period=self.number(tbl, "retry_period", "planner", d.retry_period, lo=0.0, hi=1e3),
         )

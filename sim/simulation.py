@@ -10,6 +10,7 @@ parameters; the planner is limited by work, not time), on any machine under any 
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 
@@ -144,9 +145,19 @@ class Simulation:
         self.records.append(record)
         if self.max_records is not None and len(self.records) > self.max_records:
             del self.records[: len(self.records) - self.max_records]
+            self.avoidance.trim(self.max_records)
         self.state = dense[-1]
         self.k += 1
         return record
+
+    def view(self) -> Simulation:
+        """A copy that later steps leave as it is (records, events and plans copied, the
+        rest shared and only read): logs are built from it off the thread that steps."""
+        view = copy.copy(self)
+        view.records, view.state, view.obstacles = list(self.records), self.state.copy(), list(self.obstacles)
+        view.avoidance = copy.copy(self.avoidance)
+        view.avoidance.events, view.avoidance.plans = list(self.avoidance.events), list(self.avoidance.plans)
+        return view
 
     def run(self, duration: float | None = None) -> None:
         """Step until `duration` (default: the scenario's) of simulated time has passed."""

@@ -176,3 +176,57 @@ def test_the_gui_obeys_the_api_rules():
         state = c.get("/api/state").json()
         assert state["weights"]["r"] == 1.0 and state["speed"] == 1.0
         assert "speed must be" in scene._notice
+
+
+def box_toml(x: float, y: float, extra: str = "") -> str:
+    return f"[[obstacles]]\nvertices = [[{x}, {y}], [{x + 1}, {y}], [{x + 1}, {y + 1}], [{x}, {y + 1}]]\n{extra}"
+
+
+ONE = "[[robots]]\ninitial = [0, 0, 0, 0, 0]\n"
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("a = " + "[" * 1000 + "]" * 1000 + "\n" + ONE, "nested too deeply|not valid TOML"),
+        (ONE + box_toml(5, 0, "at_time = 1e300\n"), r"obstacles\[1\]\.at_time: must be >= -100000"),
+        (ONE + '[reference]\nkind = "circle"\nradius = 1e-300\n', r"reference\.radius: must be >= 0\.5"),
+        ("[simulation]\nperiod = 1e-6\n" + ONE, r"simulation\.period: must be >= 0\.01"),
+        (ONE + "".join(box_toml(5 + 2 * k, 0) for k in range(51)), "obstacles: at most 50"),
+        (
+            "[simulation]\nsubsteps = 1000\n" + ONE * 3 + "[formation]\nedges = [[1, 2], [1, 3]]\n"
+            "offsets = [[-1, 0], [-2, 0]]\n"
+            + "".join(box_toml(5 + 2 * k, 0, "velocity = [0.1, 0]\n") for k in range(20)),
+            "cost: one step is 3 robots x 1000 substeps",
+        ),
+        (ONE + "[planner]\ntime_limit = 600\n", r"planner\.time_limit: must be > 0 and <= 60"),
+        ("[weights]\ngamma = true\n" + ONE, r"weights\.gamma: expected a number"),
+        ('[weights]\nq1 = "1.5"\n' + ONE, r"weights\.q1: expected a number"),
+        ("[weights]\nr = 1e300\n" + ONE, r"weights\.r: must be >= 0\.001 and <= 1000"),
+    ],
+)
+def test_scenario_files_that_once_crashed_or_froze_are_refused(text, match):
+    """Each of these once gave a 500, a crash at the first step, or a server frozen for
+    minutes; now a ScenarioError that names the field (422 over the API)."""
+    import re
+
+    from sim.scenario import ScenarioError, parse_scenario
+
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(text)
+    assert re.search(match, str(err.value)), str(err.value)
+
+
+def test_a_bad_scenario_over_the_api_is_422(client):
+    r = client.post("/api/scenario", json={"toml": ONE + box_toml(5, 0, "at_time = 1e300\n")})
+    assert r.status_code == 422 and "at_time" in r.json()["detail"]
+
+
+def test_obstacles_far_from_the_origin_are_where_they_are(client):
+    """Beyond ~5 km an obstacle's centre was NaN (its corners taken for the clipping box's),
+    so the scene raised every frame and "Add a box ahead" broke after t = 5050 s."""
+    r = client.post("/api/obstacles", json={"vertices": [[6000, -1], [6002, -1], [6002, 1], [6000, 1]]})
+    assert r.status_code == 201, r.text
+    assert r.json()["centre_now"] == [6001.0, 0.0]
+    oid = r.json()["id"]
+    assert client.put(f"/api/obstacles/{oid}", json={"position": [90000, 5]}).json()["centre_now"] == [90000, 5]
