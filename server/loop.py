@@ -40,6 +40,16 @@ class LoopBusyError(RuntimeError):
     """The loop could not take a command in time; the command was withdrawn."""
 
 
+HISTORY_BYTES = 256 * 2**20
+"""What the records of the downloadable log may take at most, whatever the team's size."""
+
+
+def record_bytes(scenario: Scenario) -> int:
+    """About what one step's record takes (measured: 6.6 kB for 3 robots at 10 substeps,
+    23 kB for 12): the dense states and, per robot, the SDP's data and result."""
+    return 1000 + scenario.n_robots * (1800 + 40 * scenario.substeps)
+
+
 HISTORY = 240
 """Samples kept for the live plots (120 s at T = 0.5 s)."""
 
@@ -226,7 +236,8 @@ class SimulationLoop:
         self._apply_obstacles()
 
     def _new_simulation(self, scenario: Scenario) -> None:
-        self.sim = Simulation(scenario, max_records=self.max_records, live=True)
+        keep = min(self.max_records, max(10, HISTORY_BYTES // record_bytes(scenario)))
+        self.sim = Simulation(scenario, max_records=keep, live=True)
         self._wall_stepping = 0.0
         self._step_t = np.array([0.0])
         self._step_state = self.sim.state[None].copy()

@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -43,14 +44,29 @@ def quiet_solvers() -> None:
         os.close(devnull)
 
 
+class UsageError(Exception):
+    """A command-line value that cannot be used: exit 2 with its message."""
+
+
+def writable_dir(path: str) -> Path:
+    """The output folder, made if need be and checked by writing to it."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        raise UsageError(f"--out {path}: cannot write there: {exc.strerror or exc}") from None
+    return out
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from sim.log import certificate_arrays, log_arrays, summary
     from sim.scenario import load_scenario
     from sim.simulation import Simulation
 
     scenario = load_scenario(args.scenario)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = writable_dir(args.out)  # before the simulation, so that no result is lost
     start = time.perf_counter()
     with Simulation(scenario) as sim:
         sim.run(args.duration)
@@ -153,7 +169,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     rows = run_sweep(
         base,
         spec,
-        Path(args.out),
+        writable_dir(args.out),
         workers=args.workers,
         scheduler=args.scheduler,
         duration=args.duration,
@@ -222,6 +238,23 @@ def _positive(text: str) -> float:
     return value
 
 
+def _natural(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text}")
+    return value
+
+
+def _port(text: str) -> int:
+    value = _natural(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"expected a port from 0 to 65535, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="formation-sim", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -241,13 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
     th.add_argument("scenario")
     th.add_argument("--steps", type=lambda s: int(_positive(s)), default=60)
     th.add_argument("--w-amplitude", type=float, default=0.5)
-    th.add_argument("--seed", type=int, default=0)
+    th.add_argument("--seed", type=_natural, default=0)
     th.set_defaults(fn=cmd_theorem)
     sweep = sub.add_parser("sweep", help="Monte Carlo runs and parameter sweeps")
     sweep.add_argument("scenario")
     sweep.add_argument("--out", required=True, help="output directory")
     sweep.add_argument("--runs", type=lambda s: int(_positive(s)), default=None)
-    sweep.add_argument("--seed", type=int, default=None, help="the sweep's seed (each run's is drawn from it)")
+    sweep.add_argument("--seed", type=_natural, default=None, help="the sweep's seed (each run's is drawn from it)")
     sweep.add_argument(
         "--vary",
         action="append",
@@ -263,8 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.set_defaults(fn=cmd_sweep)
     serve = sub.add_parser("serve", help="start the interactive simulator (web app)")
     serve.add_argument("--host", default=None, help="address to listen on (default 127.0.0.1)")
-    serve.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
-    serve.add_argument("--viser-port", type=int, default=None, help="3D scene port (default 8080)")
+    serve.add_argument("--port", type=_port, default=None, help="HTTP port (default 8000)")
+    serve.add_argument("--viser-port", type=_port, default=None, help="3D scene port (default 8080)")
     serve.add_argument("--scenario", default=None, help="scenario name or file to start with (default example1)")
     serve.set_defaults(fn=cmd_serve)
     bench = sub.add_parser("bench", help="print speed figures")
@@ -278,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     quiet_solvers()
     try:
         return args.fn(args)
-    except ScenarioError as exc:
+    except (ScenarioError, UsageError) as exc:
         print(f"formation-sim: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -104,16 +104,29 @@ def parse_spec(table: dict[str, Any], overrides: dict[str, Any] | None = None) -
     for name in WEIGHT_NAMES:  # `--vary gamma=0.8,1.2` sits at the top level
         if name in data:
             weights[name] = data.pop(name)
+
+    def number(where: str, value: object, whole: bool = False) -> float:
+        try:
+            x = float(value)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            x = math.nan
+        if isinstance(value, bool) or not math.isfinite(x) or x < 0 or (whole and x != int(x)):
+            raise ScenarioError(f"sweep.{where}: expected a {'whole ' if whole else ''}number >= 0, got {value!r}")
+        return x
+
+    grids = {
+        k: tuple(number(f"weights.{k}", v) for v in (g if isinstance(g, list | tuple) else [g]))
+        for k, g in weights.items()
+    }
     try:
-        grids = {k: tuple(float(v) for v in (g if isinstance(g, list | tuple) else [g])) for k, g in weights.items()}
         return SweepSpec(
-            runs=int(data.get("runs", 20)),
-            seed=int(data.get("seed", 0)),
+            runs=int(number("runs", data.get("runs", 20), whole=True)),
+            seed=int(number("seed", data.get("seed", 0), whole=True)),
             param_error=str(data.get("param_error", "uniform")),
-            initial_position=float(data.get("initial_position", 0.0)),
-            initial_heading=float(data.get("initial_heading", 0.0)),
-            obstacle_position=float(data.get("obstacle_position", 0.0)),
-            obstacle_speed=float(data.get("obstacle_speed", 0.0)),
+            initial_position=number("initial_position", data.get("initial_position", 0.0)),
+            initial_heading=number("initial_heading", data.get("initial_heading", 0.0)),
+            obstacle_position=number("obstacle_position", data.get("obstacle_position", 0.0)),
+            obstacle_speed=number("obstacle_speed", data.get("obstacle_speed", 0.0)),
             weights=grids,
         )
     except (TypeError, ValueError) as exc:

@@ -230,3 +230,29 @@ def test_obstacles_far_from_the_origin_are_where_they_are(client):
     assert r.json()["centre_now"] == [6001.0, 0.0]
     oid = r.json()["id"]
     assert client.put(f"/api/obstacles/{oid}", json={"position": [90000, 5]}).json()["centre_now"] == [90000, 5]
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (["run", "scenarios/example1.toml", "--out", "/proc/formation-sim-out", "--duration", "1"], "cannot write"),
+        (["theorem", "scenarios/example1.toml", "--seed", "-1"], "--seed: expected a whole number >= 0"),
+        (["serve", "--port", "99999"], "--port: expected a port from 0 to 65535"),
+        (
+            ["sweep", "scenarios/example1.toml", "--out", "/tmp/x", "--vary", "gamma=abc"],
+            "sweep.weights.gamma: expected a number",
+        ),
+    ],
+)
+def test_the_command_line_refuses_bad_values_before_working(args, match):
+    """These once gave a traceback, the first after the whole simulation (its result lost)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    start = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "sim", *args], capture_output=True, text=True, cwd=root)
+    assert proc.returncode == 2, proc.stderr
+    assert match in proc.stderr and "Traceback" not in proc.stderr
+    assert time.monotonic() - start < 30  # refused at once, not after simulating
