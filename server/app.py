@@ -16,6 +16,7 @@ from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from server.guard import Guard
 from server.loop import LoopBusyError, SimulationLoop
 from server.routes import ROUTERS
 from server.rules import RuleError
@@ -121,6 +122,7 @@ def create_app(settings: Settings | None = None, scenario: Scenario | None = Non
     app.state.settings = settings
 
     app.add_middleware(BodyLimit, limit=MAX_BODY)
+    app.add_middleware(Guard, settings=settings)  # outermost: refuses before anything is read
 
     @app.exception_handler(RequestValidationError)
     async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -145,7 +147,7 @@ def create_app(settings: Settings | None = None, scenario: Scenario | None = Non
 
     @app.get("/api/scene-port", include_in_schema=False)
     def scene_port() -> dict[str, int]:
-        return {"port": settings.viser_port}
+        return {"port": settings.viser_port}  # the port the scene really has (SceneView sets it)
 
     @app.get("/scene", include_in_schema=False)
     def scene(request: Request) -> RedirectResponse:

@@ -18,6 +18,7 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
+from server.guard import guarded_handshakes
 from server.loop import SimulationLoop, Snapshot
 from server.rules import RuleError, check_speed, check_weights, scenario_file
 from server.settings import Settings
@@ -80,9 +81,15 @@ def polyline(points: np.ndarray, z: float = 0.03) -> np.ndarray:
 class SceneView:
     def __init__(self, loop: SimulationLoop, settings: Settings) -> None:
         self.loop, self.settings = loop, settings
-        self.server = viser.ViserServer(
-            host=settings.host, port=settings.viser_port, label="formation-sim", verbose=False
-        )
+        with guarded_handshakes(settings):
+            self.server = viser.ViserServer(
+                host=settings.host, port=settings.viser_port, label="formation-sim", verbose=False
+            )
+        if self.server.get_port() != settings.viser_port:
+            # viser moves on to the next free port when the one asked for is taken: say so,
+            # and let the page embed the scene where it really is.
+            print(f"formation-sim: port {settings.viser_port} is taken; the scene is on {self.server.get_port()}")
+            settings.viser_port = self.server.get_port()
         self.server.scene.set_up_direction("+z")
         self.server.initial_camera.position = (-40.0, -14.0, 16.0)
         self.server.initial_camera.look_at = (-30.0, 0.0, 0.0)

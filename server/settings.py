@@ -31,3 +31,8 @@ class Settings(BaseSettings):
     """Scene updates per second."""
     viser: bool = True
     """Start the 3D scene (off in API-only tests)."""
+    allowed_hosts: str = ""
+    """More host names the servers answer to, comma-separated ("*": any), besides the
+    loopback names and `host` (server.guard: a rebound DNS name is refused)."""
+    token: str | None = None
+    """When set, every request must carry it (server.guard); for `serve --host 0.0.0.0`."""

@@ -207,11 +207,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
     }
     settings = Settings(**overrides)
     app = create_app(settings)
-    print(
-        f"formation-sim: open http://{settings.host}:{settings.port}/ "
-        f"(3D scene at http://{settings.host}:{settings.viser_port}/, API docs at /docs)",
-        flush=True,
-    )
+    link = f"http://{settings.host}:{settings.port}/" + (f"?token={settings.token}" if settings.token else "")
+    print(f"formation-sim: open {link} (3D scene on port {settings.viser_port}, API docs at /docs)", flush=True)
+    if settings.host not in ("127.0.0.1", "localhost", "::1") and not settings.token:
+        print(
+            "formation-sim: listening beyond this machine without a token: anyone who reaches the port can "
+            "drive the simulator; set FORMATION_SIM_TOKEN (and FORMATION_SIM_ALLOWED_HOSTS for other names)",
+            flush=True,
+        )
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning")
     return 0
 

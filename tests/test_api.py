@@ -9,17 +9,17 @@ import threading
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 from server.app import create_app
 from server.local import free_port
 from server.settings import Settings
+from tests.client import local_client
 
 
 @pytest.fixture
 def client():
     app = create_app(Settings(viser=False, autoplay=False, port=free_port(), viser_port=free_port()))
-    with TestClient(app) as c:
+    with local_client(app) as c:
         yield c
 
 
@@ -187,7 +187,7 @@ def test_two_clients_at_once(client):
 def test_server_stops_cleanly():
     http_port, viser_port = free_port(), free_port()
     app = create_app(Settings(autoplay=True, speed=20, port=http_port, viser_port=viser_port))
-    with TestClient(app) as c:
+    with local_client(app) as c:
         assert c.get("/api/state").status_code == 200
         loop = app.state.loop
         assert loop.alive

@@ -7,11 +7,11 @@ import threading
 import time
 
 import pytest
-from fastapi.testclient import TestClient
 
 from server.app import create_app
 from server.local import free_port
 from server.settings import Settings
+from tests.client import local_client
 
 
 def make_app(**overrides):
@@ -21,7 +21,7 @@ def make_app(**overrides):
 
 @pytest.fixture
 def client():
-    with TestClient(make_app()) as c:
+    with local_client(make_app()) as c:
         yield c
 
 
@@ -153,7 +153,7 @@ def test_the_gui_obeys_the_api_rules():
     from viser._messages import GuiUpdateMessage
 
     app = make_app(viser=True)
-    with TestClient(app) as c:
+    with local_client(app) as c:
         scene = app.state.scene
         loop = app.state.loop
         scene.server.gui._resolve_client = lambda client_id: object()  # a client, as if connected
@@ -256,3 +256,77 @@ def test_the_command_line_refuses_bad_values_before_working(args, match):
     assert proc.returncode == 2, proc.stderr
     assert match in proc.stderr and "Traceback" not in proc.stderr
     assert time.monotonic() - start < 30  # refused at once, not after simulating
+
+
+@pytest.mark.parametrize(
+    ("headers", "code"),
+    [
+        ({"content-type": "text/plain"}, 415),  # a form or text post from any page once paused the run
+        ({"content-type": "application/x-www-form-urlencoded"}, 415),
+        ({"content-type": ""}, 415),
+        ({"content-type": "application/json", "origin": "http://evil.example"}, 403),
+        ({"content-type": "application/json", "host": "evil.example"}, 400),  # DNS rebinding
+        ({"content-type": "application/json", "host": "evil.example:8000"}, 400),
+    ],
+)
+def test_cross_site_control_is_refused(client, headers, code):
+    r = client.post("/api/play", headers=headers)
+    assert r.status_code == code, r.text
+    assert client.get("/api/state").json()["running"] is False
+
+
+def test_the_page_and_the_scene_origins_may_control(client):
+    settings = client.app.state.settings
+    for port in (settings.port, settings.viser_port):
+        r = client.post("/api/pause", headers={"origin": f"http://127.0.0.1:{port}"})
+        assert r.status_code == 200, r.text
+
+
+def test_a_token_guards_every_request():
+    app = make_app(token="s3cret")
+    with local_client(app) as c:
+        assert c.get("/api/state").status_code == 401
+        assert c.get("/").status_code == 401
+        assert c.get("/api/state", headers={"authorization": "Bearer s3cret"}).status_code == 200
+        r = c.get("/?token=s3cret")  # the link `serve` prints: the page, and a cookie for what follows
+        assert r.status_code == 200 and "formation_sim_token=s3cret" in r.headers["set-cookie"]
+        assert c.get("/api/state").status_code == 200  # the cookie
+        c.cookies.clear()
+        assert c.post("/api/play", headers={"authorization": "Bearer wrong"}).status_code == 401
+
+
+def test_the_scene_websocket_checks_origin_and_host():
+    """The websocket accepted any Origin: any page could drive the GUI."""
+    import websockets.sync.client as ws
+
+    app = make_app(viser=True)
+    with local_client(app):
+        port = app.state.settings.viser_port
+        url = f"ws://127.0.0.1:{port}"
+        with pytest.raises(Exception, match="403"):
+            ws.connect(url, origin="http://evil.example", subprotocols=["viser-v1.1.1"], open_timeout=5)
+        with pytest.raises(Exception, match="403"):
+            ws.connect(url, additional_headers={"Host": "evil.example"}, open_timeout=5)
+        ok = ws.connect(url, origin=f"http://127.0.0.1:{port}", subprotocols=["viser-v1.1.1"], open_timeout=5)
+        ok.close()
+
+
+def test_a_busy_scene_port_is_reported_as_it_is():
+    """viser moves to the next port when its own is taken, while /api/scene-port went on
+    naming the configured one: the page could embed another server's scene."""
+    import socket
+    import urllib.request
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    busy = taken.getsockname()[1]
+    try:
+        app = make_app(viser=True, viser_port=busy)
+        with local_client(app) as c:
+            port = c.get("/api/scene-port").json()["port"]
+            assert port != busy
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5) as r:
+                assert r.status == 200
+    finally:
+        taken.close()
