@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -61,6 +62,7 @@ def writable_dir(path: str) -> Path:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from sim.files import save_npz_atomic, write_atomic
     from sim.log import certificate_arrays, log_arrays, summary
     from sim.scenario import load_scenario
     from sim.simulation import Simulation
@@ -72,12 +74,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         sim.run(args.duration)
         wall = time.perf_counter() - start
         log = log_arrays(sim)
-        np.savez_compressed(out / "log.npz", **log)
+        save_npz_atomic(out / "log.npz", log)
         info = summary(sim, wall)
-        (out / "summary.json").write_text(json.dumps(info, indent=2))
+        write_atomic(out / "summary.json", json.dumps(info, indent=2))
         written = [out / "log.npz", out / "summary.json"]
         if args.certificates:
-            np.savez_compressed(out / "certificates.npz", **certificate_arrays(sim))
+            save_npz_atomic(out / "certificates.npz", certificate_arrays(sim))
             written.append(out / "certificates.npz")
         if args.plots:
             from sim.plots import write_plots
@@ -159,6 +161,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from sim.sweep import parse_spec
     from sim.sweep_runner import run_sweep, study_numbers
 
+    # SIGTERM ends a sweep as Ctrl-C does: its workers are stopped, what finished is kept.
+    signal.signal(signal.SIGTERM, _interrupt)
     base = load_scenario(args.scenario)
     overrides = _vary(args.vary)
     if args.runs is not None:
@@ -184,6 +188,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     )
     print(f"  wrote {args.out}/runs.csv and {args.out}/report.html")
     return 0
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def cmd_serve(args: argparse.Namespace) -> int:

@@ -10,6 +10,7 @@ sorted by run; DIR/report.html with PNG figures beside it.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import multiprocessing
@@ -22,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from sim.files import write_atomic
 from sim.scenario import Scenario, ScenarioError
 from sim.sweep import SweepSpec, run_outcome, run_scenario, scenario_toml
 
@@ -57,10 +59,21 @@ def _local(jobs: list[tuple[str, int, int, float | None]], workers: int) -> Iter
     ctx = multiprocessing.get_context("spawn")
     from sim.cli import quiet_solvers
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=quiet_solvers) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=quiet_solvers)
+    futures = []
+    try:
         futures = [pool.submit(run_outcome, *job) for job in jobs]
         for fut in as_completed(futures):
             yield fut.result()
+    finally:
+        # Interrupted (Ctrl-C, SIGTERM) or done: no worker outlives the sweep. shutdown alone
+        # would wait for the runs under way, so the workers are ended here.
+        workers_now = list((pool._processes or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in workers_now:
+            p.terminate()
+        for p in workers_now:
+            p.join(timeout=10)
 
 
 def _dask(jobs: list[tuple[str, int, int, float | None]], scheduler: Any) -> Iterator[dict[str, Any]]:
@@ -98,13 +111,18 @@ def run_sweep(
         raise ScenarioError(f"{out}: a sweep with another spec is there; use another --out or drop --resume")
     if not resume and results.exists():
         raise ScenarioError(f"{out}: holds results already; pass --resume to carry on, or another --out")
-    spec_file.write_text(spec_json)
+    write_atomic(spec_file, spec_json)
     done = {}
     if resume and results.exists():
         for line in results.read_text().splitlines():
-            if line.strip():
+            try:
                 row = json.loads(line)
+            except json.JSONDecodeError:  # a row torn by an interruption: that run is done again
+                continue
+            if isinstance(row, dict) and "run" in row:
                 done[row["run"]] = row
+        # Only whole rows stay, so that what is appended starts on a line of its own.
+        write_atomic(results, "".join(json.dumps(r, default=_json_default) + "\n" for r in done.values()))
     (out / "runs").mkdir(exist_ok=True)
     jobs = []
     for run, seed in enumerate(spec.seeds()):
@@ -112,7 +130,7 @@ def run_sweep(
             continue
         text = scenario_toml(run_scenario(base, spec, run, seed))
         path = out / "runs" / f"{run:05d}.toml"
-        path.write_text(text)
+        write_atomic(path, text)
         jobs.append((text, run, seed, duration))
     workers = workers or os.cpu_count() or 1
     if runner is not None:
@@ -159,11 +177,12 @@ def _json_default(value: Any) -> Any:
 
 
 def write_table(rows: list[dict[str, Any]], path: Path) -> None:
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: row.get(k, "") if row.get(k) is not None else "" for k in COLUMNS})
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=COLUMNS, extrasaction="ignore")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: row.get(k, "") if row.get(k) is not None else "" for k in COLUMNS})
+    write_atomic(path, buf.getvalue())
 
 
 def study_numbers(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -259,8 +278,8 @@ img{{max-width:48%;margin:4px}}</style></head><body>
 {table(worst, ["run", "seed", "min_clearance", "collided", "hinf_ratio", "formation_error", "gamma", "scenario_file"])}
 <h2>Failed runs</h2>{table(failed, ["run", "seed", "error"]) if failed else "<p>none</p>"}
 </body></html>"""
-    (out / "report.html").write_text(html)
-    (out / "report.json").write_text(json.dumps(numbers, indent=2))
+    write_atomic(out / "report.html", html)
+    write_atomic(out / "report.json", json.dumps(numbers, indent=2))
 
 
 def _fmt(v: Any) -> str:

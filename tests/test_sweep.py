@@ -13,6 +13,7 @@ import pytest
 from sim.scenario import ScenarioError
 from sim.sweep import SweepSpec, parse_spec, run_outcome
 from sim.sweep_runner import run_sweep
+from tests.conftest import SCENARIOS
 
 OUTCOMES = (
     "collided",
@@ -179,3 +180,65 @@ def test_scenario_file_round_trip(example1, example2):
         for a, b in zip(back.obstacles, sc.obstacles, strict=True):
             np.testing.assert_allclose(a.offsets, b.offsets)
             np.testing.assert_allclose(a.velocity, b.velocity)
+
+
+def test_resume_reruns_a_torn_last_row(example1, spec, local_rows, tmp_path):
+    """A sweep killed while writing left half a line in results.jsonl, and --resume then
+    crashed with a JSONDecodeError."""
+    _, full = local_rows
+
+    def interrupted(jobs):
+        for job in jobs[:4]:
+            yield run_outcome(*job)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, runner=interrupted)
+    results = tmp_path / "results.jsonl"
+    lines = results.read_text().splitlines()
+    results.write_text("\n".join(lines[:3]) + "\n" + lines[3][: len(lines[3]) // 2])  # torn mid-row
+    ran = []
+
+    def counting(jobs):
+        ran.extend(job[1] for job in jobs)
+        yield from (run_outcome(*job) for job in jobs)
+
+    rows = run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, resume=True, runner=counting)
+    assert sorted(ran) == list(range(3, 12))
+    assert outcomes(rows) == outcomes(full)
+    assert all(json.loads(line) for line in results.read_text().splitlines())
+
+
+def test_sigterm_stops_a_sweep_and_its_workers(tmp_path):
+    """SIGTERM once left both workers (and the resource tracker) running."""
+    import signal
+    import time
+
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim", "sweep", "scenarios/example1.toml", "--out", str(out), "--runs", "6",
+         "--workers", "2", "--duration", "60"],
+        cwd=SCENARIOS.parent, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    children: list[int] = []
+    end = time.monotonic() + 60
+    while len(children) < 2 and time.monotonic() < end:
+        time.sleep(0.5)
+        found = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+        children = [int(p) for p in found]
+    assert children, "the sweep started no workers"
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 130
+
+    def alive(pid):
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().split()[2] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 15
+    while any(alive(p) for p in children) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(p) for p in children)
