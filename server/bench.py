@@ -92,3 +92,37 @@ def run_web_bench(quick: bool = False) -> Iterator[str]:
             )
             page.close()
         browser.close()
+
+
+def rss_mb() -> float:
+    """This process's resident memory (MB), from /proc."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def run_soak(minutes: float = 10.0, max_records: int = 14400) -> Iterator[str]:
+    """The server at full speed (100x) on the circle scenario, scene included, for
+    `minutes`: its memory sampled every 30 s, and the growth as MB per minute (a fit over
+    the samples after the first). Not part of the tests: it takes minutes."""
+    from sim.bench import SCENARIOS
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario(str(SCENARIOS / "circle.toml"))
+    http, viser_port = free_port(), free_port()
+    settings = Settings(port=http, viser_port=viser_port, autoplay=True, speed=100.0, max_records=max_records)
+    app = create_app(settings, scenario)
+    yield f"Soak: circle scenario at 100x for {minutes:g} min, record cap {max_records}"
+    samples = []
+    with serving(app, http):
+        start = time.monotonic()
+        while (elapsed := time.monotonic() - start) < 60.0 * minutes:
+            samples.append((elapsed / 60.0, rss_mb(), app.state.loop.snapshot.t))
+            yield f"  {samples[-1][0]:5.1f} min: RSS {samples[-1][1]:7.1f} MB, simulated {samples[-1][2]:8.1f} s"
+            time.sleep(min(30.0, max(0.0, 60.0 * minutes - elapsed)))
+        samples.append(((time.monotonic() - start) / 60.0, rss_mb(), app.state.loop.snapshot.t))
+    m, mb, _ = np.array(samples[1:]).T
+    slope = float(np.polyfit(m, mb, 1)[0]) if len(m) > 1 else float("nan")
+    yield f"  growth {slope:+.1f} MB/min (RSS {samples[0][1]:.0f} -> {samples[-1][1]:.0f} MB)"

@@ -29,7 +29,7 @@ from sim.obstacles import ObstacleError
 from sim.scenario import ScenarioError, load_scenario, parse_scenario
 
 
-def get_loop(request: Request) -> SimulationLoop:
+async def get_loop(request: Request) -> SimulationLoop:
     return request.app.state.loop
 
 
@@ -74,10 +74,12 @@ def state_of(snap: Snapshot, request: Request | None = None) -> StatePublic:
 
 
 state_router = APIRouter(prefix="/api", tags=["state"])
+# Reads that only look at the published snapshot are async: they run on the event loop and
+# need no worker thread, so they answer even while every thread waits on a busy loop.
 
 
 @state_router.get("/state", response_model=StatePublic)
-def read_state(loop: LoopDep, request: Request) -> StatePublic:
+async def read_state(loop: LoopDep, request: Request) -> StatePublic:
     return state_of(loop.snapshot, request)
 
 
@@ -109,7 +111,7 @@ weights_router = APIRouter(prefix="/api/weights", tags=["weights"])
 
 
 @weights_router.get("", response_model=WeightsModel)
-def read_weights(loop: LoopDep) -> WeightsModel:
+async def read_weights(loop: LoopDep) -> WeightsModel:
     return WeightsModel.of(loop.snapshot.weights)
 
 
@@ -129,7 +131,7 @@ def _find(loop: SimulationLoop, oid: str) -> None:
 
 
 @obstacles_router.get("", response_model=list[ObstaclePublic])
-def list_obstacles(loop: LoopDep) -> list[ObstaclePublic]:
+async def list_obstacles(loop: LoopDep) -> list[ObstaclePublic]:
     snap = loop.snapshot
     return [ObstaclePublic.of(oid, ob, snap.t) for oid, ob in snap.obstacles.items()]
 
@@ -146,7 +148,7 @@ def add_obstacle(body: ObstacleCreate, loop: LoopDep) -> ObstaclePublic:
 
 
 @obstacles_router.get("/{oid}", response_model=ObstaclePublic)
-def read_obstacle(oid: str, loop: LoopDep) -> ObstaclePublic:
+async def read_obstacle(oid: str, loop: LoopDep) -> ObstaclePublic:
     _find(loop, oid)
     snap = loop.snapshot
     return ObstaclePublic.of(oid, snap.obstacles[oid], snap.t)
@@ -182,7 +184,7 @@ control_router = APIRouter(prefix="/api", tags=["control"])
 
 
 @control_router.get("/scenarios", response_model=list[str])
-def list_scenarios(request: Request) -> list[str]:
+async def list_scenarios(request: Request) -> list[str]:
     return scenario_names(request.app.state.settings.scenarios_dir)
 
 

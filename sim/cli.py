@@ -228,6 +228,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.soak is not None:
+        from server.bench import run_soak
+
+        for line in run_soak(args.soak, args.soak_records):
+            print(line, flush=True)
+        return 0
     from sim.bench import run_bench
 
     for line in run_bench(quick=args.quick):
@@ -313,6 +319,10 @@ def build_parser() -> argparse.ArgumentParser:
     serve.set_defaults(fn=cmd_serve)
     bench = sub.add_parser("bench", help="print speed figures")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
+    bench.add_argument(
+        "--soak", type=_positive, default=None, metavar="MINUTES", help="instead: the server's memory at full speed"
+    )
+    bench.add_argument("--soak-records", type=lambda s: max(10, _natural(s)), default=14400, help="its record cap")
     bench.set_defaults(fn=cmd_bench)
     return p
 

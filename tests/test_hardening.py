@@ -330,3 +330,19 @@ def test_a_busy_scene_port_is_reported_as_it_is():
                 assert r.status == 200
     finally:
         taken.close()
+
+
+def test_state_answers_while_every_worker_thread_waits_on_a_busy_loop(client):
+    """With 40 requests waiting on the loop, GET /api/state once waited 60 s for a thread."""
+    loop = client.app.state.loop
+    loop.submit(lambda: time.sleep(3.0))
+    time.sleep(0.05)
+    waiting = [threading.Thread(target=lambda: client.put("/api/weights", json={"q1": 2.0})) for _ in range(45)]
+    for th in waiting:
+        th.start()
+    time.sleep(0.3)
+    start = time.monotonic()
+    assert client.get("/api/state").status_code == 200
+    assert time.monotonic() - start < 1.5
+    for th in waiting:
+        th.join()
