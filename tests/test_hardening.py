@@ -170,12 +170,14 @@ def test_the_gui_obeys_the_api_rules():
         assert "no scenario '../../../../tmp/evil'" in scene._notice
         assert "/tmp" not in scene._notice.split("known:")[1]
         send(scene.weights["r"], 1e300)
+        send(scene.speed, 0.0)  # once a ZeroDivisionError that ended the loop
         send(scene.speed, -3.0)
         send(scene.speed, float("nan"))
         time.sleep(0.3)
         state = c.get("/api/state").json()
         assert state["weights"]["r"] == 1.0 and state["speed"] == 1.0
         assert "speed must be" in scene._notice
+        assert loop.alive
 
 
 def box_toml(x: float, y: float, extra: str = "") -> str:
