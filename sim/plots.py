@@ -28,10 +28,20 @@ COLOURS = [
 MARKERS = ["+", "^", "o", "s", "x", "d", "v", "*", "<", ">"]
 
 
-def _draw_obstacle(ax, obstacle: Obstacle, t: float, alpha: float = 0.35) -> None:
+def _draw_obstacle(ax, obstacle: Obstacle, t: float, alpha: float = 0.35, edge: str = "k") -> None:
     from matplotlib.patches import Polygon
 
-    ax.add_patch(Polygon(obstacle.polygon(t), closed=True, facecolor="0.4", edgecolor="k", alpha=alpha, lw=0.8))
+    poly = obstacle.finite_polygon(t)
+    ax.add_patch(Polygon(poly, closed=True, facecolor="0.4", edgecolor=edge, alpha=alpha, lw=0.8))
+
+
+def obstacle_times(obstacle: Obstacle, t: np.ndarray, t_close: float) -> list[tuple[float, float]]:
+    """When to draw an obstacle on a whole-run figure, as (time, opacity): a static one once;
+    a moving one faintly along its path (its swept region) and solidly at t_close, the
+    team's closest approach, never only where it was at t = 0."""
+    if not np.any(obstacle.velocity != 0):
+        return [(float(t[0]), 0.35)]
+    return [(float(tt), 0.06) for tt in np.linspace(t[0], t[-1], 24)] + [(t_close, 0.45)]
 
 
 def write_plots(
@@ -72,10 +82,16 @@ def write_plots(
         plt.close(fig)
         written.append(path)
 
+    clear = log["clearance"].min(axis=1) if len(t) else np.zeros(0)
+    t_close = float(t[int(np.argmin(clear))]) if len(t) else 0.0
+
     # Figure 1: position trajectories, a marker at every moving-horizon update.
     fig, ax = plt.subplots(figsize=(11, 4.5))
     for o in obstacles:
-        _draw_obstacle(ax, o, float(t[0]))
+        for tt, alpha in obstacle_times(o, t, t_close):
+            _draw_obstacle(ax, o, tt, alpha, edge="k" if alpha > 0.1 else "none")
+        if np.any(o.velocity != 0):
+            ax.annotate(f"at {t_close:.0f} s", o.centre(t_close), fontsize=7, ha="center")
     orig = log.get("original_reference")
     if orig is not None and len(orig):
         ax.plot(orig[:, 0], orig[:, 1], "k:", lw=0.8, label="original reference")
@@ -89,11 +105,16 @@ def write_plots(
     ax.set_title("Position trajectories (paper Figure 1)")
     finish(fig, ax, "positions.png")
 
-    # Figure 2: the team's shape at a few instants.
+    # Figure 2: the team's shape at a few instants, moving obstacles where they were then.
     fig, ax = plt.subplots(figsize=(11, 4.5))
-    for o in obstacles:
-        _draw_obstacle(ax, o, float(t[0]), 0.25)
     snaps = np.linspace(0, len(t) - 1, 9).astype(int)
+    for o in obstacles:
+        if np.any(o.velocity != 0):
+            for k in snaps:
+                _draw_obstacle(ax, o, float(t[k]), 0.15)
+                ax.annotate(f"{t[k]:.0f} s", o.centre(float(t[k])), fontsize=6, ha="center", color="0.3")
+        else:
+            _draw_obstacle(ax, o, float(t[0]), 0.25)
     for k in snaps:
         for i, j in edges:
             ax.plot(state[k, [i, j], 0], state[k, [i, j], 1], color="0.5", lw=0.8)
@@ -150,9 +171,7 @@ def write_plots(
 
     if moving:
         # Figure 4: snapshots of the team around its closest approach to the moving obstacle.
-        clear = log["clearance"].min(axis=1)
         k_close = int(np.argmin(clear))
-        t_close = float(t[k_close])
         snaps = [int(np.argmin(np.abs(t - tt))) for tt in np.linspace(t_close - 6.0, t_close + 8.0, 8)]
         centre_x = float(state[k_close, 0, 0])
         fig, axes = plt.subplots(2, 4, figsize=(14, 6.5), sharex=True, sharey=True)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sim.obstacles import Obstacle
 from tests.conftest import SCENARIOS
 from tests.lmi import lmi_min_eigs
 
@@ -126,3 +127,17 @@ def test_plots_written(run_dir):
     for name in ("positions.png", "formation.png", "inputs.png", "errors.png"):
         data = (run_dir / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_plots_draw_a_moving_obstacle_where_it_is(example2):
+    """Figures 1-2 once drew Example 2's box where it was at t = 0 (above the path), a false
+    picture of a collision; now along its path and solidly at the closest approach."""
+    from sim.plots import obstacle_times
+
+    box, t = example2.obstacles[0], np.arange(0.0, 60.0, 0.5)
+    frames = obstacle_times(box, t, 30.0)
+    solid = [tt for tt, alpha in frames if alpha > 0.1]
+    assert solid == [30.0]
+    assert min(tt for tt, _ in frames) == 0.0 and max(tt for tt, _ in frames) == t[-1]
+    static = obstacle_times(Obstacle.from_vertices(np.array([[0, 0], [1, 0], [0, 1.0]])), t, 30.0)
+    assert len(static) == 1
