@@ -44,7 +44,7 @@ class ControllerSettings:
     proof of Theorem 1 uses: the candidate at k + 1 (the gain found at k) needs A(k + 1)
     in Omega_i(k). More samples enclose more of the future, at more vertices."""
     e3_margin: float = 0.1
-    """rad: Omega_i(k) covers e3 in [min(e3, 0) - margin, max(e3, 0) + margin]."""
+    """rad: Omega_i(k) covers e3 from min(e3, e3 + T e5, 0) - margin to max(...) + margin."""
     workers: int = 2
     """Threads solving the robots' SDPs concurrently (1: one after another)."""
     safety_filter: bool = True
@@ -116,7 +116,11 @@ class TeamController:
         for i, e in enumerate(e_tilde):
             now = places_ahead[0, i]
             a = a_matrix(self.period, now[3], now[2], e[2])
-            e3_range = (min(e[2], 0.0) - margin, max(e[2], 0.0) + margin)
+            # Omega_i(k) holds A(theta(k)) and A(theta(k + 1)) (the proof of Theorem 1 needs
+            # both): the heading error now, the one the LPV model gives at k + 1,
+            # e3 + T e5, and zero, widened by the margin.
+            e3_next = e[2] + self.period * e[4]
+            e3_range = (min(e[2], e3_next, 0.0) - margin, max(e[2], e3_next, 0.0) + margin)
             vertices = polytope_vertices(self.period, places_ahead[:, i, 3], np.unwrap(places_ahead[:, i, 2]), e3_range)
             out.append(
                 SdpInput(hbar=float(hb[i]), ae=a @ e, vertices=vertices, lo=-u_max - u_place[i], hi=u_max - u_place[i])

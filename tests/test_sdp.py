@@ -128,3 +128,42 @@ def test_gamma_far_too_small_is_infeasible_and_falls_back():
         assert np.all(bad.u_tilde >= np.array([d.lo for d in bad.inputs]) - 1e-12)
     finally:
         ctl.close()
+
+
+def in_hull(point: np.ndarray, vertices: np.ndarray) -> bool:
+    """Whether point (d,) is a convex combination of vertices (L, d): an LP, independent of
+    how the polytope was built."""
+    n = len(vertices)
+    a_eq = np.vstack([vertices.T, np.ones((1, n))])
+    res = linprog(np.zeros(n), A_eq=a_eq, b_eq=np.append(point, 1.0), bounds=[(0, None)] * n, method="highs")
+    return res.status == 0
+
+
+def test_the_polytope_holds_this_sample_and_the_next(example1):
+    """Omega_i(k) must contain A(theta(k)) and A(theta(k + 1)) (the proof of Theorem 1 uses
+    both). With a fixed 0.1 rad margin around [e3, 0] it missed A(theta(k + 1)) at robot-steps
+    of Example 1 where e3 moved from -0.075 to -0.341 rad; e3(k + 1) = e3 + T e5 of the LPV
+    model is known at k, and is now inside."""
+    from dataclasses import replace
+
+    from sim.error_model import a_matrix
+    from sim.simulation import Simulation
+
+    sc = replace(example1, obstacles=())
+    entries = [(0, 2), (1, 2), (0, 3), (1, 3)]
+    with Simulation(sc) as sim:
+        sim.run(20.0)
+        records = sim.records
+    T = sc.period
+    checked = 0
+    for rec in records:
+        for i, data in enumerate(rec.decision.inputs):
+            e = rec.state[i] - rec.place[i]
+            e3 = (e[2] + np.pi) % (2 * np.pi) - np.pi
+            verts = np.array([[v[r, c] for r, c in entries] for v in data.vertices])
+            now = a_matrix(T, rec.place[i, 3], rec.place[i, 2], e3)
+            assert in_hull(np.array([now[r, c] for r, c in entries]), verts), (rec.t, i)
+            nxt = a_matrix(T, rec.place[i, 3], rec.place[i, 2], e3 + T * e[4])  # straight line: theta_d fixed
+            assert in_hull(np.array([nxt[r, c] for r, c in entries]), verts), (rec.t, i, e3, e3 + T * e[4])
+            checked += 1
+    assert checked == 3 * 40
