@@ -7,6 +7,7 @@ Metrics, all over the whole run:
 - collided, collisions: whether any disc overlapped an obstacle, and each episode
   (which robot, from when to when, how deep).
 - max_input_ratio: max over robots, channels and steps of |u_j| / u_j,max (<= 1).
+- u2_variation, u2_sign_flips: per robot, sum_k |u2(k+1) - u2(k)| and how often u2 changes sign.
 - formation_error (m): at the end, max over edges (i, j) of
   |(p_i - p_j) - (place_i - place_j)|.
 - tracking_error (m): at the end, max over robots of |p_i - place_i|.
@@ -184,6 +185,9 @@ def metrics(sim: Simulation, wall_time: float) -> dict[str, Any]:
         "collided": bool(np.isfinite(clear) and clear < 0.0),
         "collisions": collisions(sim.records),
         "max_input_ratio": float(np.max(np.abs(log["input"]) / u_max)),
+        # The chatter of u2 (see the README): its total variation and sign changes, per robot.
+        "u2_variation": np.sum(np.abs(np.diff(log["input"][:, :, 1], axis=0)), axis=0).tolist(),
+        "u2_sign_flips": np.sum(log["input"][1:, :, 1] * log["input"][:-1, :, 1] < 0, axis=0).tolist(),
         "formation_error": formation_error(last_state[:, :2], last_place[:, :2], sim.scenario.formation.edges),
         "tracking_error": float(np.max(np.linalg.norm(last_state[:, :2] - last_place[:, :2], axis=1))),
         "safety_interventions": int(np.sum(log["safety_intervention"])),
