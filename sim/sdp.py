@@ -22,9 +22,10 @@ The SDP is homogeneous in the error: replacing e by e/s and the bounds by lo/s, 
 scales an optimal (u, alpha, Z, Y) to (u/s, alpha/s^2, Z/s^2, Y/s^2) and leaves P and K
 unchanged. So every solve is done at unit error scale, s = |A e| (or Hbar^1/2 when that
 is larger), and the solution scaled back: exactly the same problem, always well posed.
-A lower bound alpha2 >= ALPHA2_MIN on the normalised problem is a last guard that a
-floor on the raw alpha2 would make a dead band (no control below some error); at unit
-scale alpha2 >= lambda_min(P) >> ALPHA2_MIN, so it never binds. The strict (27c) is
+A lower bound alpha2 >= ALPHA2_MIN on the normalised problem keeps it away from the
+degenerate corner; a floor on the raw alpha2 would instead make a dead band (no control
+below some error). It binds now and then (18 of 480 robot-steps of Example 1, at small
+errors), where it costs optimality, not validity: the LMIs still hold. The strict (27c) is
 imposed with a margin STRICT_EPS, also at unit scale.
 
 This module only solves: a failed or infeasible solve is reported in the result's
@@ -46,9 +47,13 @@ SCALE_FLOOR = 1e-6
 """Errors below this (m, rad, ...) are solved at this scale: 1e-9 made Clarabel fail."""
 OK_STATUSES = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 SOLVER_OPTS: dict = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6, "tol_feas": 1e-7}
-"""Clarabel's tolerances on the normalised problem: the LMIs are kept to 1e-7 (what the
-certificates are checked against); the optimality gap to 1e-6, which saves ~10% of the
-iterations at no visible cost in u."""
+"""Clarabel's tolerances on the normalised problem: feasibility 1e-7 on its own scaled form,
+the optimality gap 1e-6 (about 10% fewer iterations at no visible cost in u)."""
+LMI_TOLERANCE = 1e-5
+"""What the certificates are checked against: each LMI's least eigenvalue at unit error
+scale (tests/lmi.py) is at least -LMI_TOLERANCE. Measured: -2.1e-7 over Example 1,
+-2.4e-6 on the random curved cases of tests/test_sdp.py (Clarabel's 1e-7 is relative to
+its own scaling of the problem, not to these eigenvalues)."""
 
 
 WEIGHT_RANGES: dict[str, tuple[float, float]] = {

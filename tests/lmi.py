@@ -10,8 +10,15 @@ import numpy as np
 
 
 def lmi_min_eigs(*, Z, Y, alpha1, alpha2, u, Ae, vertices, Hbar, lo, hi, B1, B2, Q, q3, gamma, r):
-    """Smallest eigenvalue of each LMI (27a)-(27d) and the worst bound slack (27e), each
-    relative to the size of its matrix; all must be >= -tol for a valid solution."""
+    """Smallest eigenvalue of each LMI (27a)-(27d) and the worst bound slack (27e), in the
+    problem rescaled to unit error: (27) is homogeneous, so with s = max(|A e|, Hbar^1/2,
+    1e-6) the solution (u, alpha, Z, Y) / (s, s^2, s^2, s^2) solves the problem of e / s.
+    There the matrices are of order one, so the eigenvalues are absolute: a relative check
+    is blind when the error (and so every entry) is tiny. Valid: all >= -sdp.LMI_TOLERANCE,
+    and (27c), which is strict, > 0."""
+    s = max(float(np.linalg.norm(Ae)), float(np.sqrt(max(Hbar, 0.0))), 1e-6)
+    Z, Y, alpha1, alpha2, Hbar = Z / s**2, Y / s**2, alpha1 / s**2, alpha2 / s**2, Hbar / s**2
+    u, Ae, lo, hi = u / s, Ae / s, np.maximum(lo / s, -1e4), np.minimum(hi / s, 1e4)
     n, m = B2.shape
     w = B1.shape[1]
     zw = Z - alpha2 / (gamma**2 * r) * B1 @ B1.T
@@ -37,6 +44,6 @@ def lmi_min_eigs(*, Z, Y, alpha1, alpha2, u, Ae, vertices, Hbar, lo, hi, B1, B2,
     out = {}
     for name, mat in mats.items():
         assert np.allclose(mat, mat.T)
-        out[name] = np.linalg.eigvalsh(mat).min() / max(1.0, np.abs(mat).max())
+        out[name] = np.linalg.eigvalsh(mat).min()
     out["27e"] = min(np.min(u - lo), np.min(hi - u))
     return out

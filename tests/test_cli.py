@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from sim.obstacles import Obstacle
+from sim.sdp import LMI_TOLERANCE
 from tests.conftest import SCENARIOS
 from tests.lmi import lmi_min_eigs
 
@@ -108,7 +109,8 @@ def test_certificates_pass_an_independent_check(run_dir):
                 r=c["r"][k],
             )
             worst = min(worst, min(eigs.values()))
-    assert worst > -1e-6
+            assert eigs["27c"] > 0  # strict
+    assert worst > -LMI_TOLERANCE
     # P, K and w* as (29) gives them from the solution.
     k, i = 3, 1
     p = c["alpha2"][k, i] * np.linalg.inv(c["Z"][k, i])

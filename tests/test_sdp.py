@@ -9,7 +9,7 @@ from sim.controller import TeamController
 from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation
 from sim.robot import RobotParams
-from sim.sdp import RobotSdp, SdpInput, Weights, worst_disturbance
+from sim.sdp import LMI_TOLERANCE, RobotSdp, SdpInput, Weights, worst_disturbance
 from tests.lmi import lmi_min_eigs
 
 P = RobotParams()
@@ -62,7 +62,7 @@ def test_solutions_satisfy_every_lmi(curved):
             gamma=weights.gamma,
             r=weights.r,
         )
-        assert min(eigs.values()) > -1e-6, eigs
+        assert min(eigs.values()) > -LMI_TOLERANCE and eigs["27c"] > 0, eigs
         # P = alpha2 Z^-1 makes (29)'s inverse exist: r I - gamma^-2 B1^T P B1 > 0.
         m = weights.r * np.eye(2) - weights.gamma**-2 * B1.T @ res.p @ B1
         assert np.linalg.eigvalsh(m).min() > 0
