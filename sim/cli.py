@@ -1,7 +1,7 @@
 """The command line, `formation-sim` (also `python -m sim`): the engine's I/O edge.
 
 formation-sim run SCENARIO --out DIR [--certificates] [--plots] [--duration S]
-formation-sim theorem SCENARIO [--steps N] [--w-amplitude A] [--seed S]
+formation-sim theorem SCENARIO [--steps N] [--w-scale C] [--random-w] [--seed S]
 formation-sim bench [--quick]
 """
 
@@ -128,13 +128,21 @@ def cmd_theorem(args: argparse.Namespace) -> int:
     from sim.scenario import load_scenario
     from sim.theorem import check_theorem
 
-    res = check_theorem(load_scenario(args.scenario), args.steps, args.w_amplitude, args.seed)
-    print(f"sum|z|^2 = {res.z_energy:.4f}, gamma^2 r sum|w|^2 = {res.w_energy:.4f}, J*(0) <= {res.j0:.4f}")
+    res = check_theorem(load_scenario(args.scenario), args.steps, args.w_scale, args.seed, random_w=args.random_w)
+    w_text = f"w uniform in +-{args.w_scale:g}" if args.random_w else f"w = {args.w_scale:g} w* (29)"
+    print(f"{w_text}: sum|z|^2 = {res.z_energy:.4f}, gamma^2 r sum|w|^2 = {res.w_energy:.4f}, J*(0) = {res.j0:.4f}")
     print(
         f"sum|z|^2 - gamma^2 r sum|w|^2 = {res.lhs:.4f} {'<=' if res.holds else '>'} J*(0): "
         f"Theorem 1 {'holds' if res.holds else 'FAILS'} (ratio {res.ratio:.3f}, "
         f"fallbacks {res.fallbacks})"
     )
+    if res.failures:
+        decrease = "J*(k+1) - J*(k) <= -|z(k)|^2 + gamma^2 r |w(k)|^2"
+        print(f"per-step decrease {decrease} fails at {len(res.failures)} samples:")
+        for f in res.failures[:10]:
+            print(f"  k = {f.k}: by {100 * f.excess:.1f}% of J*(k): {f.reason}")
+    else:
+        print(f"per-step decrease holds at all {res.steps - 1} samples")
     return 0 if res.holds else 1
 
 
@@ -290,7 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     th = sub.add_parser("theorem", help="check Theorem 1 on the LPV error model")
     th.add_argument("scenario")
     th.add_argument("--steps", type=lambda s: int(_positive(s)), default=60)
-    th.add_argument("--w-amplitude", type=float, default=0.5)
+    th.add_argument("--w-scale", type=float, default=1.0, help="w = SCALE w*, the worst disturbance (29)")
+    th.add_argument("--random-w", action="store_true", help="w uniform in +-SCALE instead")
     th.add_argument("--seed", type=_natural, default=0)
     th.set_defaults(fn=cmd_theorem)
     sweep = sub.add_parser("sweep", help="Monte Carlo runs and parameter sweeps")

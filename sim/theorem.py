@@ -4,18 +4,27 @@ The plant here is the model the controller was designed for,
 
     e~_i(k+1) = A_i(theta_i(k)) e~_i(k) + B2 u~_i(k) + B1 w_i(k),
 
-with theta_i = [v_place, phi_place, e~_i3] and a bounded disturbance w. Theorem 1 says
-that while the SDPs stay feasible
+with theta_i = [v_place, phi_place, e~_i3]. Theorem 1 says that while the SDPs stay feasible
 
     sum_k |z(k)|^2 - gamma^2 r sum_k |w(k)|^2 <= J*(0),   z = [Qf^1/2 e~; sqrt(q3) u~],
 
-where J*(0) is the team's optimal cost at k = 0; Lemma 1's SDP value sum_i (alpha1_i +
-alpha2_i) is that cost's bound, and is what the check compares against.
+where J*(k) = sum_i (alpha1_i + alpha2_i) is Lemma 1's bound on the team's optimal cost at
+k. Its proof goes step by step,
+
+    J*(k+1) - J*(k) <= -|z(k)|^2 + gamma^2 r |w(k)|^2,                          (D)
+
+and that is checked at every sample too, since the sum alone is easily met: a random w
+through the small B1 makes the right side large whatever the controller does. Here the
+disturbance is by default the worst one, w = c w* of (29), each robot's own.
+
+Where (D) fails, the step says why it may: at k = 0 the input bound (27e) of the first move
+can bind (the paper's Remark 5: only the first move is constrained, so the cost-to-go of
+the candidate at k + 1 is not bounded by the same problem), or a robot fell back.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -24,6 +33,18 @@ from sim.error_model import a_matrix
 from sim.formation import stack_eta_sigma
 from sim.reference import place_states
 from sim.scenario import Scenario
+from sim.sdp import worst_disturbance
+
+DECREASE_TOL = 1e-6
+"""Relative slack (of J*(k)) allowed in (D), for the solver's tolerance."""
+
+
+@dataclass(frozen=True)
+class StepFailure:
+    k: int
+    excess: float
+    """J*(k+1) - J*(k) + |z(k)|^2 - gamma^2 r |w(k)|^2, as a fraction of J*(k)."""
+    reason: str
 
 
 @dataclass(frozen=True)
@@ -33,11 +54,15 @@ class TheoremCheck:
     w_energy: float
     """gamma^2 r sum_k |w(k)|^2."""
     j0: float
-    """sum_i (alpha1_i + alpha2_i) at k = 0."""
+    """J*(0) = sum_i (alpha1_i + alpha2_i) at k = 0."""
     steps: int
     fallbacks: int
     final_error: float
     """|e~| at the end."""
+    j_star: np.ndarray = field(repr=False)
+    """J*(k), (steps,)."""
+    failures: tuple[StepFailure, ...] = ()
+    """Samples where the per-step decrease (D) does not hold."""
 
     @property
     def lhs(self) -> float:
@@ -45,6 +70,7 @@ class TheoremCheck:
 
     @property
     def holds(self) -> bool:
+        """The theorem's inequality over the run (not (D) at every step: see `failures`)."""
         return self.fallbacks == 0 and self.lhs <= self.j0 * (1 + 1e-6) + 1e-9
 
     @property
@@ -53,35 +79,77 @@ class TheoremCheck:
         return self.z_energy / (self.w_energy + self.j0)
 
 
-def check_theorem(scenario: Scenario, steps: int, w_amplitude: float, seed: int) -> TheoremCheck:
-    """Run the controller on the LPV model for `steps` samples with w uniform in
-    [-w_amplitude, w_amplitude]^2 per robot, from the scenario's initial errors."""
+def check_theorem(
+    scenario: Scenario,
+    steps: int,
+    w_scale: float = 1.0,
+    seed: int = 0,
+    *,
+    random_w: bool = False,
+    input_gain: float = 1.0,
+) -> TheoremCheck:
+    """Run the controller on the LPV model for `steps` samples from the scenario's initial
+    errors, with w = w_scale w* (29) per robot, or (random_w) w uniform in
+    [-w_scale, w_scale]^2. input_gain multiplies the SDP's input before it is applied:
+    anything but 1 is a controller the theorem does not cover (to show the check fails)."""
     rng = np.random.default_rng(seed)
     sc, f, w = scenario, scenario.formation, scenario.weights
     ctl = TeamController(sc.params, f, sc.period, sc.controller)
     qf = f.qf(w.q1, w.q2)
+    g2r = w.gamma**2 * w.r
     try:
         places = place_states(sc.reference, f.places, np.zeros(1), f.rotate_with_heading)[0][0]
         e = shifted_error(sc.initial_states, places)
-        z2 = w2 = j0 = 0.0
+        z_steps, w_steps, j_star, notes = [], [], [], []
         fallbacks = 0
         for k in range(steps):
             times = (k + np.arange(sc.controller.lookahead + 1)) * sc.period
             ahead, rates = place_states(sc.reference, f.places, times, f.rotate_with_heading)
             u_place = rates[0] / sc.params.beta_nominal
             d = ctl.decide(e, ahead, u_place, w)
-            if k == 0:
-                j0 = float(sum(r.alpha1 + r.alpha2 for r in d.results))
+            j_star.append(float(sum(r.alpha1 + r.alpha2 for r in d.results if r.ok)))
             fallbacks += int(np.sum(d.fallback))
-            dist = rng.uniform(-w_amplitude, w_amplitude, size=(sc.n_robots, 2))
+            u = input_gain * d.u_tilde
+            if random_w:
+                dist = rng.uniform(-w_scale, w_scale, size=(sc.n_robots, 2))
+            else:
+                dist = np.array(
+                    [
+                        w_scale * worst_disturbance(r.p, ctl.b1, data.ae + ctl.b2 @ r.u, w) if r.ok else np.zeros(2)
+                        for r, data in zip(d.results, d.inputs, strict=True)
+                    ]
+                )
             stacked = stack_eta_sigma(e)
-            z2 += float(stacked @ qf @ stacked + w.q3 * np.sum(d.u_tilde**2))
-            w2 += float(w.gamma**2 * w.r * np.sum(dist**2))
+            z_steps.append(float(stacked @ qf @ stacked + w.q3 * np.sum(u**2)))
+            w_steps.append(float(g2r * np.sum(dist**2)))
+            bound = [
+                bool(np.any(np.isclose(r.u, data.lo, atol=1e-7 * max(1.0, np.abs(data.lo).max())) & (data.lo > -1e3)))
+                or bool(np.any(np.isclose(r.u, data.hi, atol=1e-7 * max(1.0, np.abs(data.hi).max())) & (data.hi < 1e3)))
+                for r, data in zip(d.results, d.inputs, strict=True)
+                if r.ok
+            ]
+            notes.append(
+                "not the SDP's input"
+                if input_gain != 1.0
+                else "a robot fell back"
+                if d.fallback.any()
+                else "the input bound (27e) binds on the first move (Remark 5)"
+                if any(bound)
+                else "unexplained"
+            )
             nxt = np.empty_like(e)
             for i in range(sc.n_robots):
                 a = a_matrix(sc.period, ahead[0, i, 3], ahead[0, i, 2], e[i, 2])
-                nxt[i] = a @ e[i] + ctl.b2 @ d.u_tilde[i] + ctl.b1 @ dist[i]
+                nxt[i] = a @ e[i] + ctl.b2 @ u[i] + ctl.b1 @ dist[i]
             e = nxt
     finally:
         ctl.close()
-    return TheoremCheck(z2, w2, j0, steps, fallbacks, float(np.linalg.norm(e)))
+    j = np.array(j_star)
+    failures = tuple(
+        StepFailure(k, float(excess / j[k]) if j[k] > 0 else np.inf, notes[k])
+        for k in range(len(j) - 1)
+        if (excess := j[k + 1] - j[k] + z_steps[k] - w_steps[k]) > DECREASE_TOL * j[k] + 1e-12
+    )
+    return TheoremCheck(
+        float(sum(z_steps)), float(sum(w_steps)), float(j[0]), steps, fallbacks, float(np.linalg.norm(e)), j, failures
+    )

@@ -86,13 +86,27 @@ def test_waypoint_reference(example1):
 
 
 def test_theorem_1_holds_on_the_lpv_model(example1):
-    for amplitude in (0.0, 0.5, 2.0):
-        res = check_theorem(example1, 50, amplitude, seed=1)
+    """Against the worst disturbance w = c w* (29): the summed inequality holds, and the
+    per-step decrease of the proof fails only on the first moves, where the input bound
+    (27e) binds (the paper's Remark 5), never later."""
+    for c in (0.5, 1.0, 3.0):
+        res = check_theorem(example1, 40, c)
         assert res.fallbacks == 0
         assert res.holds, (res.lhs, res.j0)
         assert res.ratio < 1.0
+        assert all(f.k <= 3 and "(27e)" in f.reason for f in res.failures), res.failures
+    assert check_theorem(example1, 40, 2.0, seed=1, random_w=True).holds
     # Vanishing disturbance: asymptotic stability.
     assert check_theorem(example1, 50, 0.0, seed=1).final_error < 1e-3
+
+
+@pytest.mark.parametrize("gain", [0.0, 2.5])
+def test_the_theorem_check_fails_for_a_controller_it_does_not_cover(example1, gain):
+    """The check can fail: with no feedback, or with the SDP's input scaled by 2.5 (which
+    even meets the summed inequality), the per-step decrease fails at many samples."""
+    res = check_theorem(example1, 40, 1.0, input_gain=gain)
+    late = [f for f in res.failures if f.k > 3]
+    assert len(late) >= 5 and all(f.reason == "not the SDP's input" for f in late)
 
 
 def test_same_seed_same_log(example1):
