@@ -126,7 +126,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_theorem(args: argparse.Namespace) -> int:
     from sim.scenario import load_scenario
-    from sim.theorem import check_theorem
+    from sim.theorem import check_theorem, measured_gain
 
     res = check_theorem(load_scenario(args.scenario), args.steps, args.w_scale, args.seed, random_w=args.random_w)
     w_text = f"w uniform in +-{args.w_scale:g}" if args.random_w else f"w = {args.w_scale:g} w* (29)"
@@ -143,6 +143,8 @@ def cmd_theorem(args: argparse.Namespace) -> int:
             print(f"  k = {f.k}: by {100 * f.excess:.1f}% of J*(k): {f.reason}")
     else:
         print(f"per-step decrease holds at all {res.steps - 1} samples")
+    gain, bound = measured_gain(load_scenario(args.scenario), args.steps)
+    print(f"measured L2 gain from w to z (from rest, worst of 4 signals) {gain:.3f}; gamma sqrt(r) = {bound:.3f}")
     return 0 if res.holds else 1
 
 

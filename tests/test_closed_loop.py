@@ -127,3 +127,12 @@ def test_changes_between_steps(example1):
         assert np.all(np.abs(rec.decision.u) <= example1.params.u_max_array)
         sim.set_weights(replace(sim.weights, gamma=1.2))
         assert not sim.step().decision.fallback.any()
+
+
+def test_the_measured_l2_gain_is_within_gamma(example1):
+    """From rest (J*(0) = 0) Theorem 1 bounds the gain from w to z by gamma sqrt(r)."""
+    from sim.theorem import measured_gain
+
+    gain, bound = measured_gain(example1, 30)
+    assert bound == pytest.approx(1.2)
+    assert 0.05 < gain < bound

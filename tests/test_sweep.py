@@ -242,3 +242,29 @@ def test_sigterm_stops_a_sweep_and_its_workers(tmp_path):
     while any(alive(p) for p in children) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(alive(p) for p in children)
+
+
+def test_the_hinf_ratio_of_a_row_recomputed_from_its_log(local_rows):
+    """The sweep's hinf_ratio, sum|z|^2 / (gamma^2 r sum|w|^2 + J*(0)), recomputed from the
+    replayed run's log with the formation cost written out edge by edge (15)-(17), not Qf."""
+    from sim.log import certificate_arrays, log_arrays
+    from sim.scenario import load_scenario
+    from sim.simulation import Simulation
+
+    out, rows = local_rows
+    row = rows[5]
+    sc = load_scenario(str(out / row["scenario_file"]))
+    with Simulation(sc) as sim:
+        sim.run(DURATION)
+        log, cert, dbeta = log_arrays(sim), certificate_arrays(sim), sim.team.dbeta
+    w = sc.weights
+    e = log["state"] - log["reference"]
+    e[..., 2] = (e[..., 2] + np.pi) % (2 * np.pi) - np.pi
+    formation = sum(np.sum((e[:, i, :2] - e[:, j, :2]) ** 2) for i, j in sc.formation.edges)
+    z2 = w.q1 * (formation + np.sum(e[:, 0, :2] ** 2)) + w.q2 * np.sum(e[..., 2:] ** 2)
+    z2 += w.q3 * np.sum(log["u_tilde"] ** 2)
+    w_true = dbeta / sc.params.dbeta_max * log["input"]  # w_j = dbeta_j u_j / dbeta_j,max
+    w2 = w.gamma**2 * w.r * np.sum(w_true**2)
+    j0 = float(np.sum(cert["alpha1"][0] + cert["alpha2"][0]))
+    assert row["hinf_ratio"] == pytest.approx(z2 / (w2 + j0), rel=1e-9)
+    assert 0.0 < row["hinf_ratio"] < 1.0
