@@ -46,6 +46,8 @@ class AvoidanceSettings:
     max_steps: int = 80
     """The longest plan, M (samples)."""
     min_steps: int = 12
+    along_reference: bool = False
+    """Plans keep the reference's heading and only change speed (`PlanRequest.along_reference`)."""
     max_nodes: int = 5000
     """Branch-and-bound nodes of one regeneration's MILP: the planner's work limit."""
     time_limit: float = 5.0
@@ -249,6 +251,7 @@ class Avoidance:
                 obstacles=tuple(obstacles),
                 beta=self.params.beta_nominal,
                 u_max=self.params.u_max_array,
+                along_reference=s.along_reference,
                 max_nodes=s.max_nodes,
                 time_limit=s.time_limit if self.live else None,
             )

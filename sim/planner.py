@@ -93,6 +93,10 @@ class PlanRequest:
     beta: np.ndarray
     """Nominal [beta1, beta2]."""
     u_max: np.ndarray
+    along_reference: bool = False
+    """[reading] Hold the plan's heading and turn rate to the reference's, as (11a) does
+    when its cos/sin are taken at the reference's heading: the team can then only slow,
+    stop, back up and catch up along its path (the paper's Figure 4), never swerve."""
     max_nodes: int = 5000
     """Branch-and-bound nodes of the MILP: the planner's work limit, the same on any
     machine under any load (headless runs are deterministic)."""
@@ -117,6 +121,7 @@ def request_for(
         obstacles=scenario.obstacles if obstacles is None else tuple(obstacles),
         beta=scenario.params.beta_nominal,
         u_max=scenario.params.u_max_array,
+        along_reference=scenario.planner.along_reference,
         max_nodes=scenario.planner.max_nodes,
     )
 
@@ -288,6 +293,14 @@ class _Linearisation:
         self.dyn = sp.hstack([shift - a_blk, -sp.block_diag(list(b))]).tocsr()
         self.dyn_rhs = (fb - np.einsum("kij,kj->ki", a, xb[:-1]) - np.einsum("kij,kj->ki", b, ub)).ravel()
         self.zb = np.concatenate([xb.ravel(), ub.ravel()])
+        # Along the reference: phi and omega of samples 1..M held to the reference's.
+        self.held = np.zeros(0, dtype=int)
+        self.held_values = np.zeros(0)
+        if req.along_reference:
+            ref = req.base.state(req.t0 + req.period * np.arange(1, m + 1))
+            self.held = (5 * np.arange(1, m + 1)[:, None] + np.array([2, 4])).ravel()
+            phi = req.start[2] + np.unwrap(np.concatenate([[req.start[2]], ref[:, 2]]))[1:] - req.start[2]
+            self.held_values = np.stack([phi, ref[:, 4]], axis=1).ravel()
         self.rows, self.rhs, self.groups, self.blocked = self._obstacle_rows()
         self.torque_rows, self.torque_rhs = self._torque_rows() if req.rotate else (None, np.zeros(0))
         self.n_binaries = 0
@@ -399,6 +412,8 @@ class _Linearisation:
             cp.abs(x - self.xb.ravel()) <= np.tile(self.trust, req.steps + 1),
             cp.abs(u) <= np.tile(req.u_max, req.steps),
         ]
+        if len(self.held):
+            cons.append(x[self.held] == self.held_values)
         return cons, cp.norm1(x[-5:] - self.end)
 
     def solve_milp(
@@ -507,6 +522,11 @@ class _Linearisation:
             (sp.hstack([self.dyn, sp.csr_matrix((self.dyn.shape[0], 5 + k))]), self.dyn_rhs),
             (sp.eye(5, total, format="csr"), req.start),
         ]
+        if len(self.held):
+            held_rows = sp.csr_matrix(
+                (np.ones(len(self.held)), (np.arange(len(self.held)), self.held)), (len(self.held), total)
+            )
+            blocks.append((held_rows, self.held_values))
         n_zero = sum(b.shape[0] for b, _ in blocks)
         trust = np.tile(self.trust, req.steps + 1)
         umax = np.tile(req.u_max, req.steps)
@@ -547,6 +567,8 @@ def first_guess(req: PlanRequest) -> np.ndarray:
     inputs = np.zeros((req.steps, 2))
     for k in range(req.steps):
         inputs[k] = tracking_torques(x, ref[k + 1], rates[k], req.beta, req.period, req.u_max)
+        if req.along_reference:  # keep the reference's own turn: the heading is held
+            inputs[k, 1] = np.clip(rates[k, 1] / req.beta[1], -req.u_max[1], req.u_max[1])
         x = rollout(x, inputs[k : k + 1], req.beta, req.period)[0][-1]
     return inputs
 

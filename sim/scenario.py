@@ -415,6 +415,7 @@ class _Parser:
                 "rejoin_time",
                 "max_steps",
                 "max_nodes",
+                "along_reference",
                 "time_limit",
                 "retry_period",
             },
@@ -427,6 +428,7 @@ class _Parser:
             rejoin_time=self.number(tbl, "rejoin_time", "planner", d.rejoin_time, lo=0.0, hi=1e3),
             max_steps=self.integer(tbl, "max_steps", "planner", d.max_steps, 4, 400),
             max_nodes=self.integer(tbl, "max_nodes", "planner", d.max_nodes, 1, 10**6),
+            along_reference=self.boolean(tbl, "along_reference", "planner", d.along_reference),
             time_limit=self.number(tbl, "time_limit", "planner", d.time_limit, lo=0.0, hi=60.0, lo_open=True),
             retry_period=self.number(tbl, "retry_period", "planner", d.retry_period, lo=0.0, hi=1e3),
         )

@@ -119,3 +119,22 @@ def test_obstacle_dropped_on_the_team(example1):
         sim.set_obstacles([])
         sim.run(2.0)
         assert sim.avoidance.events[-1].action == "new plan"
+
+
+def test_example2_as_in_figure_4_waits_on_its_line():
+    """Plans held to the reference's heading (the paper's linearisation of (11a)) cannot
+    swerve: the team slows and waits on its line for the box to pass, as in Figure 4, where
+    the plain Example 2 goes over the box to y = 3.2."""
+    from sim.scenario import load_scenario
+    from tests.conftest import SCENARIOS
+
+    sc = load_scenario(str(SCENARIOS / "example2_paper.toml"))
+    assert sc.planner.along_reference
+    _, m, log = run(sc)
+    assert_no_collision(sc, sc.obstacles, log)
+    places_y = log["reference"][..., 1]
+    assert np.abs(places_y[:, 0]).max() < 1e-6  # the leader's reference never leaves the line
+    assert np.abs(log["dense_state"][log["dense_t"] > 15.0][..., 1]).max() < 1.1  # once past the start off formation
+    near = (log["t"] > 26.0) & (log["t"] < 45.0)
+    assert log["reference"][near, 0, 3].min() < 0.05  # it slowed to a standstill to let the box pass
+    assert m["formation_error"] < 0.1 and m["tracking_error"] < 0.1
