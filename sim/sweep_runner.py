@@ -17,7 +17,7 @@ import multiprocessing
 import os
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,8 @@ import numpy as np
 
 from sim.files import write_atomic
 from sim.scenario import Scenario, ScenarioError
-from sim.sweep import SweepSpec, run_outcome, run_scenario, scenario_toml
+from sim.sdp import Weights
+from sim.sweep import WEIGHT_NAMES, SweepSpec, run_outcome, run_scenario, scenario_toml
 
 COLUMNS = [
     "run",
@@ -229,6 +230,7 @@ def write_report(rows: list[dict[str, Any]], spec: SweepSpec, base: Scenario, ou
 
     numbers = study_numbers(rows)
     ok = [r for r in rows if r["status"] == "ok"]
+    numbers["measured_gain"] = measured_gains(base, ok)
     figures = []
 
     def hist(key: str, title: str, xlabel: str, name: str) -> None:
@@ -282,9 +284,24 @@ img{{max-width:48%;margin:4px}}</style></head><body>
     write_atomic(out / "report.json", json.dumps(numbers, indent=2))
 
 
+def measured_gains(base: Scenario, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """For each set of weights the runs used: the closed loop's measured L2 gain from w to
+    z on the LPV model (`theorem.measured_gain`, 30 samples), beside gamma sqrt(r)."""
+    from sim.theorem import measured_gain
+
+    combos = sorted({tuple(r[k] for k in WEIGHT_NAMES) for r in rows})
+    out = []
+    for combo in combos:
+        gain, bound = measured_gain(replace(base, weights=Weights(**dict(zip(WEIGHT_NAMES, combo, strict=True)))), 30)
+        out.append({**dict(zip(WEIGHT_NAMES, combo, strict=True)), "gain": gain, "gamma_sqrt_r": bound})
+    return out
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
     if isinstance(v, dict):
         return ", ".join(f"{k} {_fmt(x)}" for k, x in v.items())
+    if isinstance(v, list):
+        return "; ".join(_fmt(x) for x in v)
     return "" if v is None else str(v)

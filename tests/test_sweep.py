@@ -138,6 +138,9 @@ def test_report_holds_the_numbers_of_the_table(local_rows):
     assert numbers["worst_clearance"] == pytest.approx(clear.min())
     assert numbers["hinf_ratio"]["median"] == pytest.approx(np.median(ratio))
     assert np.all((ratio > 0) & (ratio < 1))  # the measured ratio stays within Theorem 1's bound here
+    gains = numbers["measured_gain"]  # one per set of weights in the study: gamma 1.2 and 2
+    assert [g["gamma"] for g in gains] == [1.2, 2.0]
+    assert all(0 < g["gain"] < g["gamma_sqrt_r"] == pytest.approx(g["gamma"]) for g in gains)
     html = (out / "report.html").read_text()
     assert f"{clear.min():.4g}" in html
     for png in ("clearance.png", "hinf_ratio.png", "formation_vs_gamma.png"):
