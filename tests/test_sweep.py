@@ -85,26 +85,36 @@ def test_local_and_dask_give_the_same_rows(example1, spec, local_rows, tmp_path)
     assert outcomes(dask_rows) == outcomes(rows)
 
 
-def test_resume_skips_finished_runs(example1, spec, local_rows, tmp_path):
-    _, full = local_rows
+def interrupted_after(n):
+    """A runner that finishes n runs in this process, then is interrupted."""
 
-    def interrupted(jobs):
-        for job in jobs[:5]:
+    def runner(jobs):
+        for job in jobs[:n]:
             yield run_outcome(*job)
         raise KeyboardInterrupt
 
+    return runner
+
+
+def counting(ran):
+    """A runner that runs every job in this process, noting which."""
+
+    def runner(jobs):
+        ran.extend(job[1] for job in jobs)
+        yield from (run_outcome(*job) for job in jobs)
+
+    return runner
+
+
+def test_resume_skips_finished_runs(example1, spec, local_rows, tmp_path):
+    _, full = local_rows
     with pytest.raises(KeyboardInterrupt):
-        run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, runner=interrupted)
+        run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, runner=interrupted_after(5))
     assert len((tmp_path / "results.jsonl").read_text().splitlines()) == 5
     with pytest.raises(ScenarioError, match="--resume"):
         run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False)
     ran = []
-
-    def counting(jobs):
-        ran.extend(job[1] for job in jobs)
-        yield from (run_outcome(*job) for job in jobs)
-
-    rows = run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, resume=True, runner=counting)
+    rows = run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, resume=True, runner=counting(ran))
     assert sorted(ran) == list(range(5, 12))
     assert outcomes(rows) == outcomes(full)
 
@@ -189,24 +199,13 @@ def test_resume_reruns_a_torn_last_row(example1, spec, local_rows, tmp_path):
     """A sweep killed while writing left half a line in results.jsonl, and --resume then
     crashed with a JSONDecodeError."""
     _, full = local_rows
-
-    def interrupted(jobs):
-        for job in jobs[:4]:
-            yield run_outcome(*job)
-        raise KeyboardInterrupt
-
     with pytest.raises(KeyboardInterrupt):
-        run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, runner=interrupted)
+        run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, runner=interrupted_after(4))
     results = tmp_path / "results.jsonl"
     lines = results.read_text().splitlines()
     results.write_text("\n".join(lines[:3]) + "\n" + lines[3][: len(lines[3]) // 2])  # torn mid-row
     ran = []
-
-    def counting(jobs):
-        ran.extend(job[1] for job in jobs)
-        yield from (run_outcome(*job) for job in jobs)
-
-    rows = run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, resume=True, runner=counting)
+    rows = run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, resume=True, runner=counting(ran))
     assert sorted(ran) == list(range(3, 12))
     assert outcomes(rows) == outcomes(full)
     assert all(json.loads(line) for line in results.read_text().splitlines())
