@@ -3,7 +3,8 @@
 Everything else (HTTP handlers, viser callbacks, the scene updater) talks to it through
 `submit` / `call`, which queue a function to run on the loop's thread, and reads the
 immutable `Snapshot` it publishes after every change. No other thread touches the
-simulation, and no solver runs outside this thread.
+simulation. While it runs, Problem 3 is solved on one planner thread from a pure request
+(`sim.avoidance.Need`), so that a replan never stops the stepping (`_plan_ahead`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
@@ -22,7 +23,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from server.rules import MAX_OBSTACLES, RuleError, check_speed
-from sim.avoidance import ReplanEvent
+from sim.avoidance import Need, ReplanEvent, solve_need
 from sim.log import collisions, formation_error
 from sim.obstacles import Obstacle
 from sim.scenario import Scenario, ScenarioError, check_budget
@@ -32,6 +33,10 @@ from sim.simulation import Simulation, StepRecord
 T = TypeVar("T")
 COMMAND_TIMEOUT = 10.0
 """s a caller waits for the loop to take a command before it gets LoopBusyError (HTTP 503)."""
+MAX_LEAD = 4
+"""Periods ahead at most that a live plan is posed from (beyond, the clock waits for it)."""
+PLAN_POLL = 0.02
+"""s between looks at a plan that is due and not in yet."""
 IDLE_WAIT = 0.1
 """s the loop waits at most for a command before it looks at the clock again."""
 
@@ -112,6 +117,12 @@ class SimulationLoop:
         self._scenario_versions = itertools.count()
         self.max_records = max_records
         self.command_timeout = COMMAND_TIMEOUT
+        self._planner = ThreadPoolExecutor(1, thread_name_prefix="planner")
+        self._planning: tuple[Need, Future, int, float] | None = None
+        """The plan being made: its need, the answer to come, the obstacles' version and
+        when it was asked (monotonic)."""
+        self._obstacle_version = 0
+        self._lead_periods = MAX_LEAD  # learnt from each answer's latency
         self.speed = check_speed(speed)
         self.running = autoplay
         self.error: str | None = None
@@ -129,6 +140,7 @@ class SimulationLoop:
         if self._thread is not None:
             self._thread.join(timeout=30.0)
             self._thread = None
+        self._planner.shutdown(wait=False, cancel_futures=True)
         self.sim.close()
 
     @property
@@ -181,8 +193,9 @@ class SimulationLoop:
         return self._publish()
 
     def step_once(self) -> Snapshot:
+        """One period while paused: any plan is made inline (nobody is waiting on the clock)."""
         self.running = False
-        self._step()
+        self._step(plan_inline=True)
         return self._snapshot
 
     def reset(self) -> Snapshot:
@@ -238,6 +251,7 @@ class SimulationLoop:
     def _new_simulation(self, scenario: Scenario) -> None:
         keep = min(self.max_records, max(10, HISTORY_BYTES // record_bytes(scenario)))
         self.sim = Simulation(scenario, max_records=keep, live=True)
+        self._planning = None  # an answer for the old simulation is never adopted
         self._wall_stepping = 0.0
         self._step_t = np.array([0.0])
         self._step_state = self.sim.state[None].copy()
@@ -249,7 +263,11 @@ class SimulationLoop:
 
     def _apply_obstacles(self) -> None:
         self.sim.set_obstacles(list(self.obstacles.values()))
-        # Check the way at once, not at the next sample: a plan shows as soon as it is made.
+        self._obstacle_version += 1  # a plan being made for the old obstacles is dropped
+        if self.running:
+            self._publish()  # the running loop asks for a plan at its next iteration, off this thread
+            return
+        # Paused: check the way at once, so that a plan shows as soon as it is made.
         try:
             self.sim.avoidance.update(self.sim.t, self.sim.obstacles)
         except Exception as exc:  # the next step tries again; say why meanwhile
@@ -257,16 +275,64 @@ class SimulationLoop:
             traceback.print_exc()
         self._publish()
 
-    def _step(self) -> None:
+    def _plan_ahead(self) -> bool:
+        """Step 4 while running, without ever stopping the loop for a solve: Problem 3 is
+        posed from where the team will be `lead` ahead on its reference, solved on the
+        planner's thread while the team drives on, and the plan adopted at that sample (its
+        start is then exactly the team's reference state). A conflict too near to wait for
+        a plan makes the team brake at once; an answer for obstacles that have changed
+        since is dropped. Returns False when the answer is due and not in yet: the
+        simulated clock then waits for it (commands and the scene go on), so a plan is
+        never adopted late; the lead, learnt from the latency, makes that rare at 1x."""
+        sim, period = self.sim, self.scenario.period
+        t = sim.t
+        if self._planning is not None:
+            need, fut, version, asked = self._planning
+            t0 = need.requests[0].t0
+            if version != self._obstacle_version:
+                self._planning = None  # asked about obstacles that have moved since
+            elif t < t0 - 1e-9:
+                return True
+            elif not fut.done():
+                return False
+            else:
+                self._planning = None
+                try:
+                    plan = fut.result()
+                except Exception as exc:  # the next sample asks again; say why meanwhile
+                    self.error = f"replanning failed at t = {t:.2f} s: {exc!r}"
+                    return
+                # Lead for the next time: the simulated time this answer took (wall latency at
+                # this speed, queueing included), and a fifth more.
+                latency = time.monotonic() - asked
+                self._lead_periods = int(np.clip(np.ceil(1.2 * latency * self.speed / period), 1, MAX_LEAD))
+                sim.avoidance.adopt(t, need, plan)
+                return True
+        lead = self._lead_periods * period
+        need = sim.avoidance.need(t, sim.obstacles, lead)
+        if need is None:
+            return True
+        if sim.avoidance.must_brake_before(need, lead):
+            sim.avoidance.brake(t)
+            return True
+        self._planning = (need, self._planner.submit(solve_need, need), self._obstacle_version, time.monotonic())
+        return True
+
+    def _step(self, plan_inline: bool = False) -> bool:
+        """One period, unless the plan due now is not in yet (False)."""
         start = time.perf_counter()
         try:
-            rec = self.sim.step()
+            if plan_inline:
+                self._planning = None
+            elif not self._plan_ahead():
+                return False  # the plan due now is not in yet: the simulated clock waits for it
+            rec = self.sim.step(plan=plan_inline)
         except Exception as exc:  # never let one bad step end the loop: pause and say why
             self.running = False
             self.error = f"step failed at t = {self.sim.t:.2f} s: {exc!r}"
             traceback.print_exc()
             self._publish()
-            return
+            return True
         self._wall_stepping += time.perf_counter() - start
         self._interventions += int(rec.safety_intervention.sum())
         if np.any(rec.clearance < 0.0):
@@ -283,6 +349,7 @@ class SimulationLoop:
         for key in h:
             del h[key][:-HISTORY]
         self._publish()
+        return True
 
     def _publish(self) -> Snapshot:
         sim = self.sim
@@ -342,7 +409,9 @@ class SimulationLoop:
             try:
                 self._drain()
                 if self.running and time.monotonic() >= self._next_step:
-                    self._step()
+                    if not self._step():  # waiting for the plan due now: look again shortly
+                        self._next_step = time.monotonic() + PLAN_POLL
+                        continue
                     period = self.scenario.period / self.speed
                     # Behind schedule (a slow replan): carry on from now, do not race to catch up.
                     self._next_step = max(self._next_step + period, time.monotonic() - period)

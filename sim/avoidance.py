@@ -210,10 +210,20 @@ class Avoidance:
         self.plans.append(stop)
 
     def update(self, t: float, obstacles: list[Obstacle]) -> Reference:
-        """The reference to follow from t on (called once per sample, before control)."""
+        """The reference to follow from t on (called once per sample, before control): any
+        regeneration needed is solved here and now (headless runs: deterministic)."""
+        need = self.need(t, obstacles)
+        if need is not None:
+            self.adopt(t, need, solve_need(need))
+        return self.current
+
+    def need(self, t: float, obstacles: list[Obstacle], lead: float = 0.0) -> Need | None:
+        """Whether a regeneration is due at t, and the Problem 3 instances to try, posed from
+        where the team will be at t + lead on the reference it follows (a live run solves
+        them meanwhile and adopts the plan at t + lead, `adopt`)."""
         s = self.settings
         if not s.enabled:
-            return self.current
+            return None
         if self.plan is not None and t >= self.plan.t_end:
             if self.plan.status == "stopping":  # still waiting: keep resting where it stopped
                 self._stop(self.current.state(np.array([t]))[0], t)
@@ -221,25 +231,23 @@ class Avoidance:
                 self.plan, self.current = None, self.base  # back on the original reference
         hits = self._conflicts(self.current, obstacles, t, s.lookahead)
         stopped = self.plan is not None and self.plan.status == "stopping"
-        if len(hits) == 0 and not stopped:
-            return self.current
-        if t < self._next_attempt:
-            return self.current
+        if (len(hits) == 0 and not stopped) or t < self._next_attempt:
+            return None
+        t0 = t + lead
         reason = "obstacle ahead" if len(hits) else "retry after stopping"
-        start = self.current.state(np.array([t]))[0]
-        delay = self._resume_delay(t, start) if stopped else self.delay
+        start = self.current.state(np.array([t0]))[0]
+        delay = self._resume_delay(t0, start) if stopped else self.delay
         base = Delayed(self.original, delay) if delay else self.original
         # The first run of conflicts, on the reference followed or on the original one (the
         # plan ends on it), and the time to get back up to speed after a stop, decide M.
-        base_hits = self._conflicts(base, obstacles, t, s.max_steps * self.period)
+        base_hits = self._conflicts(base, obstacles, t0, s.max_steps * self.period)
         all_hits = np.concatenate([hits, base_hits])
-        last = first_episode_end(all_hits, 2.0 * s.rejoin_time) if len(all_hits) else t
-        last = max(last, t + 2.0 * self._stopping_time(base.state(np.array([t]))[0]))
-        steps = int(np.clip(np.ceil((last - t + s.rejoin_time) / self.period), s.min_steps, s.max_steps))
-        plan = None
-        for attempt_steps in dict.fromkeys((steps, min(s.max_steps, int(steps * 1.5)))):
-            request = PlanRequest(
-                t0=t,
+        last = first_episode_end(all_hits, 2.0 * s.rejoin_time) if len(all_hits) else t0
+        last = max(last, t0 + 2.0 * self._stopping_time(base.state(np.array([t0]))[0]))
+        steps = int(np.clip(np.ceil((last - t0 + s.rejoin_time) / self.period), s.min_steps, s.max_steps))
+        requests = tuple(
+            PlanRequest(
+                t0=t0,
                 period=self.period,
                 steps=attempt_steps,
                 start=start,
@@ -255,33 +263,52 @@ class Avoidance:
                 max_nodes=s.max_nodes,
                 time_limit=s.time_limit if self.live else None,
             )
-            plan = replan(request)
-            if plan.ok:
-                break
-        assert plan is not None
+            for attempt_steps in dict.fromkeys((steps, min(s.max_steps, int(steps * 1.5))))
+        )
+        conflict_in = float(hits.min() - t) if len(hits) else np.inf
+        return Need(t, reason, requests, delay, stopped, conflict_in)
+
+    def must_brake_before(self, need: Need, lead: float) -> bool:
+        """Whether the conflict is nearer than a plan made meanwhile could help: a live run
+        then brakes at once (`brake`) instead of waiting for one."""
+        return need.conflict_in <= lead + self._stopping_time(need.requests[0].start) + 2.0 * self.period
+
+    def brake(self, t: float) -> None:
+        """Stop short now, along the reference followed; attempts resume from rest."""
+        self._stop(self.current.state(np.array([t]))[0], t)
+        self._stopped_since = t
+        self._next_attempt = t + self.settings.retry_period
+        self.events.append(
+            ReplanEvent(t, "obstacle too near to plan first", "not tried", "stopping", 0.0, 0, 0, 0, np.nan)
+        )
+
+    def adopt(self, t: float, need: Need, plan: Plan) -> None:
+        """Take the answer to `need` at t (>= the plan's t0: the team reaches its start then):
+        the plan, or the fallback of the module's docstring. Logged as an event."""
+        s = self.settings
         if plan.ok:
-            self.delay = delay
+            self.delay = need.delay
             self.plan, self.current = plan, PlannedReference(self.base, plan)
             self.plans.append(plan)
             action = "new plan"
             self._next_attempt = -np.inf
-        elif stopped:
+        elif need.stopped:
             action = "still stopped"
             self._next_attempt = t + s.retry_period
-        elif hits.min() - t > self._stopping_time(start) + 2.0 * self.period:
+        elif need.conflict_in - (t - need.t) > self._stopping_time(need.requests[0].start) + 2.0 * self.period:
             # The conflict is further ahead than the team needs to stop: keep going, and try
             # again at the next sample (the situation changes as the team comes nearer).
             action = "kept last plan"
             self._next_attempt = t + self.period
         else:
-            self._stop(start, t)
+            self._stop(self.current.state(np.array([t]))[0], t)
             self._stopped_since = t
             action = "stopping"
             self._next_attempt = t + s.retry_period
         self.events.append(
             ReplanEvent(
-                t=t,
-                reason=reason,
+                t=need.t,
+                reason=need.reason,
                 status=plan.status,
                 action=action,
                 solve_time=plan.solve_time,
@@ -291,4 +318,29 @@ class Avoidance:
                 min_clearance=plan.min_clearance,
             )
         )
-        return self.current
+
+
+@dataclass(frozen=True)
+class Need:
+    """A regeneration asked for at t: the Problem 3 instances to try in turn (the same,
+    with M and 1.5 M samples) and what `Avoidance.adopt` needs to take the answer."""
+
+    t: float
+    reason: str
+    requests: tuple[PlanRequest, ...]
+    delay: float
+    stopped: bool
+    conflict_in: float
+    """s from t to the first predicted conflict (inf with none)."""
+
+
+def solve_need(need: Need) -> Plan:
+    """Problem 3 for a need: the first instance that plans, or the last one's failure. Pure:
+    it may run on any thread."""
+    plan = None
+    for request in need.requests:
+        plan = replan(request)
+        if plan.ok:
+            break
+    assert plan is not None
+    return plan

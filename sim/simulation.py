@@ -111,11 +111,14 @@ class Simulation:
         xi, rates = place_states(self.reference, sc.formation.places, times, sc.formation.rotate_with_heading)
         return xi, rates / sc.params.beta_nominal
 
-    def step(self) -> StepRecord:
+    def step(self, plan: bool = True) -> StepRecord:
+        """One period. plan=False leaves Step 4 to the caller (a live loop that solves
+        Problem 3 on a worker and adopts plans through `avoidance`)."""
         sc = self.scenario
         start = time.perf_counter()
         t = self.t
-        self.avoidance.update(t, self.obstacles)  # Step 4: regenerate if an obstacle is near
+        if plan:
+            self.avoidance.update(t, self.obstacles)  # Step 4: regenerate if an obstacle is near
         places, u_place = self.places_ahead(t, sc.controller.lookahead)
         e_tilde = shifted_error(self.state, places[0])
         decision = self.controller.decide(e_tilde, places, u_place[0], self.weights)

@@ -348,3 +348,39 @@ def test_state_answers_while_every_worker_thread_waits_on_a_busy_loop(client):
     assert time.monotonic() - start < 1.5
     for th in waiting:
         th.join()
+
+
+def test_a_slow_plan_never_stalls_the_running_loop(monkeypatch):
+    """The plan was solved on the loop's thread: the simulation and the scene stood still
+    while it solved. Now, with planning made 2 s slow, the simulated time and the scene go
+    on at pace meanwhile, and the plan is adopted at the sample it was posed for."""
+    import server.loop as loop_module
+
+    real = loop_module.solve_need
+    solving = threading.Event()
+
+    def slow(need):
+        solving.set()
+        time.sleep(2.0)
+        return real(need)
+
+    monkeypatch.setattr(loop_module, "solve_need", slow)
+    app = make_app(viser=True, autoplay=True)
+    with local_client(app) as c:
+        loop, scene = app.state.loop, app.state.scene
+        assert wait_for(lambda: loop.snapshot.t >= 2.0, 10.0)
+        lead = loop.snapshot.state[0]
+        box = [[lead[0] + 14, -0.6], [lead[0] + 15.5, -0.6], [lead[0] + 15.5, 0.6], [lead[0] + 14, 0.6]]
+        assert c.post("/api/obstacles", json={"vertices": box}).status_code == 201
+        assert solving.wait(5.0)
+        t0, w0 = loop.snapshot.t, time.monotonic()
+        time.sleep(1.5)  # the solve is under way
+        assert loop.snapshot.replans == 0
+        advanced = loop.snapshot.t - t0
+        assert advanced >= 0.6 * (time.monotonic() - w0)  # the simulation keeps pace at 1x
+        assert (scene.updates_per_second or 0) >= 20
+        assert wait_for(lambda: loop.snapshot.replans == 1, 10.0)
+        event = loop.snapshot.events[-1]
+        assert event.action == "new plan"
+        plan = loop.sim.avoidance.plan
+        assert plan.t0 > event.t  # posed ahead, for where the team would be when adopted
