@@ -48,6 +48,12 @@ NOTICE_SECONDS = 8.0
 SLIDER_RANGES = {"q1": (0.05, 20.0), "q2": (0.05, 20.0), "q3": (0.05, 20.0), "r": (0.05, 20.0), "gamma": (0.05, 5.0)}
 
 
+def translated(a: Obstacle, b: Obstacle) -> bool:
+    """Whether b is a moved copy of a (same faces and velocity; only the offsets differ)."""
+    same_faces = a.normals.shape == b.normals.shape and np.allclose(a.normals, b.normals)
+    return same_faces and np.allclose(a.velocity, b.velocity)
+
+
 def extrude(polygon: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
     """A prism over a convex polygon (P, 2) (counter-clockwise): vertices, faces."""
     p = len(polygon)
@@ -307,6 +313,12 @@ class SceneView:
                 self._obstacle_nodes.pop(oid)[0].remove()
         for oid, ob in snap.obstacles.items():
             node = self._obstacle_nodes.get(oid)
+            if node is not None and node[1] is not ob and translated(node[1], ob):
+                # Moved only (a drag let go, an API move): the gizmo stays, under the cursor.
+                node = self._obstacle_nodes[oid] = (node[0], ob)
+                if oid not in self._dragging:
+                    centre = ob.centre(t)
+                    node[0].position = (float(centre[0]), float(centre[1]), 0.0)
             if node is None or node[1] is not ob:
                 if node is not None:
                     node[0].remove()
@@ -343,28 +355,25 @@ class SceneView:
             self.obstacle_choice.options = ids
 
     def _attach_drag(self, oid: str, control: viser.TransformControlsHandle) -> None:
-        loop = self.loop
-
-        def move_to(position: np.ndarray) -> None:
-            def apply() -> None:
-                if oid in loop.obstacles:
-                    now = loop.obstacles[oid].centre(loop.sim.t)
-                    loop.move_obstacle(oid, position - now)
-
-            loop.submit(apply)
-
         @control.on_update
         def _(event: viser.TransformControlsEvent) -> None:
-            position = np.asarray(event.target.position[:2], float)
-            now = time.monotonic()
-            if event.phase == "start":
-                self._dragging[oid] = 0.0
-            elif event.phase == "update" and now - self._dragging.get(oid, 0.0) > 0.15:
-                self._dragging[oid] = now  # while dragging: a move every 0.15 s at most
-                move_to(position)
-            elif event.phase == "end":
-                move_to(position)
-                self._dragging.pop(oid, None)
+            self._dragged(oid, event.phase, np.asarray(event.target.position[:2], float))
+
+    def _dragged(self, oid: str, phase: str, position: np.ndarray) -> None:
+        """A drag of an obstacle's gizmo. While it lasts, the obstacle's body (a child of the
+        gizmo) shows where it goes and nothing is replanned; let go, the obstacle moves
+        there once, and that one change is what the team replans for."""
+        if phase == "end":
+            self._dragging.pop(oid, None)
+            loop = self.loop
+
+            def apply() -> None:
+                if oid in loop.obstacles:
+                    loop.move_obstacle(oid, position - loop.obstacles[oid].centre(loop.sim.t))
+
+            self._submit(apply)
+        else:
+            self._dragging[oid] = time.monotonic()
 
     def _display_state(self, snap: Snapshot) -> tuple[np.ndarray, float]:
         """The team at the display time: the last period replayed at the chosen speed."""

@@ -157,6 +157,7 @@ class Avoidance:
         self.events: list[ReplanEvent] = []
         self._next_attempt = -np.inf
         self._stopped_since = 0.0
+        self._moved = False
 
     @property
     def base(self) -> Reference:
@@ -176,6 +177,7 @@ class Avoidance:
 
     def obstacles_changed(self) -> None:
         self._next_attempt = -np.inf
+        self._moved = True  # a detour may no longer be needed: `need` looks
 
     def _conflicts(self, reference: Reference, obstacles: list[Obstacle], t: float, horizon: float) -> np.ndarray:
         return predicted_conflict(
@@ -231,10 +233,11 @@ class Avoidance:
                 self.plan, self.current = None, self.base  # back on the original reference
         hits = self._conflicts(self.current, obstacles, t, s.lookahead)
         stopped = self.plan is not None and self.plan.status == "stopping"
-        if (len(hits) == 0 and not stopped) or t < self._next_attempt:
+        detour_done = self._detour_no_longer_needed(t, obstacles, hits, stopped)
+        if (len(hits) == 0 and not stopped and not detour_done) or t < self._next_attempt:
             return None
         t0 = t + lead
-        reason = "obstacle ahead" if len(hits) else "retry after stopping"
+        reason = "obstacle ahead" if len(hits) else "retry after stopping" if stopped else "detour no longer needed"
         start = self.current.state(np.array([t0]))[0]
         delay = self._resume_delay(t0, start) if stopped else self.delay
         base = Delayed(self.original, delay) if delay else self.original
@@ -267,6 +270,15 @@ class Avoidance:
         )
         conflict_in = float(hits.min() - t) if len(hits) else np.inf
         return Need(t, reason, requests, delay, stopped, conflict_in)
+
+    def _detour_no_longer_needed(self, t: float, obstacles: list[Obstacle], hits: np.ndarray, stopped: bool) -> bool:
+        """[gap] After the obstacles change, a detour whose original reference is clear again
+        is dropped: True asks for a plan that rejoins the original as soon as it can (from a
+        start on the original, that plan is the original itself)."""
+        moved, self._moved = self._moved, False
+        if not moved or self.plan is None or stopped or len(hits):
+            return False
+        return not len(self._conflicts(self.base, obstacles, t, self.settings.lookahead))
 
     def must_brake_before(self, need: Need, lead: float) -> bool:
         """Whether the conflict is nearer than a plan made meanwhile could help: a live run

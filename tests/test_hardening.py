@@ -6,6 +6,7 @@ import asyncio
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from server.app import create_app
@@ -384,3 +385,26 @@ def test_a_slow_plan_never_stalls_the_running_loop(monkeypatch):
         assert event.action == "new plan"
         plan = loop.sim.avoidance.plan
         assert plan.t0 > event.t  # posed ahead, for where the team would be when adopted
+
+
+def test_a_drag_moves_the_obstacle_once_when_let_go():
+    """Each drag update once started a full replan (a 3 s drag logged 4 plans and 11
+    failed attempts) and re-created the gizmo under the cursor."""
+    app = make_app(viser=True)
+    with local_client(app):
+        scene, loop = app.state.scene, app.state.loop
+        oid = next(iter(loop.obstacles))
+        before, events = loop.obstacles[oid], len(loop.snapshot.events)
+        control = scene._obstacle_nodes[oid][0]
+        start = before.centre(0.0)
+        scene._dragged(oid, "start", start)
+        for k in range(20):
+            scene._dragged(oid, "update", start + np.array([0.0, -0.3 * k]))
+        time.sleep(0.3)
+        assert loop.obstacles[oid] is before and len(loop.snapshot.events) == events
+        scene._dragged(oid, "end", start + np.array([0.0, -6.0]))
+        assert wait_for(lambda: loop.obstacles[oid] is not before)
+        assert loop.obstacles[oid].centre(0.0) == pytest.approx(start + np.array([0.0, -6.0]))
+        assert len(loop.snapshot.events) <= events + 1  # one change, at most one attempt
+        assert wait_for(lambda: scene._obstacle_nodes[oid][1] is loop.obstacles[oid])
+        assert scene._obstacle_nodes[oid][0] is control  # the same gizmo, moved

@@ -138,3 +138,19 @@ def test_example2_as_in_figure_4_waits_on_its_line():
     near = (log["t"] > 26.0) & (log["t"] < 45.0)
     assert log["reference"][near, 0, 3].min() < 0.05  # it slowed to a standstill to let the box pass
     assert m["formation_error"] < 0.1 and m["tracking_error"] < 0.1
+
+
+def test_a_detour_no_longer_needed_is_dropped(example1):
+    """After the obstacle was removed the team followed its detour to the end (t = 59.5 s).
+    Now it rejoins the original reference as soon as it can, and says why."""
+    with Simulation(example1) as sim:
+        sim.run(39.0)
+        assert sim.avoidance.plan is not None and sim.avoidance.plan.t_end > 55.0
+        sim.set_obstacles([])
+        sim.run(14.0)
+        log = log_arrays(sim)
+    event = sim.avoidance.events[-1]
+    assert (event.t, event.reason, event.action) == (39.0, "detour no longer needed", "new plan")
+    late = log["t"] >= 52.0
+    np.testing.assert_allclose(log["reference"][late, 0], log["original_reference"][late], atol=1e-6)
+    assert np.all(np.abs(log["input"]) <= example1.params.u_max_array + 1e-12)
