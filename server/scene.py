@@ -48,6 +48,12 @@ NOTICE_SECONDS = 8.0
 SLIDER_RANGES = {"q1": (0.05, 20.0), "q2": (0.05, 20.0), "q3": (0.05, 20.0), "r": (0.05, 20.0), "gamma": (0.05, 5.0)}
 
 
+def css_colour(i: int) -> str:
+    """Robot i's colour for the plots, as CSS ("rgb(np.int64(220), ...)" is not a colour)."""
+    r, g, b = (int(c) for c in COLOURS[i % len(COLOURS)])
+    return f"rgb({r}, {g}, {b})"
+
+
 def translated(a: Obstacle, b: Obstacle) -> bool:
     """Whether b is a moved copy of a (same faces and velocity; only the offsets differ)."""
     same_faces = a.normals.shape == b.normals.shape and np.allclose(a.normals, b.normals)
@@ -390,7 +396,7 @@ class SceneView:
             return
         n = len(snap.state)
         t = h["t"]
-        robot_series = [uplot.Series(label=f"robot {i + 1}", stroke=f"rgb{tuple(COLOURS[i % 10])}") for i in range(n)]
+        robot_series = [uplot.Series(label=f"robot {i + 1}", stroke=css_colour(i)) for i in range(n)]
         limit = [
             uplot.Series(label="limit", stroke="black", dash=[4, 4]),
             uplot.Series(label="-limit", stroke="black", dash=[4, 4]),

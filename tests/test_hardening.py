@@ -408,3 +408,14 @@ def test_a_drag_moves_the_obstacle_once_when_let_go():
         assert len(loop.snapshot.events) <= events + 1  # one change, at most one attempt
         assert wait_for(lambda: scene._obstacle_nodes[oid][1] is loop.obstacles[oid])
         assert scene._obstacle_nodes[oid][0] is control  # the same gizmo, moved
+
+
+def test_plot_colours_are_css():
+    """Robot series were stroked with "rgb(np.int64(220), ...)": faint grey lines, blank swatches."""
+    import re
+
+    from server.scene import css_colour
+
+    for i in range(12):
+        assert re.fullmatch(r"rgb\(\d{1,3}, \d{1,3}, \d{1,3}\)", css_colour(i)), css_colour(i)
+    assert len({css_colour(i) for i in range(6)}) == 6
