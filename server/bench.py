@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 
 import numpy as np
 
@@ -110,7 +111,7 @@ def run_soak(minutes: float = 10.0, max_records: int = 14400) -> Iterator[str]:
     from sim.bench import SCENARIOS
     from sim.scenario import load_scenario
 
-    scenario = load_scenario(str(SCENARIOS / "circle.toml"))
+    scenario = replace(load_scenario(str(SCENARIOS / "circle.toml")), duration=1e5)  # never finishes
     http, viser_port = free_port(), free_port()
     settings = Settings(port=http, viser_port=viser_port, autoplay=True, speed=100.0, max_records=max_records)
     app = create_app(settings, scenario)

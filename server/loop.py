@@ -94,6 +94,8 @@ class Snapshot:
     """Per robot: why its SDP gave no input at the last step ('' when it did)."""
     safety_interventions: int
     """Robot-periods the safety filter braked, since the start."""
+    finished: bool
+    """The scenario's duration has been reached (the run paused there; Play goes on)."""
     collisions: tuple[dict, ...]
     """Every time a disc overlapped an obstacle since the start (`sim.log.collisions`)."""
     real_time_factor: float
@@ -252,6 +254,8 @@ class SimulationLoop:
         keep = min(self.max_records, max(10, HISTORY_BYTES // record_bytes(scenario)))
         self.sim = Simulation(scenario, max_records=keep, live=True)
         self._planning = None  # an answer for the old simulation is never adopted
+        self.finished = False
+        """The run has reached the scenario's duration (and paused there once)."""
         self._wall_stepping = 0.0
         self._step_t = np.array([0.0])
         self._step_state = self.sim.state[None].copy()
@@ -387,6 +391,7 @@ class SimulationLoop:
             statuses=tuple(r.status for r in last.decision.results) if last else (),
             fallback_reasons=last.decision.reasons if last else (),
             safety_interventions=self._interventions,
+            finished=self.finished,
             collisions=tuple(collisions(self._collision_steps)),
             real_time_factor=t / self._wall_stepping if self._wall_stepping > 0 else float("nan"),
             replans=sum(e.action == "new plan" for e in sim.avoidance.events),
@@ -412,6 +417,10 @@ class SimulationLoop:
                     if not self._step():  # waiting for the plan due now: look again shortly
                         self._next_step = time.monotonic() + PLAN_POLL
                         continue
+                    if not self.finished and self.sim.t >= self.scenario.duration - 1e-9:
+                        # The scenario's end: pause there and say so; Play carries on past it.
+                        self.finished, self.running = True, False
+                        self._publish()
                     period = self.scenario.period / self.speed
                     # Behind schedule (a slow replan): carry on from now, do not race to catch up.
                     self._next_step = max(self._next_step + period, time.monotonic() - period)

@@ -52,6 +52,7 @@ def state_of(snap: Snapshot, request: Request | None = None) -> StatePublic:
         sdp_status=list(snap.statuses),
         fallback_reasons=list(snap.fallback_reasons),
         safety_interventions=snap.safety_interventions,
+        finished=snap.finished,
         collisions=list(snap.collisions),
         real_time_factor=None if math.isnan(snap.real_time_factor) else snap.real_time_factor,
         replans=snap.replans,

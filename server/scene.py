@@ -433,6 +433,8 @@ class SceneView:
             + f", scene {rate or 0:.0f} updates/s  ",
             f"replans {snap.replans}, failed attempts {snap.replan_failures}  ",
         ]
+        if snap.finished:
+            lines.insert(len(notice) + 1, "**scenario finished** (its duration); Play carries on  ")
         if snap.collisions:
             c = snap.collisions[-1]
             lines.append(

@@ -173,6 +173,7 @@ class StatePublic(BaseModel):
     sdp_status: list[str]
     fallback_reasons: list[str] = Field(description="per robot, why its SDP gave no input ('' when it did)")
     safety_interventions: int
+    finished: bool = Field(description="the scenario's duration has been reached (the run paused there once)")
     collisions: list[dict] = Field(description="{robot, t_start, t_end, depth} for every overlap so far")
     real_time_factor: float | None
     replans: int

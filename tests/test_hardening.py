@@ -419,3 +419,17 @@ def test_plot_colours_are_css():
     for i in range(12):
         assert re.fullmatch(r"rgb\(\d{1,3}, \d{1,3}, \d{1,3}\)", css_colour(i)), css_colour(i)
     assert len({css_colour(i) for i in range(6)}) == 6
+
+
+def test_the_run_pauses_at_the_scenarios_end_and_can_go_on(client):
+    """Example 1 at 80 s once ran on to 129 s with no word."""
+    text = "[simulation]\nduration = 3.0\n[[robots]]\ninitial = [0, 0, 0, 0, 0]\n"
+    assert client.post("/api/scenario", json={"toml": text}).status_code == 200
+    client.put("/api/speed", json={"speed": 20})
+    client.post("/api/play")
+    assert wait_for(lambda: client.get("/api/state").json()["finished"], 10.0)
+    s = client.get("/api/state").json()
+    assert s["t"] == 3.0 and not s["running"]
+    client.post("/api/play")  # carries on past the end
+    assert wait_for(lambda: client.get("/api/state").json()["t"] > 4.0, 10.0)
+    assert client.get("/api/state").json()["running"]
