@@ -173,15 +173,15 @@ def test_the_gui_obeys_the_api_rules():
         name = loop.snapshot.scenario_name
         send(scene.scenario, "../../../../tmp/evil")
         send(scene._load_button, None)
-        time.sleep(0.3)
+        assert wait_for(lambda: "no scenario '../../../../tmp/evil'" in scene._notice)  # callbacks run on viser's pool
         assert loop.snapshot.scenario_name == name
-        assert "no scenario '../../../../tmp/evil'" in scene._notice
         assert "/tmp" not in scene._notice.split("known:")[1]
         send(scene.weights["r"], 1e300)
         send(scene.speed, 0.0)  # once a ZeroDivisionError that ended the loop
         send(scene.speed, -3.0)
         send(scene.speed, float("nan"))
-        time.sleep(0.3)
+        assert wait_for(lambda: "speed must be" in scene._notice)
+        time.sleep(0.3)  # anything wrongly applied would have reached the loop by now
         state = c.get("/api/state").json()
         assert state["weights"]["r"] == 1.0 and state["speed"] == 1.0
         assert "speed must be" in scene._notice
@@ -402,6 +402,7 @@ def test_a_drag_moves_the_obstacle_once_when_let_go():
         scene, loop = app.state.scene, app.state.loop
         oid = next(iter(loop.obstacles))
         before, events = loop.obstacles[oid], len(loop.snapshot.events)
+        assert wait_for(lambda: oid in scene._obstacle_nodes)  # the scene has drawn it
         control = scene._obstacle_nodes[oid][0]
         start = before.centre(0.0)
         scene._dragged(oid, "start", start)
