@@ -206,6 +206,12 @@ class Avoidance:
         ref = self.original.state(np.array([t - best]))[0]
         return best + 0.5 * self._stopping_time(ref)
 
+    def _stop_here(self, t: float) -> None:
+        """Brake along the reference followed from t, and wait retry_period to try again."""
+        self._stop(self.current.state(np.array([t]))[0], t)
+        self._stopped_since = t
+        self._next_attempt = t + self.settings.retry_period
+
     def _stop(self, start: np.ndarray, t: float) -> None:
         stop = stopping_plan(start, self.params, self.period, t, int(np.ceil(STOP_HOLD / self.period)))
         self.plan, self.current = stop, PlannedReference(self.base, stop)
@@ -287,9 +293,7 @@ class Avoidance:
 
     def brake(self, t: float) -> None:
         """Stop short now, along the reference followed; attempts resume from rest."""
-        self._stop(self.current.state(np.array([t]))[0], t)
-        self._stopped_since = t
-        self._next_attempt = t + self.settings.retry_period
+        self._stop_here(t)
         self.events.append(
             ReplanEvent(t, "obstacle too near to plan first", "not tried", "stopping", 0.0, 0, 0, 0, np.nan)
         )
@@ -313,10 +317,8 @@ class Avoidance:
             action = "kept last plan"
             self._next_attempt = t + self.period
         else:
-            self._stop(self.current.state(np.array([t]))[0], t)
-            self._stopped_since = t
+            self._stop_here(t)
             action = "stopping"
-            self._next_attempt = t + s.retry_period
         self.events.append(
             ReplanEvent(
                 t=need.t,

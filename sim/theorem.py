@@ -25,7 +25,7 @@ the candidate at k + 1 is not bounded by the same problem), or a robot fell back
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -60,8 +60,6 @@ class TheoremCheck:
     fallbacks: int
     final_error: float
     """|e~| at the end."""
-    j_star: np.ndarray = field(repr=False)
-    """J*(k), (steps,)."""
     failures: tuple[StepFailure, ...] = ()
     """Samples where the per-step decrease (D) does not hold."""
 
@@ -192,7 +190,7 @@ def check_theorem(
         if (excess := j[k + 1] - j[k] + run.z2[k] - run.w2[k]) > DECREASE_TOL * j[k] + 1e-12
     )
     return TheoremCheck(
-        float(run.z2.sum()), float(run.w2.sum()), float(j[0]), steps, run.fallbacks, run.final_error, j, failures
+        float(run.z2.sum()), float(run.w2.sum()), float(j[0]), steps, run.fallbacks, run.final_error, failures
     )
 
 
