@@ -156,7 +156,10 @@ class TeamController:
             )
         if abs(place[3]) < 1e-3:
             return "(27d): the reference is at rest (v_d = 0): the sideways error is not controllable"
-        return f"(27d): no gain stabilises Omega(k) (heading error {e3:+.2f} rad leaves the position uncontrolled)"
+        return (
+            f"(27d): no gain meets (27d) over Omega(k), even as gamma -> inf (heading error {e3:+.2f} rad: a "
+            "wide one leaves the position uncontrolled at some vertex; so do very large q1, q2)"
+        )
 
     def decide(
         self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray, weights: Weights
