@@ -6,9 +6,10 @@ Reports medians and p95s (machines are noisy; no timing is asserted anywhere):
 - the same SDPs solved with cvxpy's default solver for comparison;
 - the closed loop's real-time factor (simulated s per wall s) for 3, 6 and 12 robots
   (targets: >= 10 for Example 1's 3 robots, >= 1 for 12), and 1 vs 2 solver threads;
-- replanning (Problem 3): median and p95 time for Example 1, Example 2 and three
-  obstacles, the MILP's binaries, growth with obstacles and horizon, and SCIP against
-  HiGHS on the same MILP (target: median within one sampling period, 0.5 s);
+- replanning (Problem 3, as the closed loop's trigger poses it): per case (Examples 1 and
+  2, three obstacles, a box head-on), over 20 seeds of obstacle placements, the median and
+  p95 time, how many planned, and the effort against the MILP's without blocking binaries
+  (targets: median <= 0.25 s, p95 <= 0.5 s, effort within 10%); SCIP against HiGHS;
 - sweeps: runs of Example 1 per minute on local worker processes against one process
   (target: close to linear in cores, at least 1.7x on 2);
 - the safety property over random set-ups (`sim.random_setups`, 50 seeds, 8 with
@@ -26,10 +27,11 @@ import cvxpy as cp
 import numpy as np
 from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
 
+from sim.avoidance import Avoidance, Need, solve_need
 from sim.controller import ControllerSettings
 from sim.formation import Formation
 from sim.obstacles import Obstacle
-from sim.planner import PlanRequest, replan, request_for
+from sim.planner import replan, request_for
 from sim.reference import StraightLine
 from sim.scenario import Scenario, load_scenario
 from sim.sdp import RobotSdp
@@ -182,48 +184,66 @@ def run_property_bench(quick: bool = False) -> Iterator[str]:
             yield f"  failed: seed {o.seed}: {o}"
 
 
-def _box(x0: float, x1: float, y0: float, y1: float) -> Obstacle:
-    return Obstacle.from_vertices(np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]))
+def _box(x0: float, x1: float, y0: float, y1: float, velocity: tuple[float, float] = (0.0, 0.0)) -> Obstacle:
+    return Obstacle.from_vertices(np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]), np.array(velocity))
 
 
-def _requests(scenario: Scenario, t_first: float, steps: int, count: int) -> list[PlanRequest]:
-    """Problem 3 as the trigger poses it, from `count` consecutive samples on."""
-    return [request_for(scenario, t_first + n * scenario.period, steps) for n in range(count)]
-
-
-def run_replan_bench(quick: bool = False) -> Iterator[str]:
-    count = 3 if quick else 8
+def replan_cases() -> list[tuple[str, Scenario]]:
+    """The issue's four: Examples 1 and 2, three obstacles, a box coming head-on."""
     ex1 = load_scenario(str(SCENARIOS / "example1.toml"))
     ex2 = load_scenario(str(SCENARIOS / "example2.toml"))
     three = replace(ex1, obstacles=(ex1.obstacles[0], _box(7.0, 9.0, -3.5, -1.2), _box(12.0, 13.5, 0.8, 3.0)))
-    yield "Replanning, Problem 3 (MILP on HiGHS picks faces, QPs on Clarabel refine)"
-    # Trigger times and M as the closed loop chose them (sim.avoidance): Example 1 at 36.5 s
-    # with M = 46, Example 2 at 17.5 s with M = 39.
-    cases = [("Example 1", ex1, 36.5, 46), ("Example 2", ex2, 17.5, 39), ("three obstacles", three, 36.5, 60)]
-    for name, sc, t_first, steps in cases:
-        plans = [replan(r) for r in _requests(sc, t_first, steps, count)]
-        times = np.array([p.solve_time for p in plans]) * 1e3
-        milp = np.array([p.milp_time for p in plans]) * 1e3
-        ok = sum(p.ok for p in plans)
+    head_on = replace(ex1, obstacles=(_box(10.0, 11.5, -0.75, 0.75, (-0.5, 0.0)),))
+    return [("Example 1", ex1), ("Example 2", ex2), ("three obstacles", three), ("moving head-on", head_on)]
+
+
+def first_need(scenario: Scenario, seed: int) -> Need | None:
+    """Problem 3 as the closed loop's trigger first poses it (the team on its reference),
+    with every obstacle moved by up to 1.5 m in x and y (seed 0: where the scenario has it)."""
+    rng = np.random.default_rng(seed)
+    obstacles = [o.translated(rng.uniform(-1.5, 1.5, 2)) if seed else o for o in scenario.obstacles]
+    sc = scenario
+    avoidance = Avoidance(sc.planner, sc.params, sc.formation, sc.radii, sc.period, sc.reference)
+    for k in range(int(sc.duration / sc.period)):
+        need = avoidance.need(k * sc.period, obstacles)
+        if need is not None:
+            return need
+    return None
+
+
+def run_replan_bench(quick: bool = False) -> Iterator[str]:
+    seeds = range(5 if quick else 20)
+    yield (
+        f"Replanning, Problem 3, as the trigger poses it, {len(seeds)} seeds of obstacle placements each"
+        " (targets: median <= 0.25 s, p95 <= 0.5 s, effort within 10% of the unblocked MILP's)"
+    )
+    for name, sc in replan_cases():
+        times, ok, ratios, stages = [], 0, [], []
+        for seed in seeds:
+            need = first_need(sc, seed)
+            if need is None:
+                continue
+            plan = solve_need(need)
+            times.append(plan.solve_time)
+            ok += plan.ok
+            stages.append(plan.n_binaries == 0)
+            if plan.ok:
+                # The reference: the MILP with a binary set per interval (no blocking), then the QPs.
+                request = next(r for r in need.requests if r.steps == len(plan.inputs))
+                best = replan(replace(request, max_nodes=50_000), global_stage=False, milp_block=1)
+                if best.ok:
+                    ratios.append(float(np.sum(plan.inputs**2) / np.sum(best.inputs**2)))
+        t = np.array(times) * 1e3
+        ratio = np.array(ratios)
         yield (
-            f"  {name:15s} M={steps}: median {np.median(times):.0f} ms, p95 {np.percentile(times, 95):.0f} ms "
-            f"(MILP median {np.median(milp):.0f} ms), binaries {int(np.median([p.n_binaries for p in plans]))}, "
-            f"iterations {int(np.median([p.iterations for p in plans]))}, {ok}/{len(plans)} optimal"
+            f"  {name:16s} median {np.median(t):4.0f} ms, p95 {np.percentile(t, 95):4.0f} ms; "
+            f"planned {ok}/{len(times)} ({sum(stages)} by the global stage alone); effort / unblocked optimum: "
+            f"median {np.median(ratio):.2f}, max {ratio.max():.2f}, within 1.10 in {np.sum(ratio <= 1.1)}/{len(ratio)}"
         )
-    yield "  growth (median over the samples; obstacles of the three-obstacle case):"
-    for n_obs in (1, 2, 3):
-        cells = []
-        for steps in (40, 60, 80):
-            sc = replace(three, obstacles=three.obstacles[:n_obs])
-            plans = [replan(r) for r in _requests(sc, 36.5, steps, max(2, count // 2))]
-            cells.append(
-                f"M={steps}: {np.median([p.solve_time for p in plans]) * 1e3:4.0f} ms "
-                f"/{int(np.median([p.n_binaries for p in plans])):3d} bin"
-            )
-        yield f"    {n_obs} obstacle{'s' if n_obs > 1 else ' '}: " + ", ".join(cells)
     if "SCIP" in cp.installed_solvers():
-        req = _requests(ex1, 36.5, 46, 1)[0]
-        highs, scip = replan(req), replan(req, milp_solver=cp.SCIP)
+        req = request_for(load_scenario(str(SCENARIOS / "example1.toml")), 36.5, 46)
+        highs = replan(req, global_stage=False)
+        scip = replan(req, milp_solver=cp.SCIP, global_stage=False)
         yield (
             f"  the same MILP (Example 1): HiGHS {highs.milp_time * 1e3:.0f} ms, SCIP {scip.milp_time * 1e3:.0f} ms; "
             f"plans' effort {np.sum(highs.inputs**2):.4f} vs {np.sum(scip.inputs**2):.4f}"

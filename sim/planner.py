@@ -49,6 +49,7 @@ import scipy.sparse as sp
 from sim.obstacles import Obstacle, clearance
 from sim.reference import Reference, rotation, turning_places
 from sim.robot import rk4_integrate
+from sim.routes import Footprint, Route, find_routes
 from sim.tracking import tracking_torques
 
 if TYPE_CHECKING:  # scenario imports avoidance, which imports this module
@@ -56,6 +57,12 @@ if TYPE_CHECKING:  # scenario imports avoidance, which imports this module
 
 PLAN_SUBSTEPS = 10
 """RK4 substeps per period of the nominal rollout (and of its dense check)."""
+ROUTE_TIE = 1.05
+"""Route classes within this ratio of the shortest's length are all refined (length does not
+tell them apart), and the plan of least effort is taken; longer ones only when the shorter
+ones fail, ..."""
+ROUTE_DETOUR = 1.5
+"""... and never those longer than this ratio (their effort is far higher)."""
 MIP_GAP = 0.2
 """The MILP only picks faces (the QPs then optimise): a 20% gap is plenty, and fast."""
 MILP_BLOCK = 4
@@ -417,7 +424,7 @@ class _Linearisation:
         return cons, cp.norm1(x[-5:] - self.end)
 
     def solve_milp(
-        self, max_nodes: int, time_limit: float | None, solver: str = cp.HIGHS
+        self, max_nodes: int, time_limit: float | None, solver: str = cp.HIGHS, block: int = MILP_BLOCK
     ) -> tuple[str, np.ndarray | None, dict]:
         """Choose the faces: a MILP on HiGHS with the L1 effort. Returns the status, z and
         the face that holds for each group.
@@ -429,7 +436,7 @@ class _Linearisation:
         cons, miss = self._common(z)
         blocks: dict[tuple[int, int, int], list[_Group]] = {}
         for g in self.groups:
-            blocks.setdefault((g.key[0], g.key[1], g.key[2] // MILP_BLOCK), []).append(g)
+            blocks.setdefault((g.key[0], g.key[1], g.key[2] // block), []).append(g)
         hard, shared = [], []  # (group, face column) rows that must hold; (groups, faces) to choose
         for members in blocks.values():
             common = set(members[0].faces.tolist()).intersection(*(m.faces.tolist() for m in members[1:]))
@@ -497,13 +504,13 @@ class _Linearisation:
         req = self.req
         n = self.nx + self.nu
         keep = []
+        slack = self.rows @ self.zb - self.rhs  # every row's slack on the rollout
         for g in self.groups:
             hit = np.flatnonzero(g.faces == faces.get(g.key, -1))
             if len(hit):
                 col = int(hit[0])
             else:
-                slack = self.rows[g.rows.ravel()] @ self.zb - self.rhs[g.rows.ravel()]
-                col = int(np.argmax(np.min(slack.reshape(2, -1), axis=0)))
+                col = int(np.argmax(np.min(slack[g.rows], axis=0)))
                 faces[g.key] = int(g.faces[col])
             keep += [g.rows[0, col], g.rows[1, col]]
         soft_rows, soft_rhs = self.rows[np.array(keep, dtype=int)], self.rhs[np.array(keep, dtype=int)]
@@ -555,14 +562,19 @@ class _Linearisation:
         return "optimal", np.asarray(sol.x)[:n], float(sol.obj_val)
 
 
-def first_guess(req: PlanRequest) -> np.ndarray:
+def first_guess(req: PlanRequest, route: Route | None = None) -> np.ndarray:
     """Inputs that bring the nominal model onto the original reference, obstacles ignored:
     the reference's feedforward plus the tracking law of `sim.tracking` (aimed at the next
     sample's reference), within the limits. From a start on the reference this is the reference
     itself; from rest or from the middle of a detour it gives the linearisation speed and
-    heading to work with (at v = 0 the linearised model cannot move sideways)."""
+    heading to work with (at v = 0 the linearised model cannot move sideways).
+
+    With a route of the global stage (`sim.routes`), the law tracks the route instead, at
+    a constant speed along it, arriving on the original reference's state at t0 + M T."""
     times = req.t0 + req.period * np.arange(req.steps + 1)
     ref, rates = req.base.state(times), req.base.rates(times)
+    if route is not None:
+        ref, rates = route_targets(route, ref[-1], req.steps, req.period), np.zeros_like(rates)
     x = req.start.copy()
     inputs = np.zeros((req.steps, 2))
     for k in range(req.steps):
@@ -571,6 +583,22 @@ def first_guess(req: PlanRequest) -> np.ndarray:
             inputs[k, 1] = np.clip(rates[k, 1] / req.beta[1], -req.u_max[1], req.u_max[1])
         x = rollout(x, inputs[k : k + 1], req.beta, req.period)[0][-1]
     return inputs
+
+
+def route_targets(route: Route, end: np.ndarray, steps: int, period: float) -> np.ndarray:
+    """States (M + 1, 5) that run along a route at a constant speed: its length over M T,
+    heading along each segment, and the end state itself at the last sample."""
+    seg = np.diff(route.points, axis=0)
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
+    s = np.linspace(0.0, cum[-1], steps + 1)
+    k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+    frac = (s - cum[k]) / np.maximum(cum[k + 1] - cum[k], 1e-12)
+    out = np.zeros((steps + 1, 5))
+    out[:, :2] = route.points[k] + frac[:, None] * seg[k]
+    out[:, 2] = np.arctan2(seg[k, 1], seg[k, 0])
+    out[:, 3] = cum[-1] / (steps * period)
+    out[-1] = end
+    return out
 
 
 def trust_for_detour(req: PlanRequest, xb: np.ndarray) -> np.ndarray:
@@ -594,69 +622,63 @@ def trust_for_detour(req: PlanRequest, xb: np.ndarray) -> np.ndarray:
     return trust
 
 
-def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIGHS) -> Plan:
-    """Solve Problem 3 by the sequential scheme above and check the result densely.
-
-    After the MILP, each QP step is accepted only if the true merit (on the nonlinear
-    rollout) falls by at least a tenth of what the linear model predicted; the trust
-    region grows after good steps and shrinks after bad ones (a standard SCP safeguard).
-    """
-    start_time = time.perf_counter()
+def _refine(
+    req: PlanRequest,
+    end: np.ndarray,
+    ub: np.ndarray,
+    faces: dict,
+    cap: np.ndarray,
+    deadline: float | None,
+    limit: int,
+    reselect: bool = False,
+) -> tuple[str, np.ndarray, int]:
+    """The QP iterations from inputs ub with these faces (a group missing from `faces`
+    takes the face that holds best on the rollout; with `reselect`, every group does, at
+    every iteration, so the rollout may slide from face to face round a corner). Each step is accepted only if the true
+    merit (on the nonlinear rollout) falls by at least a tenth of what the linear model
+    predicted; the trust region grows (up to `cap`) after good steps and shrinks after bad
+    ones (a standard SCP safeguard). Returns the status, the inputs and the iterations."""
     m = req.steps
-    times = req.t0 + req.period * np.arange(m + 1)
-    end = req.base.state(np.array([times[-1]]))[0]
-    ub = first_guess(req)
     xb, _ = rollout(req.start, ub, req.beta, req.period)
-    iterations = 1
-    t_milp = time.perf_counter()
-    # The MILP at the usual trust region first (fewer binaries, fast); only when no way is
-    # found within it, again with the region widened to reach round what is in the way.
-    for milp_trust in dict.fromkeys([tuple(MILP_TRUST), tuple(trust_for_detour(req, xb))]):
-        milp_trust = np.array(milp_trust)
-        lin = _Linearisation(req, end, xb, ub, milp_trust)
-        status, z, faces = (
-            ("blocked", None, {}) if lin.blocked else lin.solve_milp(req.max_nodes, req.time_limit, milp_solver)
-        )
-        if status == "optimal":
-            break
-    milp_time = time.perf_counter() - t_milp
-    n_binaries, milp_nodes = lin.n_binaries, lin.milp_nodes
-    if status == "optimal" and z is not None:
-        ub = np.clip(z[lin.nx :].reshape(m, 2), -req.u_max, req.u_max)
-        xb, _ = rollout(req.start, ub, req.beta, req.period)
-        trust = QP_TRUST.copy()
-        current = merit(req, end, xb, ub)
-        while iterations < max_iterations:
-            if req.time_limit is not None and time.perf_counter() - start_time > req.time_limit:
-                status = "time_limit"
+    trust = np.minimum(QP_TRUST, cap)
+    current = merit(req, end, xb, ub)
+    iterations, status = 0, "optimal"
+    while iterations < limit:
+        if deadline is not None and time.perf_counter() > deadline:
+            return "time_limit", ub, iterations
+        iterations += 1
+        lin = _Linearisation(req, end, xb, ub, trust)
+        if reselect:
+            faces = {}
+        qp_status, z, predicted = lin.solve_qp(faces)
+        if qp_status != "optimal" or z is None:
+            return qp_status, ub, iterations
+        new_u = np.clip(z[lin.nx :].reshape(m, 2), -req.u_max, req.u_max)
+        new_x, _ = rollout(req.start, new_u, req.beta, req.period)
+        new = merit(req, end, new_x, new_u)
+        gain, actual = current - predicted, current - new
+        if gain <= 1e-7 * max(1.0, current):
+            break  # the linear model sees no better point: converged
+        if actual >= 0.1 * gain:
+            change = np.max(np.abs(new_x - xb))
+            xb, ub, current = new_x, new_u, new
+            if actual >= 0.7 * gain:
+                trust = np.minimum(trust * 1.5, cap)
+            # Done when the rollout stops moving, or when it is feasible to within
+            # TOLERANCE (m, rad: far inside the margin). The effort is by then the QP's
+            # optimum to within the linearisation error.
+            infeasibility = (current - float(np.sum(ub**2))) / PENALTY
+            if change < CONVERGED or infeasibility < TOLERANCE:
                 break
-            iterations += 1
-            lin = _Linearisation(req, end, xb, ub, trust)
-            qp_status, z, predicted = lin.solve_qp(faces)
-            if qp_status != "optimal" or z is None:
-                status = qp_status
+        else:
+            trust = trust * 0.5
+            if trust[0] < 1e-3:
                 break
-            new_u = np.clip(z[lin.nx :].reshape(m, 2), -req.u_max, req.u_max)
-            new_x, _ = rollout(req.start, new_u, req.beta, req.period)
-            new = merit(req, end, new_x, new_u)
-            gain, actual = current - predicted, current - new
-            if gain <= 1e-7 * max(1.0, current):
-                break  # the linear model sees no better point: converged
-            if actual >= 0.1 * gain:
-                change = np.max(np.abs(new_x - xb))
-                xb, ub, current = new_x, new_u, new
-                if actual >= 0.7 * gain:
-                    trust = np.minimum(trust * 1.5, milp_trust)
-                # Done when the rollout stops moving, or when it is feasible to within
-                # TOLERANCE (m, rad: far inside the margin). The effort is by then the QP's
-                # optimum to within the linearisation error.
-                infeasibility = (current - float(np.sum(ub**2))) / PENALTY
-                if change < CONVERGED or infeasibility < TOLERANCE:
-                    break
-            else:
-                trust = trust * 0.5
-                if trust[0] < 1e-3:
-                    break
+    return status, ub, iterations
+
+
+def _checked(req: PlanRequest, end: np.ndarray, status: str, ub: np.ndarray) -> tuple[str, tuple]:
+    """The rollout of ub checked densely: the final status, and the rollout's pieces."""
     states, dense = rollout(req.start, ub, req.beta, req.period)
     dense_t = req.t0 + req.period * np.arange(len(dense)) / PLAN_SUBSTEPS
     clear = plan_clearance(req, dense_t, dense)
@@ -668,6 +690,75 @@ def replan(req: PlanRequest, max_iterations: int = 15, milp_solver: str = cp.HIG
             status = "unsafe"
         elif np.max(np.abs(place_torques(req, states[:-1], ub)) / req.u_max) > 1.0 + 1e-3:
             status = "beyond_a_place_torque_limit"
+    return status, (states, dense_t, dense, clear, end_err)
+
+
+def replan(
+    req: PlanRequest,
+    max_iterations: int = 15,
+    milp_solver: str = cp.HIGHS,
+    global_stage: bool = True,
+    milp_block: int = MILP_BLOCK,
+) -> Plan:
+    """Solve Problem 3 and check the result densely.
+
+    First the global stage (`sim.routes`, unless the plan must hold the reference's
+    heading): for each route class, shortest first, the QP iterations from a rollout that
+    tracks the route, its faces chosen on that rollout. When none of them plans, the
+    sequential scheme of the module's docstring: the MILP picks the faces, the QPs refine.
+    `global_stage=False, milp_block=1` is the MILP alone with a binary set per interval:
+    the bench's reference for the plans' effort.
+    """
+    start_time = time.perf_counter()
+    deadline = None if req.time_limit is None else start_time + req.time_limit
+    m = req.steps
+    end = req.base.state(np.array([req.t0 + req.period * m]))[0]
+    iterations, n_binaries, milp_nodes, milp_time, found = 0, 0, 0, 0.0, None
+    status, ub = "no_route", first_guess(req)
+    if global_stage and req.obstacles and not req.along_reference:
+        found = find_routes(
+            req.start[:2],
+            end[:2],
+            req.t0,
+            req.t0 + req.period * m,
+            req.obstacles,
+            Footprint(req.places, req.radii, req.margin, req.rotate),
+        )
+        best = np.inf
+        for route in found.routes:
+            ratio = route.length / found.routes[0].length
+            if ratio > ROUTE_TIE and (ratio > ROUTE_DETOUR or best < np.inf):
+                continue  # clearly longer: tried only while nothing has planned, and never far longer
+            got, u, used = _refine(req, end, first_guess(req, route), {}, MILP_TRUST, deadline, max_iterations, True)
+            iterations += used
+            got, _ = _checked(req, end, got, u)
+            if got == "optimal" and np.sum(u**2) < best:
+                status, ub, best = got, u, float(np.sum(u**2))
+    if status != "optimal":
+        ub = first_guess(req)
+        xb, _ = rollout(req.start, ub, req.beta, req.period)
+        t_milp = time.perf_counter()
+        # The MILP at the usual trust region first (fewer binaries, fast); only when no way is
+        # found within it, again with the region widened to reach round what is in the way.
+        for milp_trust in dict.fromkeys([tuple(MILP_TRUST), tuple(trust_for_detour(req, xb))]):
+            milp_trust = np.array(milp_trust)
+            lin = _Linearisation(req, end, xb, ub, milp_trust)
+            if lin.blocked:
+                status, z, faces = "blocked", None, {}
+            else:
+                status, z, faces = lin.solve_milp(req.max_nodes, req.time_limit, milp_solver, milp_block)
+            iterations += 1
+            if status == "optimal":
+                break
+        milp_time = time.perf_counter() - t_milp
+        n_binaries, milp_nodes = lin.n_binaries, lin.milp_nodes
+        if status == "optimal" and z is not None:
+            ub = np.clip(z[lin.nx :].reshape(m, 2), -req.u_max, req.u_max)
+            status, ub, used = _refine(req, end, ub, faces, milp_trust, deadline, max_iterations - 1)
+            iterations += used
+    status, (states, dense_t, dense, clear, end_err) = _checked(req, end, status, ub)
+    if status != "optimal" and found is not None and (found.closed_gap or not found.routes):
+        status = found.reason(m, req.period)  # says why, better than the last solver's status
     return Plan(
         status=status,
         t0=req.t0,

@@ -1,0 +1,239 @@
+"""The global stage of regeneration: which way round the obstacles the team goes.
+
+Problem 3's sequential convex programming (`sim.planner`) is local: from one first guess it
+cannot change sides, and from a standstill in front of an obstacle it may find nothing.
+So before it runs, a shortest path for the leader is found on a visibility graph among
+the obstacles as the team's footprint sees them, and the best few route classes are
+handed to it, each as a first rollout along the route (the local stage picks the faces
+on it and refines).
+
+[gap] The paper has no global stage. The footprint is taken as follows: leader position p
+puts place i at p + R(phi) c_i (p + c_i for world-frame offsets), which must stay
+rho_i = radius_i + margin away from the obstacle. The leader positions that break this for
+some robot form the union over i of (O inflated by rho_i) - R(phi) c_i; the route avoids
+its convex hull (the disc drawn as a circumscribed octagon), so the whole team, its hull
+included, passes. phi is the heading from the start to the rejoin point. A moving obstacle
+is swept over the times when the straight way would pass near it. All of this is
+conservative: when it finds no route the MILP is still tried, and only when that fails
+too is the team stopped, with the narrowest closed gap as the reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import ConvexHull
+
+from sim.obstacles import Obstacle
+from sim.reference import rotation
+
+OCTAGON = np.stack([np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)], axis=1) / np.cos(np.pi / 8)
+"""Corners of the octagon circumscribing the unit disc."""
+CORNER_ROOM = 0.3
+"""m added to the hulls: the rollout that tracks a route cuts its corners by about this."""
+NEAR = 4.0
+"""m: an obstacle further than this (plus the team's size) from the straight way and the
+route's reach is left out of the graph; a moving one is swept while it is this near."""
+MAX_CLASSES = 3
+"""Route classes handed to the local stage: the shortest, then the shortest that leaves
+out the corners the best one used on one obstacle (it goes the other way round)."""
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """The team as the route sees it: places (Na, 2) in the leader's frame (or the world's),
+    each robot's radius (Na,), and the safety margin."""
+
+    places: np.ndarray
+    radii: np.ndarray
+    margin: float
+    rotate: bool
+
+    @property
+    def rho(self) -> np.ndarray:
+        return self.radii + self.margin
+
+    def world_offsets(self, heading: float) -> np.ndarray:
+        """Offsets of the places from the leader at this heading, (Na, 2)."""
+        return self.places @ rotation(np.array(heading)).T if self.rotate else self.places
+
+    def width(self, heading: float) -> float:
+        """The team's width across this heading, radii included (margins not)."""
+        side = np.array([-np.sin(heading), np.cos(heading)])
+        lateral = self.world_offsets(heading) @ side
+        return float(np.max(lateral + self.radii) - np.min(lateral - self.radii))
+
+
+@dataclass(frozen=True)
+class Route:
+    """A polyline for the leader from the start to the rejoin point, (P, 2), and its length."""
+
+    points: np.ndarray
+    length: float
+
+
+@dataclass(frozen=True)
+class Routes:
+    """The route classes found, shortest first (none when the obstacles shut the way)."""
+
+    routes: tuple[Route, ...]
+    closed_gap: str = ""
+    """The widest gap on the straight way too narrow for the team, if any: the reason
+    given when no plan is found ("gap 1.00 m < team 2.60 m + margins 0.40 m")."""
+
+    def reason(self, steps: int, period: float) -> str:
+        """Why no plan could be made, as the team's status says it."""
+        scope = "" if not self.routes else f" within the plan's {steps * period:.0f} s"
+        return f"no way round{scope}: " + (self.closed_gap or "the team is shut in by the obstacles")
+
+
+def leader_region(polygon: np.ndarray, offsets: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """Corners (H, 2) of the convex region of leader positions where some place
+    (leader + offsets (Na, 2)) comes within rho (Na,) of the convex polygon (P, 2)."""
+    pts = polygon[None, :, None, :] - offsets[:, None, None, :] + (rho + CORNER_ROOM)[:, None, None, None] * OCTAGON
+    pts = pts.reshape(-1, 2)
+    return pts[ConvexHull(pts).vertices]
+
+
+def _swept(obstacle: Obstacle, times: np.ndarray, half_width: float) -> np.ndarray:
+    """The obstacle's corners over these times (finite polygons), (P, 2)."""
+    return np.concatenate([obstacle.finite_polygon(float(t), half_width) for t in times])
+
+
+def _crosses(a: np.ndarray, b: np.ndarray, hull: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Whether segments a -> b (E, 2) enter the interior of a convex hull (corners (H, 2),
+    faces normals . p <= offsets): no face and not the segment's own line separates them."""
+    tol = 1e-9
+    sa, sb = a @ normals.T - offsets, b @ normals.T - offsets  # (E, F)
+    by_face = np.any((sa >= -tol) & (sb >= -tol), axis=1)
+    d = b - a
+    n = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    side = hull @ n.T - np.sum(n * a, axis=1)  # (H, E)
+    by_line = np.all(side >= -tol, axis=0) | np.all(side <= tol, axis=0)
+    return ~(by_face | by_line)
+
+
+def _faces(hull: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Outward unit normals and offsets of a counter-clockwise convex polygon."""
+    edges = np.roll(hull, -1, axis=0) - hull
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return normals, np.sum(normals * hull, axis=1)
+
+
+def _gap(a: Obstacle, b: Obstacle, t: float) -> float:
+    """Distance between two obstacles at t (0 when they touch or overlap)."""
+    pa, pb = a.finite_polygon(t, 100.0), b.finite_polygon(t, 100.0)
+    return max(0.0, float(min(b.signed_distance(pa, t).min(), a.signed_distance(pb, t).min())))
+
+
+def find_routes(
+    start: np.ndarray,
+    goal: np.ndarray,
+    t0: float,
+    t_end: float,
+    obstacles: tuple[Obstacle, ...],
+    footprint: Footprint,
+) -> Routes:
+    """Route classes for the leader from start to goal (positions, (2,)) over [t0, t_end]."""
+    heading = float(np.arctan2(*(goal - start)[::-1])) if np.linalg.norm(goal - start) > 1e-9 else 0.0
+    offsets = footprint.world_offsets(heading)
+    size = float(np.max(np.linalg.norm(offsets, axis=1) + footprint.rho))
+    straight = np.linalg.norm(goal - start)
+    reach = 0.5 * straight + size + NEAR
+    middle = 0.5 * (start + goal)
+    times = np.linspace(t0, t_end, 25)
+    way = start + np.outer((times - t0) / max(t_end - t0, 1e-9), goal - start)  # (25, 2)
+    regions, kept = [], []
+    for o in obstacles:
+        if np.allclose(o.velocity, 0.0):
+            if float(o.signed_distance(middle, t0)) > reach:
+                continue  # too far from anywhere the route could go
+            corners = o.finite_polygon(t0, 2.0 * reach + 10.0)
+        else:
+            near = np.array([o.signed_distance(p, float(t)) for p, t in zip(way, times, strict=True)])
+            close = near <= size + NEAR
+            if not close.any():
+                continue
+            k = np.flatnonzero(close)
+            window = times[max(k[0] - 1, 0) : k[-1] + 2]
+            corners = _swept(o, window, 2.0 * reach + 10.0)
+        regions.append(leader_region(corners, offsets, footprint.rho))
+        kept.append(o)
+    faces = [_faces(r) for r in regions]
+    inside_start = [bool(np.all(start @ n.T - r < 0)) for n, r in faces]
+    inside_goal = [bool(np.all(goal @ n.T - r < 0)) for n, r in faces]
+    nodes = np.concatenate([start[None], goal[None], *regions]) if regions else np.stack([start, goal])
+    owner = np.concatenate([[-1, -1], *[np.full(len(r), n) for n, r in enumerate(regions)]]).astype(int)
+    n = len(nodes)
+    i, j = np.triu_indices(n, 1)
+    a, b = nodes[i], nodes[j]
+    ok = np.ones(len(i), bool)
+    for h, (region, (normals, offs)) in enumerate(zip(regions, faces, strict=True)):
+        # Segments from a start or to a goal inside a region may leave or enter it.
+        exempt = ((i == 0) & inside_start[h]) | ((j == 1) & inside_goal[h])
+        # A corner of a region lies outside it to within rounding: shrink the test a little.
+        ok &= exempt | ~_crosses(a, b, region, normals, offs - 1e-6)
+        inside_other = np.all(nodes[:, None, :] @ normals.T - offs < -1e-6, axis=-1)[:, 0]
+        ok &= ~(inside_other[i] & (owner[i] != h)) & ~(inside_other[j] & (owner[j] != h))
+    length = np.linalg.norm(b - a, axis=1)
+    routes: list[Route] = []
+    seen: set[tuple[int, ...]] = set()
+    banned_sets: list[np.ndarray] = [np.zeros(0, int)]
+    while banned_sets and len(routes) < MAX_CLASSES:
+        banned = banned_sets.pop(0)
+        use = ok & ~np.isin(i, banned) & ~np.isin(j, banned)
+        graph = csr_matrix((length[use] + 1e-9, (i[use], j[use])), shape=(n, n))
+        dist, pred = dijkstra(graph, directed=False, indices=0, return_predecessors=True)
+        if not np.isfinite(dist[1]):
+            continue
+        path = [1]
+        while path[-1] != 0:
+            path.append(int(pred[path[-1]]))
+        path = path[::-1]
+        if tuple(path) in seen:
+            continue
+        seen.add(tuple(path))
+        routes.append(Route(nodes[path], float(dist[1])))
+        if len(routes) == 1:
+            for h in dict.fromkeys(int(owner[p]) for p in path if owner[p] >= 0):
+                banned_sets.append(np.array([p for p in path if owner[p] == h]))
+    return Routes(tuple(routes), closed_gap(start, goal, kept, regions, faces, footprint, heading, t0))
+
+
+def closed_gap(
+    start: np.ndarray,
+    goal: np.ndarray,
+    obstacles: list[Obstacle],
+    regions: list[np.ndarray],
+    faces: list[tuple[np.ndarray, np.ndarray]],
+    footprint: Footprint,
+    heading: float,
+    t: float,
+) -> str:
+    """The widest gap too narrow for the team between two obstacles, one of which the
+    straight way runs into ("gap 1.00 m < team 2.60 m + margins 0.40 m"); empty when there
+    is none."""
+    blocking = {
+        h
+        for h, (region, (normals, offs)) in enumerate(zip(regions, faces, strict=True))
+        if _crosses(start[None], goal[None], region, normals, offs)[0]
+    }
+    gaps = [
+        _gap(obstacles[p], obstacles[q], t)
+        for p in range(len(obstacles))
+        for q in range(p + 1, len(obstacles))
+        if (p in blocking or q in blocking) and _overlap(regions[p], faces[q]) and _overlap(regions[q], faces[p])
+    ]
+    team, margins = footprint.width(heading), 2.0 * footprint.margin
+    return f"gap {max(gaps):.2f} m < team {team:.2f} m + margins {margins:.2f} m" if gaps else ""
+
+
+def _overlap(corners: np.ndarray, faces: tuple[np.ndarray, np.ndarray]) -> bool:
+    """Whether a convex polygon (corners) meets another (its faces), by separating axes
+    on the second's faces (the caller checks both ways)."""
+    normals, offs = faces
+    return not np.any(np.all(corners @ normals.T - offs >= 0.0, axis=0))
