@@ -27,6 +27,10 @@ Clarabel, until the rollout is feasible to TOLERANCE or stops moving. The end st
 the faces are exact penalties in the QPs, so an iteration is never infeasible just
 because the trust region cannot reach yet; steps are accepted on the true merit.
 
+[gap] A global stage comes first (`replan`, `sim.routes`): the QP iterations from rollouts
+that track the shortest routes round the obstacles, each group's face chosen on the
+rollout; the MILP above is the fallback when none of them plans.
+
 [gap] No corner cutting: the same face must hold at both ends of every sampling
 interval (one binary set per interval, not per sample), so the chord between samples is
 outside too; the plan is then checked densely, every substep, on the rollout itself.

@@ -11,8 +11,8 @@ on it and refines).
 puts place i at p + R(phi) c_i (p + c_i for world-frame offsets), which must stay
 rho_i = radius_i + margin away from the obstacle. The leader positions that break this for
 some robot form the union over i of (O inflated by rho_i) - R(phi) c_i; the route avoids
-its convex hull (the disc drawn as a circumscribed octagon), so the whole team, its hull
-included, passes. phi is the heading from the start to the rejoin point. A moving obstacle
+each of these convex pieces (the disc drawn as a circumscribed octagon; with many
+obstacles, their convex hull). phi is the heading from the start to the rejoin point. A moving obstacle
 is swept over the times when the straight way would pass near it. All of this is
 conservative: when it finds no route the MILP is still tried, and only when that fails
 too is the team stopped, with the narrowest closed gap as the reason.
@@ -32,11 +32,14 @@ from sim.reference import rotation
 
 OCTAGON = np.stack([np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)], axis=1) / np.cos(np.pi / 8)
 """Corners of the octagon circumscribing the unit disc."""
-CORNER_ROOM = 0.3
+CORNER_ROOM = 0.15
 """m added to the hulls: the rollout that tracks a route cuts its corners by about this."""
 NEAR = 4.0
 """m: an obstacle further than this (plus the team's size) from the straight way and the
 route's reach is left out of the graph; a moving one is swept while it is this near."""
+MAX_REGIONS = 60
+"""Above this many (obstacle, place) pairs near the way, each obstacle is one region (the
+hull over the places): a smaller graph, more conservative."""
 MAX_CLASSES = 3
 """Route classes handed to the local stage: the shortest, then the shortest that leaves
 out the corners the best one used on one obstacle (it goes the other way round)."""
@@ -90,12 +93,13 @@ class Routes:
         return f"no way round{scope}: " + (self.closed_gap or "the team is shut in by the obstacles")
 
 
-def leader_region(polygon: np.ndarray, offsets: np.ndarray, rho: np.ndarray) -> np.ndarray:
-    """Corners (H, 2) of the convex region of leader positions where some place
-    (leader + offsets (Na, 2)) comes within rho (Na,) of the convex polygon (P, 2)."""
+def leader_regions(polygon: np.ndarray, offsets: np.ndarray, rho: np.ndarray, whole: bool) -> list[np.ndarray]:
+    """Corners of the convex regions of leader positions where a place (leader + offsets
+    (Na, 2)) comes within rho (Na,) of the convex polygon (P, 2): one region per place,
+    or (`whole`) their convex hull, one for the team."""
     pts = polygon[None, :, None, :] - offsets[:, None, None, :] + (rho + CORNER_ROOM)[:, None, None, None] * OCTAGON
-    pts = pts.reshape(-1, 2)
-    return pts[ConvexHull(pts).vertices]
+    pts = pts.reshape(1 if whole else len(offsets), -1, 2)
+    return [p[ConvexHull(p).vertices] for p in pts]
 
 
 def _swept(obstacle: Obstacle, times: np.ndarray, half_width: float) -> np.ndarray:
@@ -147,22 +151,28 @@ def find_routes(
     middle = 0.5 * (start + goal)
     times = np.linspace(t0, t_end, 25)
     way = start + np.outer((times - t0) / max(t_end - t0, 1e-9), goal - start)  # (25, 2)
-    regions, kept = [], []
+    kept, corners_of = [], []
     for o in obstacles:
         if np.allclose(o.velocity, 0.0):
             if float(o.signed_distance(middle, t0)) > reach:
                 continue  # too far from anywhere the route could go
-            corners = o.finite_polygon(t0, 2.0 * reach + 10.0)
+            corners_of.append(o.finite_polygon(t0, 2.0 * reach + 10.0))
         else:
             near = np.array([o.signed_distance(p, float(t)) for p, t in zip(way, times, strict=True)])
             close = near <= size + NEAR
             if not close.any():
                 continue
             k = np.flatnonzero(close)
-            window = times[max(k[0] - 1, 0) : k[-1] + 2]
-            corners = _swept(o, window, 2.0 * reach + 10.0)
-        regions.append(leader_region(corners, offsets, footprint.rho))
+            corners_of.append(_swept(o, times[max(k[0] - 1, 0) : k[-1] + 2], 2.0 * reach + 10.0))
         kept.append(o)
+    # One region per obstacle and place (a team may straddle a thin obstacle), or per
+    # obstacle when that would make the graph large.
+    whole = len(kept) * len(offsets) > MAX_REGIONS
+    regions, region_obstacle = [], []
+    for n_o, corners in enumerate(corners_of):
+        pieces = leader_regions(corners, offsets, footprint.rho, whole)
+        regions += pieces
+        region_obstacle += [n_o] * len(pieces)
     faces = [_faces(r) for r in regions]
     inside_start = [bool(np.all(start @ n.T - r < 0)) for n, r in faces]
     inside_goal = [bool(np.all(goal @ n.T - r < 0)) for n, r in faces]
@@ -177,8 +187,8 @@ def find_routes(
         exempt = ((i == 0) & inside_start[h]) | ((j == 1) & inside_goal[h])
         # A corner of a region lies outside it to within rounding: shrink the test a little.
         ok &= exempt | ~_crosses(a, b, region, normals, offs - 1e-6)
-        inside_other = np.all(nodes[:, None, :] @ normals.T - offs < -1e-6, axis=-1)[:, 0]
-        ok &= ~(inside_other[i] & (owner[i] != h)) & ~(inside_other[j] & (owner[j] != h))
+        inside = np.all(nodes @ normals.T - offs < -1e-6, axis=-1)
+        ok &= ~(inside[i] & (owner[i] != h)) & ~(inside[j] & (owner[j] != h))
     length = np.linalg.norm(b - a, axis=1)
     routes: list[Route] = []
     seen: set[tuple[int, ...]] = set()
@@ -199,9 +209,11 @@ def find_routes(
         seen.add(tuple(path))
         routes.append(Route(nodes[path], float(dist[1])))
         if len(routes) == 1:
-            for h in dict.fromkeys(int(owner[p]) for p in path if owner[p] >= 0):
-                banned_sets.append(np.array([p for p in path if owner[p] == h]))
-    return Routes(tuple(routes), closed_gap(start, goal, kept, regions, faces, footprint, heading, t0))
+            obstacle_of = {p: region_obstacle[owner[p]] for p in path if owner[p] >= 0}
+            for h in dict.fromkeys(obstacle_of.values()):
+                banned_sets.append(np.array([p for p, o in obstacle_of.items() if o == h]))
+    gap = closed_gap(start, goal, kept, regions, region_obstacle, faces, footprint, heading, t0)
+    return Routes(tuple(routes), gap)
 
 
 def closed_gap(
@@ -209,6 +221,7 @@ def closed_gap(
     goal: np.ndarray,
     obstacles: list[Obstacle],
     regions: list[np.ndarray],
+    region_obstacle: list[int],
     faces: list[tuple[np.ndarray, np.ndarray]],
     footprint: Footprint,
     heading: float,
@@ -216,18 +229,21 @@ def closed_gap(
 ) -> str:
     """The widest gap too narrow for the team between two obstacles, one of which the
     straight way runs into ("gap 1.00 m < team 2.60 m + margins 0.40 m"); empty when there
-    is none."""
+    is none. Two obstacles shut their gap when regions of theirs overlap."""
     blocking = {
-        h
+        region_obstacle[h]
         for h, (region, (normals, offs)) in enumerate(zip(regions, faces, strict=True))
         if _crosses(start[None], goal[None], region, normals, offs)[0]
     }
-    gaps = [
-        _gap(obstacles[p], obstacles[q], t)
-        for p in range(len(obstacles))
-        for q in range(p + 1, len(obstacles))
-        if (p in blocking or q in blocking) and _overlap(regions[p], faces[q]) and _overlap(regions[q], faces[p])
-    ]
+    shut = {
+        tuple(sorted((region_obstacle[g], region_obstacle[h])))
+        for g in range(len(regions))
+        for h in range(g + 1, len(regions))
+        if region_obstacle[g] != region_obstacle[h]
+        and _overlap(regions[g], faces[h])
+        and _overlap(regions[h], faces[g])
+    }
+    gaps = [_gap(obstacles[p], obstacles[q], t) for p, q in shut if p in blocking or q in blocking]
     team, margins = footprint.width(heading), 2.0 * footprint.margin
     return f"gap {max(gaps):.2f} m < team {team:.2f} m + margins {margins:.2f} m" if gaps else ""
 
