@@ -25,11 +25,14 @@ import numpy as np
 
 from sim.formation import Formation
 from sim.obstacles import Obstacle, clearance
-from sim.planner import PLAN_SUBSTEPS, Plan, PlannedReference, PlanRequest, replan, rollout
+from sim.planner import PLAN_SUBSTEPS, ROUTE_DETOUR, Plan, PlannedReference, PlanRequest, replan, rollout
 from sim.reference import Delayed, Reference, place_states
 from sim.robot import RobotParams
+from sim.routes import Footprint, find_routes
 from sim.safety import braking_torques
 
+ROUTE_SLACK = 1.2
+"""A way round up to this much longer than the reference's own path fits in the same M."""
 STOP_HOLD = 60.0
 """s a stopping plan lasts before it is renewed from where the team rests."""
 
@@ -254,6 +257,8 @@ class Avoidance:
         last = first_episode_end(all_hits, 2.0 * s.rejoin_time) if len(all_hits) else t0
         last = max(last, t0 + 2.0 * self._stopping_time(base.state(np.array([t0]))[0]))
         steps = int(np.clip(np.ceil((last - t0 + s.rejoin_time) / self.period), s.min_steps, s.max_steps))
+        if not s.along_reference:
+            steps = self._steps_for_route(start, base, obstacles, t0, steps)
         requests = tuple(
             PlanRequest(
                 t0=t0,
@@ -276,6 +281,31 @@ class Avoidance:
         )
         conflict_in = float(hits.min() - t) if len(hits) else np.inf
         return Need(t, reason, requests, delay, stopped, conflict_in)
+
+    def _steps_for_route(
+        self, start: np.ndarray, base: Reference, obstacles: list[Obstacle], t0: float, steps: int
+    ) -> int:
+        """M grown as the shortest way round needs (`sim.routes`): when it is longer than
+        the original reference's path over M T by more than ROUTE_SLACK, M grows in
+        proportion (up to max_steps), so that the detour is driven near the reference's
+        speed; unless even then it would be more than ROUTE_DETOUR times longer (no way
+        round within the horizon: the planner says so)."""
+        footprint = Footprint(
+            self.formation.places, self.radii, self.settings.safety_margin, self.formation.rotate_with_heading
+        )
+        grown = steps
+        for _ in range(3):
+            times = t0 + self.period * np.linspace(0.0, grown, 50)
+            path = base.state(times)[:, :2]
+            travel = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+            found = find_routes(start[:2], path[-1], t0, times[-1], tuple(obstacles), footprint)
+            if not found.routes:
+                return steps
+            ratio = found.routes[0].length / max(travel, 1e-6)
+            if ratio <= ROUTE_SLACK or grown >= self.settings.max_steps:
+                break
+            grown = min(self.settings.max_steps, int(np.ceil(grown * ratio)))
+        return grown if ratio <= ROUTE_DETOUR else steps
 
     def _detour_no_longer_needed(self, t: float, obstacles: list[Obstacle], hits: np.ndarray, stopped: bool) -> bool:
         """[gap] After the obstacles change, a detour whose original reference is clear again

@@ -66,7 +66,8 @@ ROUTE_TIE = 1.05
 tell them apart), and the plan of least effort is taken; longer ones only when the shorter
 ones fail, ..."""
 ROUTE_DETOUR = 1.5
-"""... and never those longer than this ratio (their effort is far higher)."""
+"""... and never those longer than this ratio, or than this ratio times the original
+reference's own path over the plan (their effort is far higher)."""
 MIP_GAP = 0.2
 """The MILP only picks faces (the QPs then optimise): a 20% gap is plenty, and fast."""
 MILP_BLOCK = 4
@@ -729,10 +730,14 @@ def replan(
             Footprint(req.places, req.radii, req.margin, req.rotate),
         )
         best = np.inf
+        path = req.base.state(req.t0 + req.period * np.linspace(0.0, m, 50))[:, :2]
+        travel = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
         for route in found.routes:
             ratio = route.length / found.routes[0].length
             if ratio > ROUTE_TIE and (ratio > ROUTE_DETOUR or best < np.inf):
                 continue  # clearly longer: tried only while nothing has planned, and never far longer
+            if route.length > ROUTE_DETOUR * travel + 2.0:
+                continue  # the team would have to run at over 1.5 times the reference's speed
             got, u, used = _refine(req, end, first_guess(req, route), {}, MILP_TRUST, deadline, max_iterations, True)
             iterations += used
             got, _ = _checked(req, end, got, u)
