@@ -114,6 +114,7 @@ class SceneView:
         self._last_plot_version = -1
         self._last_status = 0.0
         self._last_follow = 0.0
+        self._initial_centre = np.zeros(2)
         self._followed: np.ndarray | None = None
         self._trails: list[deque] = []
         self._team_handles: list = []
@@ -294,20 +295,35 @@ class SceneView:
         self._scenario_version = snap.scenario_version
         self._followed = None
         centre = snap.state[:, :2].mean(axis=0)
+        self._aim_initial_camera(centre)
+        # Reset and Load scenario: every open view goes to the new team.
+        for client in self.server.get_clients().values():
+            try:
+                with client.atomic():
+                    client.camera.position = self.server.initial_camera.position
+                    client.camera.look_at = self.server.initial_camera.look_at
+            except (AssertionError, ValueError):  # this client has not reported its camera yet
+                continue
+
+    def _aim_initial_camera(self, centre: np.ndarray) -> None:
+        """The view a new page opens with and the gear menu's Reset View: the team now."""
+        self._initial_centre = np.asarray(centre, float).copy()
         self.server.initial_camera.position = (float(centre[0]) - 10.0, float(centre[1]) - 12.0, 12.0)
         self.server.initial_camera.look_at = (float(centre[0]) + 4.0, float(centre[1]), 0.0)
 
     def _follow(self, state: np.ndarray) -> None:
-        """Move every client's camera with the team's centre (keeping the view's angle)."""
+        """Move every client's camera with the team's centre: a translation only, the view's
+        angle and zoom kept (viser moves look_at with the position: setting look_at too
+        moved it twice, tilting the view a little more at every step)."""
         centre = np.r_[state[:, :2].mean(axis=0), 0.0]
+        if np.linalg.norm(centre[:2] - self._initial_centre) > 1.0:
+            self._aim_initial_camera(centre[:2])
         if self._followed is not None and self.follow.value:
             delta = centre - self._followed
             if np.linalg.norm(delta) > 1e-3:
                 for client in self.server.get_clients().values():
-                    cam = client.camera
                     try:
-                        cam.position = tuple(np.asarray(cam.position) + delta)
-                        cam.look_at = tuple(np.asarray(cam.look_at) + delta)
+                        client.camera.position = tuple(np.asarray(client.camera.position) + delta)
                     except AssertionError:  # this client has not reported its camera yet
                         continue
         self._followed = centre

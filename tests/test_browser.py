@@ -142,3 +142,68 @@ def test_scene_slider_and_drag(live, browser):
     page.screenshot(path=str(ARTIFACTS / "browser-after-drag.png"))
     assert not problems, problems
     page.close()
+
+
+def assert_team_in_view(loop, client, canvas: dict) -> None:
+    for i, xy in enumerate(loop.snapshot.state[:, :2]):
+        x, y = project(client.camera, canvas, np.r_[xy, 0.12])
+        inside = canvas["x"] < x < canvas["x"] + canvas["width"] and canvas["y"] < y < canvas["y"] + canvas["height"]
+        assert inside, f"robot {i + 1} is off the view at ({x:.0f}, {y:.0f})"
+
+
+def newest_client(scene, known: set):
+    client = wait_for(
+        lambda: next((c for cid, c in scene.server.get_clients().items() if cid not in known), None),
+        30,
+        "the new page's scene client",
+    )
+    wait_for(lambda: client.camera.update_timestamp > 0, 10, "the client to report its camera")
+    return client
+
+
+def test_follow_translates_and_a_late_page_sees_the_team(live, browser):
+    """Follow keeps the view's angle (it once tilted a top-down view into a low chase view
+    within 20 s), and a page opened mid-run starts on the team, not on the scenario's start."""
+    app, _, scene_url = live
+    loop, scene = app.state.loop, app.state.scene
+    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    page.goto(scene_url + "/")
+    page.wait_for_selector("canvas", timeout=30000)
+    client = newest_client(scene, set())
+    scene.follow.value = True
+    team = loop.snapshot.state[:, :2].mean(axis=0)
+    client.camera.position = (float(team[0]), float(team[1]) - 3.0, 25.0)  # nearly top-down, set by hand
+    client.camera.look_at = (float(team[0]), float(team[1]), 0.0)
+    time.sleep(1.0)
+
+    def view():
+        direction = np.asarray(client.camera.look_at) - np.asarray(client.camera.position)
+        return np.asarray(client.camera.position).copy(), direction / np.linalg.norm(direction)
+
+    _, direction = view()
+    loop.call(lambda: loop.set_speed(5.0))
+    loop.call(lambda: loop.set_running(True))
+    time.sleep(6.0)
+    loop.call(lambda: loop.set_running(False))
+    time.sleep(1.0)
+    moved = loop.snapshot.state[:, :2].mean(axis=0) - team
+    assert np.linalg.norm(moved) > 5.0, "the team should have driven on"
+    new_position, new_direction = view()
+    angle = np.degrees(np.arccos(np.clip(direction @ new_direction, -1.0, 1.0)))
+    assert angle < 2.0, f"follow turned the view by {angle:.1f} degrees"
+    distance = np.linalg.norm(np.asarray(client.camera.look_at) - new_position)
+    assert abs(distance - np.hypot(3.0, 25.0)) < 0.05 * distance, "follow changed the zoom"
+    canvas = page.locator("canvas").first.bounding_box()
+    assert_team_in_view(loop, client, canvas)
+    page.close()
+
+    # A page opened now starts where the team is: every robot within its canvas.
+    late = browser.new_page(viewport={"width": 1200, "height": 800})
+    known = set(scene.server.get_clients())
+    late.goto(scene_url + "/")
+    late.wait_for_selector("canvas", timeout=30000)
+    late_client = newest_client(scene, known)
+    time.sleep(1.0)
+    assert_team_in_view(loop, late_client, late.locator("canvas").first.bounding_box())
+    late.screenshot(path=str(ARTIFACTS / "browser-late-open.png"))
+    late.close()

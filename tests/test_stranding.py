@@ -67,9 +67,7 @@ def test_the_team_finds_its_way(example1, case):
     dragged strip is the issue's: Example 1 paused at 34.5 s, the strip moved 6 m towards
     the team and 3.6 m towards -y (the team once stood before it, failing for 30 s)."""
     if case == "dragged strip":
-        sim, spans = drive(
-            example1, 80.0, 34.5, lambda obs: [o.translated(np.array([-6.0, -3.6])) for o in obs]
-        )
+        sim, spans = drive(example1, 80.0, 34.5, lambda obs: [o.translated(np.array([-6.0, -3.6])) for o in obs])
     elif case == "U-shaped trap":  # three boxes open towards the team, straight across its way
         trap = (box(5.0, 6.0, -4.0, 4.0), box(-2.0, 6.0, 3.0, 4.0), box(-2.0, 6.0, -4.0, -3.0))
         sim, spans = drive(replace(example1, obstacles=trap), 80.0)
