@@ -14,6 +14,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.guard import Guard
@@ -114,7 +115,7 @@ def create_app(settings: Settings | None = None, scenario: Scenario | None = Non
                 app.state.scene.stop()
             loop.stop()
 
-    app = FastAPI(
+    app = FastAPIOffline(
         title="formation-sim",
         summary="Robust multi-robot formation control with obstacle avoidance (Yang et al. 2007), live.",
         lifespan=lifespan,

@@ -14,6 +14,7 @@ import queue
 import threading
 import time
 import traceback
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -55,6 +56,8 @@ def record_bytes(scenario: Scenario) -> int:
     return 1000 + scenario.n_robots * (1800 + 40 * scenario.substeps)
 
 
+PACE_STEPS = 20
+"""Steps over which the achieved speed is measured."""
 HISTORY = 240
 """Samples kept for the live plots (120 s at T = 0.5 s)."""
 
@@ -92,6 +95,8 @@ class Snapshot:
     statuses: tuple[str, ...]
     fallback_reasons: tuple[str, ...]
     """Per robot: why its SDP gave no input at the last step ('' when it did)."""
+    sdp_ms: np.ndarray
+    """Per robot, its SDP's solve time at the last step (ms)."""
     safety_interventions: int
     """Robot-periods the safety filter braked, since the start."""
     finished: bool
@@ -99,6 +104,11 @@ class Snapshot:
     collisions: tuple[dict, ...]
     """Every time a disc overlapped an obstacle since the start (`sim.log.collisions`)."""
     real_time_factor: float
+    """Simulated s per wall s spent stepping: how fast this machine could run it."""
+    achieved_speed: float
+    """Simulated s per wall s over the last few seconds of running (nan when paused)."""
+    min_clearance: np.ndarray
+    """Per robot, the least disc-to-obstacle distance since the start (m; inf with none)."""
     replans: int
     replan_failures: int
     events: tuple[ReplanEvent, ...]
@@ -130,6 +140,8 @@ class SimulationLoop:
         self.error: str | None = None
         self._wall_stepping = 0.0
         self._next_step = time.monotonic()
+        self._paces: deque[tuple[float, float]] = deque(maxlen=PACE_STEPS)
+        """(wall, simulated) time of the latest steps while running: the achieved speed."""
         self._load(scenario)
 
     # -- lifecycle -------------------------------------------------------------------
@@ -184,6 +196,7 @@ class SimulationLoop:
     def set_running(self, running: bool) -> Snapshot:
         if running and not self.running:
             self._next_step = time.monotonic()
+        self._paces.clear()
         self.running = running
         if running:
             self.error = None
@@ -191,6 +204,7 @@ class SimulationLoop:
 
     def set_speed(self, speed: float) -> Snapshot:
         self.speed = check_speed(speed)
+        self._paces.clear()
         self._next_step = time.monotonic()  # at once, whatever the old pace was
         return self._publish()
 
@@ -211,7 +225,9 @@ class SimulationLoop:
         return self._publish()
 
     def load_scenario(self, scenario: Scenario) -> Snapshot:
+        """A new scenario starts paused at 1x, whatever the old one was doing (the status says so)."""
         self.sim.close()
+        self.running, self.speed = False, 1.0
         self._load(scenario)
         return self._snapshot
 
@@ -262,6 +278,8 @@ class SimulationLoop:
         self._history: dict[str, list] = {"t": [], "u": [], "track": [], "formation": [], "sdp_ms": []}
         # Counted as the run goes: the records are trimmed, these never are.
         self._interventions = 0
+        self._min_clearance = np.full(scenario.n_robots, np.inf)
+        self._paces.clear()
         self._collision_steps: list[StepRecord] = []
         self.error = None
 
@@ -339,6 +357,8 @@ class SimulationLoop:
             return True
         self._wall_stepping += time.perf_counter() - start
         self._interventions += int(rec.safety_intervention.sum())
+        self._min_clearance = np.minimum(self._min_clearance, rec.clearance)
+        self._paces.append((time.monotonic(), self.sim.t))
         if np.any(rec.clearance < 0.0):
             self._collision_steps.append(rec)
             del self._collision_steps[:-HISTORY]
@@ -390,10 +410,13 @@ class SimulationLoop:
             fallback=last.decision.fallback.copy() if last else np.zeros(self.scenario.n_robots, bool),
             statuses=tuple(r.status for r in last.decision.results) if last else (),
             fallback_reasons=last.decision.reasons if last else (),
+            sdp_ms=np.array([1e3 * r.solve_time for r in last.decision.results]) if last else np.zeros(0),
             safety_interventions=self._interventions,
             finished=self.finished,
             collisions=tuple(collisions(self._collision_steps)),
             real_time_factor=t / self._wall_stepping if self._wall_stepping > 0 else float("nan"),
+            achieved_speed=self._achieved_speed(),
+            min_clearance=self._min_clearance.copy(),
             replans=sum(e.action == "new plan" for e in sim.avoidance.events),
             replan_failures=sum(e.status != "optimal" for e in sim.avoidance.events),
             events=events,
@@ -407,6 +430,12 @@ class SimulationLoop:
             error=self.error,
         )
         return self._snapshot
+
+    def _achieved_speed(self) -> float:
+        paces = self._paces
+        if not self.running or len(paces) < 3 or paces[-1][0] - paces[0][0] <= 0:
+            return float("nan")
+        return (paces[-1][1] - paces[0][1]) / (paces[-1][0] - paces[0][0])
 
     def _run(self) -> None:
         self._next_step = time.monotonic()

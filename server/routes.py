@@ -6,7 +6,7 @@ import io
 import json
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
@@ -55,6 +55,8 @@ def state_of(snap: Snapshot, request: Request | None = None) -> StatePublic:
         finished=snap.finished,
         collisions=list(snap.collisions),
         real_time_factor=None if math.isnan(snap.real_time_factor) else snap.real_time_factor,
+        achieved_speed=None if math.isnan(snap.achieved_speed) else snap.achieved_speed,
+        min_clearance=[float(c) if np.isfinite(c) else None for c in snap.min_clearance],
         replans=snap.replans,
         replan_failures=snap.replan_failures,
         events=[
@@ -230,6 +232,16 @@ def reset(loop: LoopDep, request: Request) -> StatePublic:
 @control_router.put("/speed", response_model=StatePublic)
 def set_speed(body: SpeedModel, loop: LoopDep, request: Request) -> StatePublic:
     return state_of(loop.call(lambda: loop.set_speed(body.speed)), request)
+
+
+@control_router.post("/view/{preset}", status_code=status.HTTP_204_NO_CONTENT)
+def set_view(preset: Literal["top", "team", "scene"], request: Request) -> Response:
+    """Camera presets for every open 3D view: top-down over the team, fit the team, fit the scene."""
+    scene = getattr(request.app.state, "scene", None)
+    if scene is None:
+        raise HTTPException(status.HTTP_409_CONFLICT, "no 3D scene is served (the server runs without viser)")
+    scene.set_view(preset)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 ROUTERS = (state_router, weights_router, obstacles_router, control_router)

@@ -8,11 +8,13 @@ GUI callbacks and gizmo drags only submit commands to the loop; no solver runs h
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
+from pathlib import Path
 
 import numpy as np
 import viser
@@ -24,34 +26,77 @@ from server.rules import RuleError, check_speed, check_weights, scenario_file
 from server.settings import Settings
 from sim.obstacles import Obstacle
 from sim.scenario import ScenarioError, load_scenario
+from sim.sdp import WEIGHT_RANGES
 
 COLOURS = np.array(
     [
-        [220, 50, 47],
-        [38, 139, 210],
-        [133, 153, 0],
-        [203, 75, 22],
-        [108, 113, 196],
-        [42, 161, 152],
-        [211, 54, 130],
-        [181, 137, 0],
-        [88, 110, 117],
-        [147, 161, 161],
+        [31, 119, 180],
+        [44, 160, 44],
+        [148, 103, 189],
+        [227, 119, 194],
+        [23, 190, 207],
+        [140, 86, 75],
+        [188, 189, 34],
+        [0, 0, 160],
+        [214, 39, 40],
+        [0, 110, 90],
     ]
 )
+"""Robot colours: none black, grey or orange, which the references and the detour use."""
 BODY = np.array([[0.4, 0.0], [0.1, 0.25], [-0.3, 0.25], [-0.3, -0.25], [0.1, -0.25]])
 """The robots' outline (m), pointing along +x; scaled to each robot's radius / 0.3."""
 TRAIL = 600
-# The sliders' span; what a weight may be is `sim.sdp.WEIGHT_RANGES`, checked by server.rules.
 NOTICE_SECONDS = 8.0
 """s a refusal stays at the top of the status."""
-SLIDER_RANGES = {"q1": (0.05, 20.0), "q2": (0.05, 20.0), "q3": (0.05, 20.0), "r": (0.05, 20.0), "gamma": (0.05, 5.0)}
+PLOT_PANEL_WIDTH = 560
+"""px of the plots' panel: plots of at least 480 x 240 px."""
+GIZMO_SCALE = 3.0
+WEIGHT_HINTS = {
+    "q1": "formation: how much the errors between neighbours' places count (q1 D^T D in Qf)",
+    "q2": "tracking: how much each robot's own heading and speed errors count",
+    "q3": "effort: what the torque corrections cost",
+    "r": "disturbance: the weight of the disturbance w in the cost (with gamma^2)",
+    "gamma": "attenuation level the SDP must guarantee: smaller is more robust, too small is infeasible",
+}
+LEGEND = """**In the scene:** robots in their colours with trails; small spheres: their formation
+places; rings: collision regions (radius + margin); black line: the reference followed;
+grey: the original reference; thick orange: the regenerated detour; grey blocks: obstacles
+(drag the gizmo; a red arrow shows where a moving one is in 8 s)."""
+
+
+def log_of(value: float) -> float:
+    """A weight's position on its log10 slider."""
+    return round(math.log10(value), 2)
+
+
+def scenario_names(directory: Path) -> dict[str, str]:
+    """The scenarios on offer: file stem -> the name inside (unreadable files left out)."""
+    names = {}
+    for path in sorted(directory.glob("*.toml")):
+        try:
+            names[path.stem] = load_scenario(str(path)).name
+        except ScenarioError:
+            continue
+    return names
 
 
 def css_colour(i: int) -> str:
     """Robot i's colour for the plots, as CSS ("rgb(np.int64(220), ...)" is not a colour)."""
     r, g, b = (int(c) for c in COLOURS[i % len(COLOURS)])
     return f"rgb({r}, {g}, {b})"
+
+
+def grip_point(polygon: np.ndarray, towards: np.ndarray) -> np.ndarray:
+    """Where an obstacle's gizmo goes: on its visible part nearest `towards` (the team),
+    half a metre in from the edge (Example 1's strip once had it 15 m from the path)."""
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    ab = b - a
+    s = np.clip(np.sum((towards - a) * ab, axis=1) / np.sum(ab * ab, axis=1), 0.0, 1.0)
+    edge = a + s[:, None] * ab
+    nearest = edge[np.argmin(np.linalg.norm(edge - towards, axis=1))]
+    inward = polygon.mean(axis=0) - nearest
+    depth = np.linalg.norm(inward)
+    return nearest + inward / depth * min(0.5, 0.5 * depth) if depth > 1e-9 else nearest
 
 
 def translated(a: Obstacle, b: Obstacle) -> bool:
@@ -115,6 +160,8 @@ class SceneView:
         self._last_status = 0.0
         self._last_follow = 0.0
         self._initial_centre = np.zeros(2)
+        self._grips: dict[str, np.ndarray] = {}
+        """Per obstacle, its gizmo's offset from the obstacle's centre."""
         self._followed: np.ndarray | None = None
         self._trails: list[deque] = []
         self._team_handles: list = []
@@ -144,47 +191,79 @@ class SceneView:
         gui, loop = self.server.gui, self.loop
         snap = loop.snapshot
         with gui.add_folder("Run"):
-            self.play = gui.add_button("Pause" if snap.running else "Play")
-            step = gui.add_button("Single step")
-            reset = gui.add_button("Reset")
+            self.play = gui.add_button("Pause" if snap.running else "Play", hint="space")
+            step = gui.add_button("Single step", hint="S")
+            reset = gui.add_button("Reset", hint="R: back to t = 0, keeping the weights and obstacles")
             self.speed = gui.add_slider(
                 "Speed (x real time)", min=0.25, max=20.0, step=0.25, initial_value=min(max(snap.speed, 0.25), 20.0)
             )
-            names = sorted(p.stem for p in self.settings.scenarios_dir.glob("*.toml"))
-            self.scenario = gui.add_dropdown("Scenario", names, initial_value=names[0] if names else None)
-            self._load_button = load = gui.add_button("Load scenario")
+            self._scenario_names = scenario_names(self.settings.scenarios_dir)
+            names = list(self._scenario_names) or ["-"]
+            self.scenario = gui.add_dropdown("Scenario", names, initial_value=names[0])
+            self._load_button = load = gui.add_button("Load scenario", hint="starts paused at 1x")
         with gui.add_folder("Weights"):
-            self.weights = {
-                name: gui.add_slider(
-                    name, min=lo, max=hi, step=0.01, initial_value=float(np.clip(getattr(snap.weights, name), lo, hi))
+            gui.add_markdown(
+                "Each from 0.001 to 1000, as in the API and scenario files: type a value, or slide its log10."
+            )
+            self.weight_boxes, self.weight_sliders = {}, {}
+            for name, (lo, hi) in WEIGHT_RANGES.items():
+                value = float(getattr(snap.weights, name))
+                hint = WEIGHT_HINTS[name]
+                # No min/max on the box: the page would clamp silently; server.rules refuses and says why.
+                self.weight_boxes[name] = gui.add_number(name, value, step=0.001, hint=hint)
+                self.weight_sliders[name] = gui.add_slider(
+                    f"log10 {name}", min=math.log10(lo), max=math.log10(hi), step=0.01, initial_value=log_of(value)
                 )
-                for name, (lo, hi) in SLIDER_RANGES.items()
-            }
         with gui.add_folder("Obstacles"):
             add = gui.add_button("Add a box ahead of the team")
             self.obstacle_choice = gui.add_dropdown("Obstacle", ["-"], initial_value="-")
             remove = gui.add_button("Remove it")
-        self.follow = gui.add_checkbox("Camera follows the team", initial_value=True)
+        with gui.add_folder("View"):
+            self.follow = gui.add_checkbox("Camera follows the team", initial_value=True, hint="moves, never turns")
+            views = {
+                "top": gui.add_button("Top-down", hint="T"),
+                "team": gui.add_button("Fit team", hint="F"),
+                "scene": gui.add_button("Fit scene", hint="G"),
+            }
+            gui.add_markdown(LEGEND)
         self.status = gui.add_markdown("")
-        with gui.add_folder("Plots"):
-            self.plot_u1 = gui.add_uplot(*self._empty_series("u1 (N m)"), title="Torque u1", aspect=1.6)
-            self.plot_u2 = gui.add_uplot(*self._empty_series("u2 (N m)"), title="Torque u2", aspect=1.6)
-            self.plot_err = gui.add_uplot(*self._empty_series("error (m)"), title="Errors", aspect=1.6)
-            self.plot_sdp = gui.add_uplot(*self._empty_series("ms"), title="SDP time (slowest robot)", aspect=1.6)
+        # The plots in a panel of their own, wide enough to read (its width is the user's to change).
+        self.plot_panel = gui.add_panel()
+        with self.plot_panel.add_tab("Plots"):
+            self.plot_u1 = self._add_plot("Torque u1", "u1 (N m)")
+            self.plot_u2 = self._add_plot("Torque u2", "u2 (N m)")
+            self.plot_err = self._add_plot("Errors", "error (m)")
+            self.plot_sdp = self._add_plot("SDP time (slowest robot)", "ms")
+        self.plot_panel.dock_left()
+        self.plot_panel.set_width(PLOT_PANEL_WIDTH)
+        self._plot_robots = -1
 
         # Every value from the browser goes through server.rules, as the HTTP API's do: a
         # refused one is put back (the controls follow the snapshot) and the reason shown.
-        @self.play.on_click
-        def _(_: object) -> None:
+        def play_pause(_: object) -> None:
             self._submit(lambda: loop.set_running(not loop.running))
 
-        @step.on_click
-        def _(_: object) -> None:
+        def single_step(_: object) -> None:
             self._submit(loop.step_once)
 
-        @reset.on_click
-        def _(_: object) -> None:
+        def reset_run(_: object) -> None:
             self._submit(loop.reset)
+
+        self.play.on_click(play_pause)
+        step.on_click(single_step)
+        reset.on_click(reset_run)
+        for key, button in views.items():
+            button.on_click(lambda _, key=key: self.set_view(key))
+        # Keys (viser's command palette; the page at / has the same keys while it has focus).
+        for label, hotkey, fn in (
+            ("Play / pause", "space", play_pause),
+            ("Single step", "S", single_step),
+            ("Reset", "R", reset_run),
+            ("Top-down view", "T", lambda _: self.set_view("top")),
+            ("Fit the team", "F", lambda _: self.set_view("team")),
+            ("Fit the scene", "G", lambda _: self.set_view("scene")),
+        ):
+            gui.add_command(label, hotkey=hotkey).on_trigger(fn)
 
         @self.speed.on_update
         def _(_: object) -> None:
@@ -206,20 +285,10 @@ class SceneView:
                 return
             self._submit(lambda: loop.load_scenario(scenario))
 
-        for name, slider in self.weights.items():
-
-            def changed(_: object, name: str = name, slider: viser.GuiSliderHandle = slider) -> None:
-                value = slider.value
-                if getattr(loop.snapshot.weights, name) == value:
-                    return
-                try:
-                    check_weights(loop.snapshot.weights, **{name: value})
-                except RuleError as exc:
-                    self._refuse(str(exc))
-                    return
-                self._submit(lambda: loop.set_weights(check_weights(loop.sim.weights, **{name: value})))
-
-            slider.on_update(changed)
+        for name in WEIGHT_RANGES:
+            box, slider = self.weight_boxes[name], self.weight_sliders[name]
+            box.on_update(lambda _, name=name, box=box: self._set_weight(name, float(box.value)))
+            slider.on_update(lambda _, name=name, slider=slider: self._slid(name, float(slider.value)))
 
         @add.on_click
         def _(_: object) -> None:
@@ -233,6 +302,34 @@ class SceneView:
         def _(_: object) -> None:
             oid = self.obstacle_choice.value
             self._submit(lambda: loop.remove_obstacle(oid) if oid in loop.obstacles else None)
+
+    def _slid(self, name: str, log_value: float) -> None:
+        """A log10 slider moved: the weight it stands for, unless it sits at today's value."""
+        current = getattr(self.loop.snapshot.weights, name)
+        if abs(log_value - log_of(current)) > 0.005 + 1e-9:
+            self._set_weight(name, float(f"{10.0**log_value:.3g}"))
+
+    def _set_weight(self, name: str, value: float) -> None:
+        """A weight typed or slid: checked by server.rules; a refused one is put back at once,
+        and the reason shown."""
+        loop = self.loop
+        current = getattr(loop.snapshot.weights, name)
+        if value == current:
+            return
+        try:
+            check_weights(loop.snapshot.weights, **{name: value})
+        except RuleError as exc:
+            self._refuse(str(exc))
+            self._show_weights(loop.snapshot)
+            return
+        self._submit(lambda: loop.set_weights(check_weights(loop.sim.weights, **{name: value})))
+
+    def _show_weights(self, snap: Snapshot) -> None:
+        for name in WEIGHT_RANGES:
+            value = float(getattr(snap.weights, name))
+            self.weight_boxes[name].value = value
+            if abs(self.weight_sliders[name].value - log_of(value)) > 0.005 + 1e-9:
+                self.weight_sliders[name].value = log_of(value)
 
     def _refuse(self, message: str) -> None:
         """Show why a control's value was refused, for a while, at the top of the status."""
@@ -248,8 +345,16 @@ class SceneView:
 
         self.loop.submit(fn).add_done_callback(done)
 
-    def _empty_series(self, label: str) -> tuple[tuple[np.ndarray, ...], tuple[uplot.Series, ...]]:
-        return (np.zeros(2), np.zeros(2)), (uplot.Series(label="t (s)"), uplot.Series(label=label, stroke="gray"))
+    def _add_plot(self, title: str, unit: str) -> viser.GuiUplotHandle:
+        """A plot with seconds on x (not a clock), its unit on y; series are set per team."""
+        return self.server.gui.add_uplot(
+            (np.zeros(2), np.zeros(2)),
+            (uplot.Series(label="t (s)"), uplot.Series(label=unit, stroke="gray")),
+            title=title,
+            scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=True)},
+            axes=(uplot.Axis(label="t (s)"), uplot.Axis(label=unit)),
+            aspect=2.0,
+        )
 
     # -- scene ---------------------------------------------------------------------------
     def _rebuild_team(self, snap: Snapshot) -> None:
@@ -294,6 +399,11 @@ class SceneView:
         self._obstacle_nodes.clear()
         self._scenario_version = snap.scenario_version
         self._followed = None
+        self._plot_robots = -1
+        self._last_plot_version = -1  # the old run's plot lines go at once
+        shown = next((stem for stem, name in self._scenario_names.items() if name == snap.scenario_name), None)
+        if shown is not None:
+            self.scenario.value = shown  # the dropdown says what runs
         centre = snap.state[:, :2].mean(axis=0)
         self._aim_initial_camera(centre)
         # Reset and Load scenario: every open view goes to the new team.
@@ -328,6 +438,31 @@ class SceneView:
                         continue
         self._followed = centre
 
+    def set_view(self, kind: str) -> None:
+        """Camera presets for every open view: 'top' (top-down over the team), 'team' or
+        'scene' (the team, or it with the obstacles and references, fitted in view from the
+        direction the view has)."""
+        snap = self.loop.snapshot
+        points = snap.state[:, :2]
+        if kind == "scene":
+            shapes = [ob.finite_polygon(snap.t, 20.0) for ob in snap.obstacles.values()]
+            points = np.concatenate([points, snap.reference_path, snap.original_path, *shapes])
+        centre = np.r_[0.5 * (points.min(axis=0) + points.max(axis=0)), 0.0]
+        extent = 0.5 * float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) + 2.0
+        for client in self.server.get_clients().values():
+            camera = client.camera
+            try:
+                direction = np.asarray(camera.look_at) - np.asarray(camera.position)
+                distance = 1.1 * extent / math.tan(camera.fov / 2)
+            except AssertionError:  # this client has not reported its camera yet
+                continue
+            if kind == "top":
+                direction = np.array([0.0, 0.02, -1.0])
+            direction = direction / np.linalg.norm(direction)
+            with client.atomic():
+                camera.position = tuple(centre - distance * direction)  # moves look_at with it ...
+                camera.look_at = tuple(centre)  # ... which is then put back on the centre
+
     def _sync_obstacles(self, snap: Snapshot, t: float) -> None:
         scene = self.server.scene
         for oid in list(self._obstacle_nodes):
@@ -339,22 +474,22 @@ class SceneView:
                 # Moved only (a drag let go, an API move): the gizmo stays, under the cursor.
                 node = self._obstacle_nodes[oid] = (node[0], ob)
                 if oid not in self._dragging:
-                    centre = ob.centre(t)
-                    node[0].position = (float(centre[0]), float(centre[1]), 0.0)
+                    node[0].position = self._grip(oid, ob, t)
             if node is None or node[1] is not ob:
                 if node is not None:
                     node[0].remove()
                 poly = ob.finite_polygon(t)
-                centre = poly.mean(axis=0)
+                grip = grip_point(poly, snap.state[:, :2].mean(axis=0))
+                self._grips[oid] = grip - ob.centre(t)
                 control = scene.add_transform_controls(
                     f"/obstacles/{oid}",
-                    scale=1.6,
+                    scale=GIZMO_SCALE,
                     active_axes=(True, True, False),
                     disable_rotations=True,
-                    position=(float(centre[0]), float(centre[1]), 0.0),
+                    position=(float(grip[0]), float(grip[1]), 0.0),
                     depth_test=False,
                 )
-                verts, faces = extrude(poly - centre, 0.6)
+                verts, faces = extrude(poly - grip, 0.6)
                 scene.add_mesh_simple(f"/obstacles/{oid}/body", verts, faces, color=(90, 90, 100), opacity=0.8)
                 if np.any(ob.velocity):
                     tip = np.r_[8.0 * ob.velocity, 0.8]  # where it will be in 8 s
@@ -370,11 +505,15 @@ class SceneView:
                 self._attach_drag(oid, control)
             control, ob = self._obstacle_nodes[oid]
             if np.any(ob.velocity) and oid not in self._dragging:
-                centre = ob.centre(t)
-                control.position = (float(centre[0]), float(centre[1]), 0.0)
+                control.position = self._grip(oid, ob, t)
         ids = list(snap.obstacles) or ["-"]
         if tuple(self.obstacle_choice.options) != tuple(ids):
             self.obstacle_choice.options = ids
+
+    def _grip(self, oid: str, ob: Obstacle, t: float) -> tuple[float, float, float]:
+        """The gizmo's place: where it was put on the obstacle, moved as the obstacle moves."""
+        x, y = ob.centre(t) + self._grips.get(oid, np.zeros(2))
+        return (float(x), float(y), 0.0)
 
     def _attach_drag(self, oid: str, control: viser.TransformControlsHandle) -> None:
         @control.on_update
@@ -391,7 +530,8 @@ class SceneView:
 
             def apply() -> None:
                 if oid in loop.obstacles:
-                    loop.move_obstacle(oid, position - loop.obstacles[oid].centre(loop.sim.t))
+                    ob = loop.obstacles[oid]
+                    loop.move_obstacle(oid, position - np.asarray(self._grip(oid, ob, loop.sim.t))[:2])
 
             self._submit(apply)
         else:
@@ -407,60 +547,86 @@ class SceneView:
         return (1 - a) * snap.step_state[k] + a * snap.step_state[k + 1], t
 
     def _update_plots(self, snap: Snapshot) -> None:
+        """New data every step; the series (colours, legend) only when the team changes."""
         h = snap.history
-        if len(h["t"]) < 2:
-            return
         n = len(snap.state)
-        t = h["t"]
-        robot_series = [uplot.Series(label=f"robot {i + 1}", stroke=css_colour(i)) for i in range(n)]
-        limit = [
-            uplot.Series(label="limit", stroke="black", dash=[4, 4]),
-            uplot.Series(label="-limit", stroke="black", dash=[4, 4]),
-        ]
+        if n != self._plot_robots:
+            self._plot_robots = n
+            robots = [uplot.Series(label=f"robot {i + 1}", stroke=css_colour(i), width=2) for i in range(n)]
+            limit = [
+                uplot.Series(label="limit", stroke="black", dash=[4, 4]),
+                uplot.Series(label="-limit", stroke="black", dash=[4, 4]),
+            ]
+            self._plot_series = {
+                "u": (uplot.Series(label="t (s)"), *robots, *limit),
+                "err": (uplot.Series(label="t (s)"), *robots, uplot.Series(label="formation", stroke="black", width=2)),
+                "sdp": (uplot.Series(label="t (s)"), uplot.Series(label="SDP ms", stroke="purple", width=2)),
+            }
+        t = h["t"] if len(h["t"]) >= 2 else np.zeros(2)
+        empty = len(h["t"]) < 2  # a new run: the old one's lines go
         for j, handle in enumerate((self.plot_u1, self.plot_u2)):
-            handle.series = (uplot.Series(label="t (s)"), *robot_series, *limit)
-            handle.data = (
+            data = (
                 t,
-                *[h["u"][:, i, j] for i in range(n)],
+                *[np.zeros(2) if empty else h["u"][:, i, j] for i in range(n)],
                 np.full(len(t), snap.u_max[j]),
                 np.full(len(t), -snap.u_max[j]),
             )
-        self.plot_err.series = (
-            uplot.Series(label="t (s)"),
-            *robot_series,
-            uplot.Series(label="formation", stroke="black", width=2),
-        )
-        self.plot_err.data = (t, *[h["track"][:, i] for i in range(n)], h["formation"])
-        self.plot_sdp.series = (uplot.Series(label="t (s)"), uplot.Series(label="SDP ms", stroke="purple"))
-        self.plot_sdp.data = (t, h["sdp_ms"])
+            self._set_plot(handle, self._plot_series["u"], data)
+        errors = [np.zeros(2) if empty else h["track"][:, i] for i in range(n)]
+        self._set_plot(self.plot_err, self._plot_series["err"], (t, *errors, np.zeros(2) if empty else h["formation"]))
+        self._set_plot(self.plot_sdp, self._plot_series["sdp"], (t, np.zeros(2) if empty else h["sdp_ms"]))
+
+    @staticmethod
+    def _set_plot(handle: viser.GuiUplotHandle, series: tuple, data: tuple) -> None:
+        """Called inside the frame's atomic block: series and data reach the page together."""
+        if handle.series != series:
+            handle.series = series
+        handle.data = data
 
     def _status_text(self, snap: Snapshot, t_shown: float) -> str:
         rate = self.updates_per_second
         notice = [f"**Refused:** {self._notice}  "] if time.monotonic() < self._notice_until else []
-        lines = [
-            *notice,
-            f"**{snap.scenario_name}**  ",
-            f"t = {t_shown:.1f} s ({'running' if snap.running else 'paused'}, speed {snap.speed:g}x)  ",
-            (
-                f"real-time factor {snap.real_time_factor:.1f}x"
-                if np.isfinite(snap.real_time_factor)
-                else "not stepped yet"
-            )
-            + f", scene {rate or 0:.0f} updates/s  ",
-            f"replans {snap.replans}, failed attempts {snap.replan_failures}  ",
-        ]
+        lines = [*notice, f"**{snap.scenario_name}**  "]
         if snap.finished:
-            lines.insert(len(notice) + 1, "**scenario finished** (its duration); Play carries on  ")
+            lines.append("**scenario finished** (its duration); Play carries on  ")
+        lines.append(f"t = {t_shown:.1f} s, {'running' if snap.running else 'paused'}  ")
+        speed = f"speed asked {snap.speed:g}x"
+        if np.isfinite(snap.achieved_speed):
+            speed += f", achieved {snap.achieved_speed:.2g}x"
+            if snap.achieved_speed < 0.8 * snap.speed:
+                speed += " (**this machine cannot keep up**)"
+        lines.append(speed + "  ")
+        if np.isfinite(snap.real_time_factor):
+            lines.append(
+                f"real-time factor {snap.real_time_factor:.1f}x (simulated s per s of computing: "
+                "the fastest this machine could run it)  "
+            )
+        else:
+            lines.append("real-time factor: not stepped yet  ")
+        lines.append(f"scene {rate or 0:.0f} updates/s  ")
         if snap.collisions:
             c = snap.collisions[-1]
             lines.append(
                 f"**COLLISION** ({len(snap.collisions)}): robot {c['robot']} overlapped an obstacle at "
                 f"t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep  "
             )
-        if snap.safety_interventions:
-            lines.append(f"safety filter braked {snap.safety_interventions} robot-periods short of an obstacle  ")
-        falls = [(i + 1, r) for i, (f, r) in enumerate(zip(snap.fallback, snap.fallback_reasons, strict=False)) if f]
-        lines += [f"robot {i} on the fallback law: {r}  " for i, r in falls] or ["SDPs solved  "]
+        h = snap.history
+        if len(h["t"]):
+            formation, track = h["formation"][-1], h["track"][-1].max()
+            lines.append(f"errors now: formation {formation:.3f} m, tracking (worst robot) {track:.3f} m  ")
+        clear = ", ".join(
+            f"{i + 1}: {c:.2f}" if np.isfinite(c) else f"{i + 1}: -" for i, c in enumerate(snap.min_clearance)
+        )
+        lines.append(f"least clearance so far (m) {clear}  ")
+        lines.append(
+            f"replans {snap.replans}, failed attempts {snap.replan_failures}; "
+            f"safety filter braked {snap.safety_interventions} robot-periods  "
+        )
+        for i in range(len(snap.sdp_ms)):
+            fell = i < len(snap.fallback) and snap.fallback[i]
+            reason = snap.fallback_reasons[i] if i < len(snap.fallback_reasons) else ""
+            state = f"fallback law: {reason}" if fell else "SDP solved"
+            lines.append(f"robot {i + 1}: {state} ({snap.sdp_ms[i]:.0f} ms)  ")
         for e in snap.events[-3:]:
             lines.append(f"t = {e.t:.1f} s: {e.reason}: {e.status}, {e.action} ({1e3 * e.solve_time:.0f} ms)  ")
         if snap.error:
@@ -496,15 +662,11 @@ class SceneView:
                 self._plans_shown = snap.plans_made
                 self._plan.points = polyline(snap.plan_path, 0.05)
                 self._update_plots(snap)
+                self._show_weights(snap)  # the controls say what the simulation has
                 self.play.label = "Pause" if snap.running else "Play"
                 lo, hi = self.speed.min, self.speed.max
                 if abs(self.speed.value - snap.speed) > 1e-9 and lo <= snap.speed <= hi:
                     self.speed.value = snap.speed
-                for name, slider in self.weights.items():
-                    value = getattr(snap.weights, name)
-                    lo, hi = SLIDER_RANGES[name]
-                    if abs(slider.value - value) > 1e-9 and lo <= value <= hi:
-                        slider.value = value
             if time.monotonic() - self._last_status > 0.5:
                 self._last_status = time.monotonic()
                 self.status.content = self._status_text(snap, t_shown)

@@ -198,3 +198,32 @@ def test_server_stops_cleanly():
         s.bind(("127.0.0.1", viser_port))
     names = [t.name for t in threading.enumerate()]
     assert "simulation-loop" not in names and "scene" not in names
+
+
+def test_docs_work_offline(client):
+    """/docs once loaded Swagger UI from a CDN (blank offline): its assets are served here."""
+    html = client.get("/docs").text
+    scripts = re.findall(r'src="([^"]+\.js)"', html) + re.findall(r'href="([^"]+\.css)"', html)
+    assert scripts and all(s.startswith("/") and "//" not in s for s in scripts), scripts
+    for asset in scripts:
+        response = client.get(asset)
+        assert response.status_code == 200 and len(response.content) > 10_000, asset
+
+
+def test_view_presets_need_a_scene_and_a_known_name(client):
+    assert client.post("/api/view/top").status_code == 409  # this app serves no 3D scene
+    assert client.post("/api/view/sideways").status_code == 422
+
+
+def test_loading_a_scenario_starts_paused_at_1x(client):
+    client.put("/api/speed", json={"speed": 3.0})
+    client.post("/api/play")
+    s = client.post("/api/scenario", json={"name": "example2"}).json()
+    assert s["scenario"].startswith("Example 2") and not s["running"] and s["speed"] == 1.0
+
+
+def test_live_metrics_in_the_state(client):
+    for _ in range(3):
+        s = client.post("/api/step").json()
+    assert len(s["min_clearance"]) == 3 and all(c > 0.5 for c in s["min_clearance"])
+    assert s["achieved_speed"] is None  # paused: nothing achieved

@@ -1,11 +1,14 @@
 """The real thing in headless Debian chromium, driven by Playwright: the page loads without
-console errors, the scene shows the robots, the gamma slider moves the backend's weight,
+console errors, the scene shows the robots, the log10 gamma slider moves the backend's weight,
 and a real mouse drag of an obstacle's gizmo moves the obstacle and triggers a replan.
 A screenshot is saved in test-artifacts/."""
 
+import json
 import os
+import re
 import shutil
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -64,7 +67,7 @@ def project(camera, canvas: dict, point: np.ndarray) -> tuple[float, float]:
 def test_scene_slider_and_drag(live, browser):
     app, http, scene_url = live
     loop, scene = app.state.loop, app.state.scene
-    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    page = browser.new_page(viewport={"width": 1600, "height": 1000})
     problems = []
     page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
     page.on("pageerror", lambda e: problems.append(str(e)))
@@ -79,8 +82,8 @@ def test_scene_slider_and_drag(live, browser):
     client = wait_for(lambda: next(iter(scene.server.get_clients().values()), None), 30, "the scene's client")
     wait_for(lambda: client.camera.update_timestamp > 0, 10, "the client to report its camera")
     scene.follow.value = False
-    client.camera.position = (-50.0, -7.0, 14.0)
-    client.camera.look_at = (-50.0, 0.0, 0.0)
+    client.camera.position = (-47.0, -8.0, 15.0)  # the team and, later, the box between the panels
+    client.camera.look_at = (-47.0, 1.0, 0.0)
     time.sleep(2.0)
     canvas = page.locator("canvas").first.bounding_box()
 
@@ -107,7 +110,8 @@ def test_scene_slider_and_drag(live, browser):
         assert changed > 30, f"robot {i + 1} not drawn near ({x:.0f}, {y:.0f})"
 
     # A real drag of the gamma slider changes the backend's weight.
-    thumb = page.locator("[role=slider][aria-valuemax='5']")
+    thumb = page.locator("[role=slider][aria-valuenow='0.08']")  # log10 gamma, gamma = 1.2
+    thumb.scroll_into_view_if_needed()
     track = page.locator(".mantine-Slider-root").filter(has=thumb).bounding_box()
     box = thumb.bounding_box()
     page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
@@ -115,15 +119,18 @@ def test_scene_slider_and_drag(live, browser):
     page.mouse.move(track["x"] + 0.6 * track["width"], box["y"] + box["height"] / 2, steps=8)
     page.mouse.up()
     gamma = wait_for(lambda: (g := loop.snapshot.weights.gamma) != 1.2 and g, 10, "gamma to change")
-    assert 2.5 < gamma < 3.5
+    assert 3.0 < gamma < 5.0  # 10^0.6 = 4.0 at 60% of the log10 slider from -3 to 3
 
     # A real drag of an obstacle's gizmo: a box beside the path, pulled into it along -y.
     box = Obstacle.from_vertices(np.array([[-43.0, 4.0], [-41.5, 4.0], [-41.5, 5.5], [-43.0, 5.5]]))
     oid = loop.call(lambda: loop.add_obstacle(box))
     time.sleep(1.5)
-    centre = np.array([-42.25, 4.75, 0.0])
-    start = project(client.camera, canvas, centre + np.array([0.0, 1.0, 0.0]))  # on the y arrow's shaft
-    end = project(client.camera, canvas, centre + np.array([0.0, 1.0 - 4.75, 0.0]))
+    page.screenshot(path=str(ARTIFACTS / "browser-gizmo.png"))
+    # The gizmo sits on the box's corner nearest the team, half a metre in, not at its centre.
+    grip = np.r_[scene._obstacle_nodes[oid][0].position[:2], 0.0]
+    assert np.linalg.norm(grip[:2] - np.array([-42.65, 4.35])) < 0.1, grip
+    start = project(client.camera, canvas, grip + np.array([0.0, 1.8, 0.0]))  # on the y arrow's shaft
+    end = project(client.camera, canvas, grip + np.array([0.0, 1.8 - 4.75, 0.0]))
     page.mouse.move(*start)
     page.mouse.down()
     page.mouse.move(*end, steps=25)
@@ -151,6 +158,21 @@ def assert_team_in_view(loop, client, canvas: dict) -> None:
         assert inside, f"robot {i + 1} is off the view at ({x:.0f}, {y:.0f})"
 
 
+def settled(client, position=None, target=None, timeout: float = 10.0) -> None:
+    """Wait until the page's camera reports stop changing (and, if given, match a pose set):
+    each pose sent is echoed back late, and a read in between sees a stale mixture."""
+    last = None
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        now = np.r_[client.camera.position, client.camera.look_at]
+        matches = position is None or np.allclose(now, np.r_[position, target], atol=0.05)
+        if last is not None and np.allclose(now, last, atol=1e-3) and matches:
+            return
+        last = now
+        time.sleep(0.5)
+    raise AssertionError("the page's camera did not settle")
+
+
 def newest_client(scene, known: set):
     client = wait_for(
         lambda: next((c for cid, c in scene.server.get_clients().items() if cid not in known), None),
@@ -167,14 +189,17 @@ def test_follow_translates_and_a_late_page_sees_the_team(live, browser):
     app, _, scene_url = live
     loop, scene = app.state.loop, app.state.scene
     page = browser.new_page(viewport={"width": 1200, "height": 800})
+    known = set(scene.server.get_clients())  # a closed page's client may linger a while
     page.goto(scene_url + "/")
     page.wait_for_selector("canvas", timeout=30000)
-    client = newest_client(scene, set())
+    client = newest_client(scene, known)
     scene.follow.value = True
     team = loop.snapshot.state[:, :2].mean(axis=0)
-    client.camera.position = (float(team[0]), float(team[1]) - 3.0, 25.0)  # nearly top-down, set by hand
-    client.camera.look_at = (float(team[0]), float(team[1]), 0.0)
-    time.sleep(1.0)
+    position, target = np.array([team[0], team[1] - 3.0, 25.0]), np.r_[team, 0.0]  # nearly top-down, by hand
+    with client.atomic():
+        client.camera.position = tuple(position)
+        client.camera.look_at = tuple(target)
+    settled(client, position, target)
 
     def view():
         direction = np.asarray(client.camera.look_at) - np.asarray(client.camera.position)
@@ -186,6 +211,7 @@ def test_follow_translates_and_a_late_page_sees_the_team(live, browser):
     time.sleep(6.0)
     loop.call(lambda: loop.set_running(False))
     time.sleep(1.0)
+    settled(client)
     moved = loop.snapshot.state[:, :2].mean(axis=0) - team
     assert np.linalg.norm(moved) > 5.0, "the team should have driven on"
     new_position, new_direction = view()
@@ -207,3 +233,96 @@ def test_follow_translates_and_a_late_page_sees_the_team(live, browser):
     assert_team_in_view(loop, late_client, late.locator("canvas").first.bounding_box())
     late.screenshot(path=str(ARTIFACTS / "browser-late-open.png"))
     late.close()
+
+
+def test_controls_plots_and_views_say_what_is_true(live, browser):
+    """The issue's newcomer checks, on the DOM and on pixels: plots at least 480 x 240 px with
+    distinct robot colours and seconds on x; the dropdown shows the loaded scenario; a refused
+    weight goes back in its box with the reason; Reset and Load aim the view at the team; the
+    top-down key looks straight down; the run pauses at the scenario's end and says so."""
+    app, http, scene_url = live
+
+    def api(method: str, path: str, body: dict | None = None) -> int:
+        data = json.dumps(body or {}).encode()
+        request = urllib.request.Request(http + path, data, {"content-type": "application/json"}, method=method)
+        with urllib.request.urlopen(request, timeout=30) as response:
+            return response.status
+
+    loop, scene = app.state.loop, app.state.scene
+    page = browser.new_page(viewport={"width": 1600, "height": 1000})
+    known = set(scene.server.get_clients())
+    page.goto(scene_url + "/")
+    page.wait_for_selector("canvas", timeout=30000)
+    client = newest_client(scene, known)
+    for _ in range(4):
+        loop.call(loop.step_once)
+
+    # Plots: big enough, robots in distinct colours that are not grey, seconds on the x axis.
+    page.wait_for_function("document.querySelectorAll('.uplot').length >= 4", timeout=20000)
+    time.sleep(1.0)
+    for size in page.eval_on_selector_all(".uplot canvas", "cs => cs.map(c => c.getBoundingClientRect().toJSON())"):
+        assert size["width"] >= 480 and size["height"] >= 240, size
+    markers = page.eval_on_selector_all(
+        ".uplot .u-legend .u-series .u-marker", "ms => ms.map(m => getComputedStyle(m).borderColor)"
+    )
+    robots = [m for m in markers if m not in ("rgb(0, 0, 0)", "rgba(0, 0, 0, 0)", "rgb(128, 0, 128)")]
+    assert len(set(robots[:3])) == 3, markers
+    for colour in robots[:3]:
+        r, g, b = (int(v) for v in re.findall(r"\d+", colour)[:3])
+        assert max(r, g, b) - min(r, g, b) > 40, f"{colour} is grey"
+    plot = page.locator(".uplot .u-over").first.bounding_box()
+    page.mouse.move(plot["x"] + 0.7 * plot["width"], plot["y"] + 0.5 * plot["height"])
+    time.sleep(0.3)
+    x_value = page.locator(".uplot .u-legend .u-series").first.locator(".u-value").inner_text()
+    assert re.fullmatch(r"\d+(\.\d+)?", x_value.strip()), f"x axis value {x_value!r} is not in seconds"
+
+    # A refused weight goes back in its box, and the status says why.
+    before = loop.snapshot.weights.gamma
+    shown = page.eval_on_selector_all("input", "is => is.map(i => i.value)")
+    index = next(n for n, v in enumerate(shown) if re.fullmatch(r"[\d.]+", v) and float(v) == before)
+    gamma = page.locator("input").nth(index)
+    gamma.scroll_into_view_if_needed()
+    gamma.fill("0")
+    gamma.press("Enter")
+    wait_for(lambda: gamma.input_value() == f"{before:g}", 10, f"gamma's box to go back to {before:g}")
+    assert loop.snapshot.weights.gamma == before
+    assert "gamma" in scene._notice
+    page.wait_for_function("document.body.innerText.includes('Refused')", timeout=5000)
+
+    # The top-down preset (key T in the page at /) looks straight down at the team.
+    assert api("POST", "/api/view/top") == 204
+    time.sleep(1.0)
+    direction = np.asarray(client.camera.look_at) - np.asarray(client.camera.position)
+    assert direction[2] / np.linalg.norm(direction) < -0.99
+    canvas = page.locator("canvas").first.bounding_box()
+    assert_team_in_view(loop, client, canvas)
+
+    # Far away, then Reset: the view comes back to the team.
+    client.camera.position = (200.0, 200.0, 30.0)
+    client.camera.look_at = (200.0, 210.0, 0.0)
+    time.sleep(0.5)
+    loop.call(loop.reset)
+    time.sleep(1.5)
+    assert_team_in_view(loop, client, canvas)
+
+    # Load a scenario: the dropdown shows it, the view is on its team.
+    short = "example2"
+    assert api("POST", "/api/scenario", {"name": short}) == 200
+    page.wait_for_function(f"[...document.querySelectorAll('input')].some(i => i.value === '{short}')", timeout=10000)
+    time.sleep(1.0)
+    assert_team_in_view(loop, client, canvas)
+    page.screenshot(path=str(ARTIFACTS / "browser-loaded.png"))
+
+    # The run pauses at the scenario's end and the status says so.
+    text = (
+        "name = 'short'\n[simulation]\nperiod = 0.5\nduration = 2.0\n[[robots]]\ninitial = [0, 0, 0, 0, 0]\n"
+        "[reference]\nkind = 'line'\nstart = [0.0, 0.0]\nspeed = 0.5\n"
+    )
+    assert api("POST", "/api/scenario", {"toml": text}) == 200
+    assert api("PUT", "/api/speed", {"speed": 4.0}) == 200
+    assert api("POST", "/api/play") == 200
+    wait_for(lambda: loop.snapshot.finished, 20, "the run to finish")
+    assert not loop.snapshot.running and loop.snapshot.t == 2.0
+    page.wait_for_function("document.body.innerText.includes('scenario finished')", timeout=10000)
+    page.screenshot(path=str(ARTIFACTS / "browser-finished.png"))
+    page.close()

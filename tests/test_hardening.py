@@ -176,7 +176,8 @@ def test_the_gui_obeys_the_api_rules():
         assert wait_for(lambda: "no scenario '../../../../tmp/evil'" in scene._notice)  # callbacks run on viser's pool
         assert loop.snapshot.scenario_name == name
         assert "/tmp" not in scene._notice.split("known:")[1]
-        send(scene.weights["r"], 1e300)
+        send(scene.weight_boxes["r"], 1e300)
+        send(scene.weight_sliders["gamma"], float("nan"))
         send(scene.speed, 0.0)  # once a ZeroDivisionError that ended the loop
         send(scene.speed, -3.0)
         send(scene.speed, float("nan"))
