@@ -405,7 +405,7 @@ def test_a_drag_moves_the_obstacle_once_when_let_go():
         before, events = loop.obstacles[oid], len(loop.snapshot.events)
         assert wait_for(lambda: oid in scene._obstacle_nodes)  # the scene has drawn it
         control = scene._obstacle_nodes[oid][0]
-        start = before.centre(0.0)
+        start = np.asarray(control.position[:2], float)  # the gizmo, on the part nearest the team
         scene._dragged(oid, "start", start)
         for k in range(20):
             scene._dragged(oid, "update", start + np.array([0.0, -0.3 * k]))
@@ -413,7 +413,7 @@ def test_a_drag_moves_the_obstacle_once_when_let_go():
         assert loop.obstacles[oid] is before and len(loop.snapshot.events) == events
         scene._dragged(oid, "end", start + np.array([0.0, -6.0]))
         assert wait_for(lambda: loop.obstacles[oid] is not before)
-        assert loop.obstacles[oid].centre(0.0) == pytest.approx(start + np.array([0.0, -6.0]))
+        assert loop.obstacles[oid].centre(0.0) == pytest.approx(before.centre(0.0) + np.array([0.0, -6.0]))
         assert len(loop.snapshot.events) <= events + 1  # one change, at most one attempt
         assert wait_for(lambda: scene._obstacle_nodes[oid][1] is loop.obstacles[oid])
         assert scene._obstacle_nodes[oid][0] is control  # the same gizmo, moved
