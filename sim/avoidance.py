@@ -1,4 +1,4 @@
-"""When to regenerate the reference, and what to do when it cannot be: SPEC 3 and Step 4.
+"""When to regenerate the reference, and what to do when it cannot be: docs/method.md 3 and Step 4.
 
 Trigger (Problem 1, Step 4): at every sample, predict every robot's formation place along
 the reference being followed, and every obstacle's motion, over a look-ahead; when some

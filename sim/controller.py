@@ -1,4 +1,4 @@
-"""The distributed moving-horizon control law (32), SPEC sections 5 and 6 (Steps 2-5).
+"""The distributed moving-horizon control law (32), docs/method.md sections 5 and 6 (Steps 2-5).
 
 At every sample each robot i, knowing its own shifted error e~_i and its neighbours',
 solves its SDP (27) (`sdp.RobotSdp`) and applies u_i = u_d + u_cei + u~_ei*(k|k). Here
@@ -9,7 +9,7 @@ All robots are solved at once on a thread pool: Clarabel releases the GIL while 
 solves, so on 2 cores two SDPs run truly in parallel.
 
 [gap] Fallback. When robot i's SDP is infeasible or fails (a gamma too small for the
-weights; a stopped reference, where v_d = 0 leaves the y-error uncontrollable, SPEC 2; a
+weights; a stopped reference, where v_d = 0 leaves the y-error uncontrollable, docs/method.md 2; a
 heading error so large that Omega(k) holds an A with no control over the position), it
 applies the nonlinear tracking law of `sim.tracking`, which drives it towards its place
 from any heading, saturated to the limits. The step is flagged, and `diagnose` names the

@@ -1,4 +1,4 @@
-"""Discrete LPV tracking-error model and its polytope, SPEC section 2, (4)-(6).
+"""Discrete LPV tracking-error model and its polytope, docs/method.md section 2, (4)-(6).
 
     e(k+1) = A(theta) e(k) + B2 u_e(k) + B1 w(k),   theta = [v_d, phi_d, e3]
 
@@ -16,7 +16,7 @@ the reference's (v_d, phi_d) at the coming samples and e3 in an interval that co
 the measured e3 and zero, widened by a margin. Rather than the 16-vertex box of the four
 entries, `polytope_vertices` encloses the two arcs they lie on by triangles, which is
 tighter and gives 3 vertices on a straight reference at constant speed, at most 12 on
-any reference (SPEC 2: each vertex costs solver time). theta_i(k) only matters at the
+any reference (docs/method.md 2: each vertex costs solver time). theta_i(k) only matters at the
 samples, so the reference's part of the look-ahead is a finite set of values.
 """
 

@@ -1,4 +1,4 @@
-"""Formation graph and objective, SPEC section 4, (15)-(18).
+"""Formation graph and objective, docs/method.md section 4, (15)-(18).
 
 Graph Psi = (tau, E0) with an edge l = (i, j) and a desired relative vector d_ij. The
 formation vector F = D eta + d has f_l = eta_i - eta_j + d_ij for every edge and
@@ -7,7 +7,7 @@ reference". Its equilibrium eta_c solves D eta_c = -d, so eta_j = eta_i + d_ij a
 edge: `places` gives these offsets c_i relative to the leader.
 
 Qf = blkdiag(q1 D^T D, q2 I) in the ordering (eta_1..eta_Na, sigma_1..sigma_Na) (18), and
-[reading] Q_i = lambda_max(Qf) I5 for every robot so that diag(Q_i) >= Qf (SPEC 4).
+[reading] Q_i = lambda_max(Qf) I5 for every robot so that diag(Q_i) >= Qf (docs/method.md 4).
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ class Formation:
         return out
 
     def q_scalar(self, q1: float, q2: float) -> float:
-        """q_i with Q_i = q_i I5 = lambda_max(Qf) I5 (SPEC 4 [reading])."""
+        """q_i with Q_i = q_i I5 = lambda_max(Qf) I5 (docs/method.md 4 [reading])."""
         return float(np.linalg.eigvalsh(self.qf(q1, q2)).max())
 
 
@@ -120,7 +120,7 @@ def hbar(formation: Formation, e_tilde: np.ndarray, q1: float, q2: float) -> np.
     """Hbar_i of (23) for every robot at the measured shifted errors e~ (Na, 5) -> (Na,).
 
     Hbar_i = (q1/2) sum_{j in N_i} |eta_i - eta_j|^2 + q2 |sigma_i|^2 + L_i, L_1 = q1 |eta_1|^2;
-    the factor 1/2 makes sum_i Hbar_i = |e~|^2_Qf (SPEC 5 [reading]).
+    the factor 1/2 makes sum_i Hbar_i = |e~|^2_Qf (docs/method.md 5 [reading]).
     """
     eta, sigma = e_tilde[:, :2], e_tilde[:, 2:]
     out = q2 * np.sum(sigma**2, axis=1)

@@ -1,4 +1,4 @@
-"""Obstacles as convex polygons, static or moving, SPEC section 3, (7)-(9).
+"""Obstacles as convex polygons, static or moving, docs/method.md section 3, (7)-(9).
 
 O(t) = {p : a_p . (p - v t) <= r_p, p = 1..R}: half-planes with unit normals a_p and
 offsets r_p at t = 0, translating at a constant velocity v. An obstacle may be unbounded

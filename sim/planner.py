@@ -1,4 +1,4 @@
-"""Trajectory regeneration by mixed-integer programming: Problem 3, SPEC section 3, (7)-(14).
+"""Trajectory regeneration by mixed-integer programming: Problem 3, docs/method.md section 3, (7)-(14).
 
 Given the team's reference state xi_start at t0 and the original reference's state xi_end
 at t0 + M T, find the leader's nominal torques u_d(0..M-1) minimising sum_k |u_d(k)|^2
@@ -13,14 +13,14 @@ subject to
 - (11d) |u_jd| <= u_j,max;
 - x(0) = xi_start and x(M) = xi_end: the detour rejoins the original schedule.
 
-[reading] The paper leaves open where the cos/sin of (11a) are evaluated, and SPEC 3
+[reading] The paper leaves open where the cos/sin of (11a) are evaluated, and docs/method.md 3
 records that a fixed heading cannot leave the line and that the plain fixed-point
 iteration is ill-posed. This is sequential convex programming (the iterative MILP of the
 paper's reference [15]): every iteration linearises the exact map in all states and
 inputs about the rollout of the previous inputs, within a trust region, starting from a
 rollout that tracks the original reference (`first_guess`). The first iteration chooses
 the binaries (which face keeps each point out) as a MILP on HiGHS with the L1 effort
-sum |u| (HiGHS solves MILPs, not MIQPs; SCIP's MIQP took seconds in SPEC's measurements,
+sum |u| (HiGHS solves MILPs, not MIQPs; SCIP's MIQP took seconds in early measurements,
 and `formation-sim bench` compares the two on our MILP); later iterations keep those
 faces, which makes each a convex QP with the paper's quadratic effort, solved by
 Clarabel, until the rollout is feasible to TOLERANCE or stops moving. The end state and

@@ -2,7 +2,7 @@
 
 A reference gives the state, the rates [v_d', omega_d'] and their derivatives
 [v_d'', omega_d''] at any times; the nominal feedforward torque is
-u_d = [v_d' / beta1, omega_d' / beta2] (SPEC 2). The team follows one reference (the
+u_d = [v_d' / beta1, omega_d' / beta2] (docs/method.md 2). The team follows one reference (the
 leader's); each robot's own desired state is its formation place, `place_states`, computed
 from the reference's state and derivatives at the same instant (never by differences
 across time, which straddle the junctions of a regenerated reference). Any object with
@@ -213,7 +213,7 @@ def place_states(
 
     places: c_i relative to the leader, (Na, 2); t: (...,). Returns (..., Na, 5) and
     (..., Na, 2). World-frame offsets (the paper's case) translate the reference:
-    e_ic = [c_i, 0, 0, 0], u_cei = 0 (SPEC 4).
+    e_ic = [c_i, 0, 0, 0], u_cei = 0 (docs/method.md 4).
 
     [gap] Offsets turning with the heading give places q_i = p + R(phi) c_i. Their path
     derivatives follow from the reference at the same instant, with a = R(phi) c_i,

@@ -1,4 +1,4 @@
-"""Wheeled robot with torque inputs, SPEC section 1, equations (1)-(3).
+"""Wheeled robot with torque inputs, docs/method.md section 1, equations (1)-(3).
 
 State xi = [x, y, phi, v, omega], input u = [u1, u2] (N m):
 

@@ -1,4 +1,4 @@
-"""Distributed moving-horizon H-infinity control: each robot's SDP, SPEC section 5.
+"""Distributed moving-horizon H-infinity control: each robot's SDP, docs/method.md section 5.
 
 Problem 4 for robot i at sample k is solved by Lemma 1 as the SDP
 
@@ -17,7 +17,7 @@ w* = g^-2 (r I - g^-2 B1^T P B1)^-1 B1^T P (A e + B2 u).
 Each problem is built once per vertex count with cvxpy Parameters (DPP) and re-solved
 with Clarabel; weights are Parameters too, so retuning needs no rebuild.
 
-Numerics (SPEC 2): as the error vanishes alpha2 and Z go to zero and the SDP degenerates.
+Numerics (docs/method.md 2): as the error vanishes alpha2 and Z go to zero and the SDP degenerates.
 The SDP is homogeneous in the error: replacing e by e/s and the bounds by lo/s, hi/s
 scales an optimal (u, alpha, Z, Y) to (u/s, alpha/s^2, Z/s^2, Y/s^2) and leaves P and K
 unchanged. So every solve is done at unit error scale, s = |A e| (or Hbar^1/2 when that

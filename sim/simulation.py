@@ -1,4 +1,4 @@
-"""The closed loop, SPEC section 6: robots, reference, obstacles and weights, stepped by T.
+"""The closed loop, docs/method.md section 6: robots, reference, obstacles and weights, stepped by T.
 
 Each step (Steps 3 and 5 of the paper's algorithm): measure the states, take each robot's
 formation place along the current reference, solve the robots' SDPs (`TeamController`),

@@ -8,7 +8,7 @@ variation from its own seed (SeedSequence(spec.seed).spawn), so a run is a pure 
 (scenario, spec, n): `run_scenario` gives the concrete scenario, which `scenario_toml`
 writes out so that `formation-sim run` replays it alone; `run_outcome` runs it.
 
-The measured H-infinity ratio of a closed-loop run, after Theorem 1 (SPEC 5), is
+The measured H-infinity ratio of a closed-loop run, after Theorem 1 (docs/method.md 5), is
 sum_k |z(k)|^2 / (gamma^2 r sum_k |w(k)|^2 + J*(0)) with z = [Qf^1/2 e~; sqrt(q3) u~], the
 true parametric disturbance w_j = dbeta_j u_j / dbeta_j,max of each robot (the 5x2 B1
 reading, `error_model`) and J*(0) = sum_i (alpha1_i + alpha2_i) at k = 0. Theorem 1 bounds

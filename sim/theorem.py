@@ -1,4 +1,4 @@
-"""Theorem 1 checked in simulation, on the discrete LPV error model itself (SPEC 5).
+"""Theorem 1 checked in simulation, on the discrete LPV error model itself (docs/method.md 5).
 
 The plant here is the model the controller was designed for,
 

@@ -1,7 +1,7 @@
 """A nonlinear tracking law for the robot model (1): the controller's fallback, the planner's
 first guess, not the paper's method.
 
-[gap] SPEC 2 notes that the SDP (27) can be infeasible (a stopped reference, a heading
+[gap] docs/method.md 2 notes that the SDP (27) can be infeasible (a stopped reference, a heading
 error so large that Omega(k) holds an A with no control over the position, a gamma too
 small for the weights); the paper says nothing of what a robot does then. A robot must
 still be driven towards its place within its limits, so it falls back on the classical

@@ -1,6 +1,6 @@
 """An independent check of Lemma 1's LMIs (27a)-(27e), by eigenvalues with numpy only.
 
-Written from SPEC section 5 in the paper's original 17x17 form of (27d), not the smaller
+Written from docs/method.md section 5 in the paper's original 17x17 form of (27d), not the smaller
 equivalent the solver uses, so it checks that reformulation too.
 """
 

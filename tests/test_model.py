@@ -14,7 +14,7 @@ P = RobotParams()
 
 
 def test_paper_parameters():
-    # beta1 = 1 / (b m) = 1/6, beta2 = l / (b I) = 0.325 / 0.15 (SPEC 1).
+    # beta1 = 1 / (b m) = 1/6, beta2 = l / (b I) = 0.325 / 0.15 (docs/method.md 1).
     np.testing.assert_allclose(P.beta_nominal, [1 / 6, 0.325 / 0.15])
     np.testing.assert_allclose(P.dbeta_max, [1 / 60, 0.0325 / 0.15])
 
