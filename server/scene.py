@@ -156,6 +156,8 @@ class SceneView:
         self._obstacle_nodes: dict[str, tuple[viser.TransformControlsHandle, Obstacle]] = {}
         self._dragging: dict[str, float] = {}
         self._notice, self._notice_until = "", 0.0
+        self.refusals: deque[str] = deque(maxlen=50)
+        """The latest refusals, oldest first (callbacks run on viser's pool, in any order)."""
         self._last_plot_version = -1
         self._last_status = 0.0
         self._last_follow = 0.0
@@ -334,6 +336,7 @@ class SceneView:
     def _refuse(self, message: str) -> None:
         """Show why a control's value was refused, for a while, at the top of the status."""
         self._notice, self._notice_until = message, time.monotonic() + NOTICE_SECONDS
+        self.refusals.append(message)
         self._last_status = 0.0  # at the next frame
 
     def _submit(self, fn: Callable[[], object]) -> None:

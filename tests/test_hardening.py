@@ -173,19 +173,20 @@ def test_the_gui_obeys_the_api_rules():
         name = loop.snapshot.scenario_name
         send(scene.scenario, "../../../../tmp/evil")
         send(scene._load_button, None)
-        assert wait_for(lambda: "no scenario '../../../../tmp/evil'" in scene._notice)  # callbacks run on viser's pool
+        refused = lambda text: next((m for m in scene.refusals if text in m), None)  # noqa: E731
+        assert wait_for(lambda: refused("no scenario '../../../../tmp/evil'"))  # callbacks run on viser's pool
         assert loop.snapshot.scenario_name == name
-        assert "/tmp" not in scene._notice.split("known:")[1]
+        assert "/tmp" not in refused("no scenario").split("known:")[1]
         send(scene.weight_boxes["r"], 1e300)
         send(scene.weight_sliders["gamma"], float("nan"))
         send(scene.speed, 0.0)  # once a ZeroDivisionError that ended the loop
         send(scene.speed, -3.0)
         send(scene.speed, float("nan"))
-        assert wait_for(lambda: "speed must be" in scene._notice)
+        assert wait_for(lambda: sum("speed must be" in m for m in scene.refusals) == 3)
+        assert wait_for(lambda: refused("weight r must be"))
         time.sleep(0.3)  # anything wrongly applied would have reached the loop by now
         state = c.get("/api/state").json()
         assert state["weights"]["r"] == 1.0 and state["speed"] == 1.0
-        assert "speed must be" in scene._notice
         assert loop.alive
 
 
