@@ -21,6 +21,8 @@ from server.local import CHROMIUM, CHROMIUM_FLAGS, free_port, serving
 from server.settings import Settings
 from sim.obstacles import Obstacle
 
+pytestmark = pytest.mark.slow  # a real browser: tens of seconds
+
 ARTIFACTS = Path(os.environ.get("ARTIFACTS", Path(__file__).resolve().parent.parent / "test-artifacts"))
 
 if not shutil.which(CHROMIUM) and not os.environ.get("CI"):

@@ -57,6 +57,7 @@ def test_converges_with_parameters_off_by_the_full_bound(example1, corner):
     assert m["formation_error"] < 1e-2 and m["tracking_error"] < 1e-2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rotate", [False, True])
 def test_circle_reference(example1, rotate):
     sc = moved_to(example1, Circle((0.0, 0.0), 10.0, 1.0, -np.pi / 2), rotate)
@@ -85,6 +86,7 @@ def test_waypoint_reference(example1):
     assert max(err[-10:]) < 0.05
 
 
+@pytest.mark.slow
 def test_theorem_1_holds_on_the_lpv_model(example1):
     """Against the worst disturbance w = c w* (29): the summed inequality holds, and the
     per-step decrease of the proof fails only on the first moves, where the input bound

@@ -82,6 +82,7 @@ def test_a_command_the_loop_cannot_take_in_time_is_503_and_never_applied(client)
         loop.call(lambda: None, timeout=0.1)
 
 
+@pytest.mark.slow
 def test_sustained_writes_do_not_starve_stepping(client):
     """40 clients writing once advanced the simulation 0.5 s in 60 s at speed 2. The pace
     with writers flooding the queue is compared with the pace without, on this machine now."""
@@ -174,7 +175,8 @@ def test_the_gui_obeys_the_api_rules():
         send(scene.scenario, "../../../../tmp/evil")
         send(scene._load_button, None)
         refused = lambda text: next((m for m in scene.refusals if text in m), None)  # noqa: E731
-        assert wait_for(lambda: refused("no scenario '../../../../tmp/evil'"))  # callbacks run on viser's pool
+        # Callbacks run on viser's pool, in any order: look for each refusal among all of them.
+        assert wait_for(lambda: refused("no scenario '../../../../tmp/evil'"), 15), list(scene.refusals)
         assert loop.snapshot.scenario_name == name
         assert "/tmp" not in refused("no scenario").split("known:")[1]
         send(scene.weight_boxes["r"], 1e300)
@@ -182,8 +184,8 @@ def test_the_gui_obeys_the_api_rules():
         send(scene.speed, 0.0)  # once a ZeroDivisionError that ended the loop
         send(scene.speed, -3.0)
         send(scene.speed, float("nan"))
-        assert wait_for(lambda: sum("speed must be" in m for m in scene.refusals) == 3)
-        assert wait_for(lambda: refused("weight r must be"))
+        assert wait_for(lambda: sum("speed must be" in m for m in scene.refusals) == 3, 15), list(scene.refusals)
+        assert wait_for(lambda: refused("weight r must be"), 15), list(scene.refusals)
         time.sleep(0.3)  # anything wrongly applied would have reached the loop by now
         state = c.get("/api/state").json()
         assert state["weights"]["r"] == 1.0 and state["speed"] == 1.0
@@ -360,6 +362,7 @@ def test_state_answers_while_every_worker_thread_waits_on_a_busy_loop(client):
         th.join()
 
 
+@pytest.mark.slow
 def test_a_slow_plan_never_stalls_the_running_loop(monkeypatch):
     """The plan was solved on the loop's thread: the simulation and the scene stood still
     while it solved. Now, with planning made 2 s slow, the simulated time and the scene go

@@ -20,6 +20,7 @@ def assert_no_collision(scenario, obstacles, log):
         assert disc_outside(o, log["dense_state"][..., :2], log["dense_t"], scenario.radii)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["example1", "example2"])
 def test_paper_examples_avoid_and_rejoin(name, request):
     sc = request.getfixturevalue(name)
@@ -82,6 +83,7 @@ def test_planner_on_random_obstacles(example1):
     assert statuses.count("optimal") >= 10, statuses
 
 
+@pytest.mark.slow
 def test_two_obstacles_and_a_diagonal_crossing(example1):
     two = [
         Obstacle.from_vertices(np.array([[-1, 0.3], [1, 0.3], [1, 2], [-1, 2]], float)),
@@ -121,6 +123,7 @@ def test_obstacle_dropped_on_the_team(example1):
         assert sim.avoidance.events[-1].action == "new plan"
 
 
+@pytest.mark.slow
 def test_example2_as_in_figure_4_waits_on_its_line():
     """Plans held to the reference's heading (the paper's linearisation of (11a)) cannot
     swerve: the team slows and waits on its line for the box to pass, as in Figure 4, where
@@ -140,6 +143,7 @@ def test_example2_as_in_figure_4_waits_on_its_line():
     assert m["formation_error"] < 0.1 and m["tracking_error"] < 0.1
 
 
+@pytest.mark.slow
 def test_a_detour_no_longer_needed_is_dropped(example1):
     """After the obstacle was removed the team followed its detour to the end (t = 59.5 s).
     Now it rejoins the original reference as soon as it can, and says why."""

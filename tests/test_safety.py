@@ -57,6 +57,7 @@ def test_place_rates_are_one_sided_at_a_junction(example1):
         assert np.all(np.abs(rates[0] / example1.params.beta_nominal) <= 2.5 * example1.params.u_max_array)
 
 
+@pytest.mark.slow
 def test_turning_offsets_round_an_obstacle_on_a_circle():
     """scenarios/circle.toml with offsets that turn with the heading: once a robot inside
     the box (clearance -0.19 m), 179 fallbacks, formation error 10.6 m."""
@@ -88,6 +89,7 @@ def test_a_robot_facing_away_is_driven_to_its_place(example1):
     assert m["formation_error"] < 1e-3 and m["tracking_error"] < 1e-3
 
 
+@pytest.mark.slow
 def test_weights_the_sdp_cannot_meet_still_move_the_team(example1):
     """q1 = q2 = 20 at gamma = 1.2: no SDP solves; the team once sat still while its error
     grew. It tracks on the fallback, and the log says gamma is too small."""
@@ -99,6 +101,7 @@ def test_weights_the_sdp_cannot_meet_still_move_the_team(example1):
     assert m["formation_error"] < 0.05 and m["tracking_error"] < 0.05
 
 
+@pytest.mark.slow
 def test_a_run_is_the_same_under_load(example1):
     """The planner once stopped on wall-clock time: two runs of one file gave 42 and 25
     failed attempts. With a time limit that binds when the machine is busy, a quiet run
@@ -120,6 +123,7 @@ def test_a_run_is_the_same_under_load(example1):
         np.testing.assert_array_equal(quiet[key], busy[key], err_msg=key)
 
 
+@pytest.mark.slow
 def test_a_way_round_further_aside_than_three_metres_is_found(example1):
     """A 7 m wide box across the path: the nearest way round is 4.5 m aside, beyond the
     MILP's old fixed 3 m trust region; the team stopped short and waited for ever."""
@@ -133,6 +137,7 @@ def test_a_way_round_further_aside_than_three_metres_is_found(example1):
     assert m["formation_error"] < 0.02 and m["tracking_error"] < 0.02
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("moving", [False, True])
 def test_the_safety_filter_stops_a_robot_short_of_an_obstacle(example1, moving):
     """With replanning off, the reference leads robot 2 into Example 1's strip (or into a
@@ -154,6 +159,7 @@ def test_the_safety_filter_stops_a_robot_short_of_an_obstacle(example1, moving):
     assert first > 0 and not log["safety_intervention"][:first].any()  # nothing until it matters
 
 
+@pytest.mark.slow
 def test_a_collision_is_never_silent(tmp_path):
     """`formation-sim run` once printed a collision as an ordinary line and exited 0. Now it
     names the robot, the time and the depth, and exits 3 unless --allow-collision."""
@@ -204,6 +210,7 @@ def test_plans_keep_every_place_within_its_torque_limits(example1, t0):
         assert np.all(np.abs(accel / beta) <= u_max * 1.01), (t, accel / beta)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 2, 3, 4])
 def test_random_setups_are_safe_and_arrive(seed):
     """The property over random teams (3-4 robots here, any heading, world or turning

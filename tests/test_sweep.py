@@ -70,6 +70,7 @@ def test_spec_from_table_and_errors():
             parse_spec(table)
 
 
+@pytest.mark.slow
 def test_local_and_dask_give_the_same_rows(example1, spec, local_rows, tmp_path):
     from distributed import Client, LocalCluster
 
@@ -106,6 +107,7 @@ def counting(ran):
     return runner
 
 
+@pytest.mark.slow
 def test_resume_skips_finished_runs(example1, spec, local_rows, tmp_path):
     _, full = local_rows
     with pytest.raises(KeyboardInterrupt):
@@ -119,6 +121,7 @@ def test_resume_skips_finished_runs(example1, spec, local_rows, tmp_path):
     assert outcomes(rows) == outcomes(full)
 
 
+@pytest.mark.slow
 def test_a_failing_run_is_recorded(example1, tmp_path):
     spec = SweepSpec(runs=4, seed=2)
 
@@ -195,6 +198,7 @@ def test_scenario_file_round_trip(example1, example2):
             np.testing.assert_allclose(a.velocity, b.velocity)
 
 
+@pytest.mark.slow
 def test_resume_reruns_a_torn_last_row(example1, spec, local_rows, tmp_path):
     """A sweep killed while writing left half a line in results.jsonl, and --resume then
     crashed with a JSONDecodeError."""
