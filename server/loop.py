@@ -291,7 +291,7 @@ class SimulationLoop:
             return
         # Paused: check the way at once, so that a plan shows as soon as it is made.
         try:
-            self.sim.avoidance.update(self.sim.t, self.sim.obstacles)
+            self.sim.regenerate_now()
         except Exception as exc:  # the next step tries again; say why meanwhile
             self.error = f"replanning failed at t = {self.sim.t:.2f} s: {exc!r}"
             traceback.print_exc()
@@ -328,14 +328,14 @@ class SimulationLoop:
                 # this speed, queueing included), and a fifth more.
                 latency = time.monotonic() - asked
                 self._lead_periods = int(np.clip(np.ceil(1.2 * latency * self.speed / period), 1, MAX_LEAD))
-                sim.avoidance.adopt(t, need, plan)
+                sim.adopt(need, plan)
                 return True
         lead = self._lead_periods * period
-        need = sim.avoidance.need(t, sim.obstacles, lead)
+        need = sim.regeneration_due(lead)
         if need is None:
             return True
-        if sim.avoidance.must_brake_before(need, lead):
-            sim.avoidance.brake(t)
+        if sim.must_brake_before(need, lead):
+            sim.brake()
             return True
         self._planning = (need, self._planner.submit(solve_need, need), self._obstacle_version, time.monotonic())
         return True
@@ -380,11 +380,11 @@ class SimulationLoop:
         t = sim.t
         look = np.arange(-10.0, 30.0, 0.25)
         ref = sim.reference.state(t + look)[:, :2]
-        orig = sim.avoidance.base.state(t + look)[:, :2]
-        plan = sim.avoidance.plan
+        orig = sim.original_reference.state(t + look)[:, :2]
+        plan = sim.active_plan
         plan_path = plan.dense_states[:, :2] if plan is not None and plan.t_end > t else np.zeros((0, 2))
         last = sim.records[-1] if sim.records else None
-        events = tuple(sim.avoidance.events[-10:])
+        events = sim.events[-10:]
         h = self._history
         self._snapshot = Snapshot(
             version=next(self._versions),
@@ -406,7 +406,7 @@ class SimulationLoop:
             reference_path=ref,
             original_path=orig,
             plan_path=plan_path,
-            plans_made=len(sim.avoidance.plans),
+            plans_made=sim.plans_made,
             fallback=last.decision.fallback.copy() if last else np.zeros(self.scenario.n_robots, bool),
             statuses=tuple(r.status for r in last.decision.results) if last else (),
             fallback_reasons=last.decision.reasons if last else (),
@@ -417,8 +417,8 @@ class SimulationLoop:
             real_time_factor=t / self._wall_stepping if self._wall_stepping > 0 else float("nan"),
             achieved_speed=self._achieved_speed(),
             min_clearance=self._min_clearance.copy(),
-            replans=sum(e.action == "new plan" for e in sim.avoidance.events),
-            replan_failures=sum(e.status != "optimal" for e in sim.avoidance.events),
+            replans=sum(e.action == "new plan" for e in sim.events),
+            replan_failures=sum(e.status != "optimal" for e in sim.events),
             events=events,
             history={
                 "t": np.array(h["t"]),

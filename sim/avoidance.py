@@ -60,6 +60,40 @@ class AvoidanceSettings:
     """s between attempts while stopped (while still moving on a last plan: every sample)."""
 
 
+def plan_request(
+    settings: AvoidanceSettings,
+    params: RobotParams,
+    formation: Formation,
+    radii: np.ndarray,
+    period: float,
+    base: Reference,
+    t0: float,
+    start: np.ndarray,
+    steps: int,
+    obstacles: tuple[Obstacle, ...] | list[Obstacle],
+    live: bool = False,
+) -> PlanRequest:
+    """Problem 3 for this team from `start` at t0 over M = steps, ending on `base`: the one
+    place a PlanRequest is made (the closed loop's trigger, `sim.scenario.request_for`)."""
+    return PlanRequest(
+        t0=t0,
+        period=period,
+        steps=steps,
+        start=start,
+        base=base,
+        places=formation.places,
+        rotate=formation.rotate_with_heading,
+        radii=radii,
+        margin=settings.safety_margin,
+        obstacles=tuple(obstacles),
+        beta=params.beta_nominal,
+        u_max=params.u_max_array,
+        along_reference=settings.along_reference,
+        max_nodes=settings.max_nodes,
+        time_limit=settings.time_limit if live else None,
+    )
+
+
 @dataclass(frozen=True)
 class ReplanEvent:
     t: float
@@ -260,24 +294,10 @@ class Avoidance:
         if not s.along_reference:
             steps = self._steps_for_route(start, base, obstacles, t0, steps)
         requests = tuple(
-            PlanRequest(
-                t0=t0,
-                period=self.period,
-                steps=attempt_steps,
-                start=start,
-                base=base,
-                places=self.formation.places,
-                rotate=self.formation.rotate_with_heading,
-                radii=self.radii,
-                margin=s.safety_margin,
-                obstacles=tuple(obstacles),
-                beta=self.params.beta_nominal,
-                u_max=self.params.u_max_array,
-                along_reference=s.along_reference,
-                max_nodes=s.max_nodes,
-                time_limit=s.time_limit if self.live else None,
+            plan_request(
+                s, self.params, self.formation, self.radii, self.period, base, t0, start, n, obstacles, self.live
             )
-            for attempt_steps in dict.fromkeys((steps, min(s.max_steps, int(steps * 1.5))))
+            for n in dict.fromkeys((steps, min(s.max_steps, int(steps * 1.5))))
         )
         conflict_in = float(hits.min() - t) if len(hits) else np.inf
         return Need(t, reason, requests, delay, stopped, conflict_in)

@@ -44,7 +44,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import cvxpy as cp
 import numpy as np
@@ -55,9 +54,6 @@ from sim.reference import Reference, rotation, turning_places
 from sim.robot import rk4_integrate
 from sim.routes import Footprint, Route, find_routes
 from sim.tracking import tracking_torques
-
-if TYPE_CHECKING:  # scenario imports avoidance, which imports this module
-    from sim.scenario import Scenario
 
 PLAN_SUBSTEPS = 10
 """RK4 substeps per period of the nominal rollout (and of its dense check)."""
@@ -114,28 +110,6 @@ class PlanRequest:
     machine under any load (headless runs are deterministic)."""
     time_limit: float | None = None
     """s of wall clock, on top of the work limits; only for live runs (the server)."""
-
-
-def request_for(
-    scenario: Scenario, t0: float, steps: int, obstacles: tuple[Obstacle, ...] | None = None
-) -> PlanRequest:
-    """Problem 3 for a scenario's team, from its original reference's state at t0."""
-    return PlanRequest(
-        t0=t0,
-        period=scenario.period,
-        steps=steps,
-        start=scenario.reference.state(np.array([t0]))[0],
-        base=scenario.reference,
-        places=scenario.formation.places,
-        rotate=scenario.formation.rotate_with_heading,
-        radii=scenario.radii,
-        margin=scenario.planner.safety_margin,
-        obstacles=scenario.obstacles if obstacles is None else tuple(obstacles),
-        beta=scenario.params.beta_nominal,
-        u_max=scenario.params.u_max_array,
-        along_reference=scenario.planner.along_reference,
-        max_nodes=scenario.planner.max_nodes,
-    )
 
 
 @dataclass(frozen=True)

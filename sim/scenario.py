@@ -14,10 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from sim.avoidance import AvoidanceSettings
+from sim.avoidance import AvoidanceSettings, plan_request
 from sim.controller import ControllerSettings
 from sim.formation import Formation, FormationError
 from sim.obstacles import Obstacle, ObstacleError
+from sim.planner import PlanRequest
 from sim.reference import Circle, Reference, StraightLine, WaypointPath
 from sim.robot import RobotParams
 from sim.sdp import WEIGHT_RANGES, Weights
@@ -432,3 +433,21 @@ class _Parser:
             time_limit=self.number(tbl, "time_limit", "planner", d.time_limit, lo=0.0, hi=60.0, lo_open=True),
             retry_period=self.number(tbl, "retry_period", "planner", d.retry_period, lo=0.0, hi=1e3),
         )
+
+
+def request_for(
+    scenario: Scenario, t0: float, steps: int, obstacles: tuple[Obstacle, ...] | None = None
+) -> PlanRequest:
+    """Problem 3 for a scenario's team, from its original reference's state at t0."""
+    return plan_request(
+        scenario.planner,
+        scenario.params,
+        scenario.formation,
+        scenario.radii,
+        scenario.period,
+        scenario.reference,
+        t0,
+        scenario.reference.state(np.array([t0]))[0],
+        steps,
+        scenario.obstacles if obstacles is None else obstacles,
+    )

@@ -16,9 +16,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.avoidance import Avoidance
+from sim.avoidance import Avoidance, Need, ReplanEvent
 from sim.controller import ControlDecision, TeamController, shifted_error
 from sim.obstacles import Obstacle, clearance
+from sim.planner import Plan
 from sim.reference import Reference, place_states
 from sim.robot import Team, rk4_integrate
 from sim.safety import filter_inputs
@@ -55,7 +56,9 @@ class StepRecord:
 
 @dataclass
 class Simulation:
-    """Owns the team and steps it; the only mutable object of the engine."""
+    """Owns the team and steps it. What the server and the edge may use: `step`, `run`,
+    `set_weights`, `set_reference`, `set_obstacles`, the Step 4 calls below, the read-only
+    views and `view()`; the controller and avoidance inside are the engine's own."""
 
     scenario: Scenario
     max_records: int | None = None
@@ -178,3 +181,43 @@ class Simulation:
     def set_obstacles(self, obstacles: list[Obstacle]) -> None:
         self.obstacles = list(obstacles)
         self.avoidance.obstacles_changed()
+
+    # -- Step 4 for a caller that solves Problem 3 elsewhere (a live loop, on a worker) --------
+    def regeneration_due(self, lead: float) -> Need | None:
+        """Whether a regeneration is due now, posed from where the team will be `lead` s
+        ahead; solve it with `sim.avoidance.solve_need` (pure) and hand the answer to `adopt`."""
+        return self.avoidance.need(self.t, self.obstacles, lead)
+
+    def must_brake_before(self, need: Need, lead: float) -> bool:
+        """The conflict is nearer than a plan made meanwhile could help: `brake` now."""
+        return self.avoidance.must_brake_before(need, lead)
+
+    def brake(self) -> None:
+        self.avoidance.brake(self.t)
+
+    def adopt(self, need: Need, plan: Plan) -> None:
+        """The answer to `need`, now (at or after its t0)."""
+        self.avoidance.adopt(self.t, need, plan)
+
+    def regenerate_now(self) -> None:
+        """Step 4 at once, on this thread (a paused live run that was just edited)."""
+        self.avoidance.update(self.t, self.obstacles)
+
+    # -- read-only views ------------------------------------------------------------------------
+    @property
+    def events(self) -> tuple[ReplanEvent, ...]:
+        return tuple(self.avoidance.events)
+
+    @property
+    def plans_made(self) -> int:
+        return len(self.avoidance.plans)
+
+    @property
+    def active_plan(self) -> Plan | None:
+        """The regenerated reference's plan while one is followed (or a stop), else None."""
+        return self.avoidance.plan
+
+    @property
+    def original_reference(self) -> Reference:
+        """The original reference, as late as the stops so far have made it."""
+        return self.avoidance.base

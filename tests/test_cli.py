@@ -22,7 +22,7 @@ def run_dir(tmp_path_factory) -> Path:
         [
             sys.executable,
             "-m",
-            "sim",
+            "formation_sim",
             "run",
             str(SCENARIOS / "example1.toml"),
             "--out",
@@ -134,7 +134,7 @@ def test_plots_written(run_dir):
 def test_plots_draw_a_moving_obstacle_where_it_is(example2):
     """Figures 1-2 once drew Example 2's box where it was at t = 0 (above the path), a false
     picture of a collision; now along its path and solidly at the closest approach."""
-    from sim.plots import obstacle_times
+    from formation_sim.plots import obstacle_times
 
     box, t = example2.obstacles[0], np.arange(0.0, 60.0, 0.5)
     frames = obstacle_times(box, t, 30.0)

@@ -266,7 +266,7 @@ def test_the_command_line_refuses_bad_values_before_working(args, match):
 
     root = Path(__file__).resolve().parent.parent
     start = time.monotonic()
-    proc = subprocess.run([sys.executable, "-m", "sim", *args], capture_output=True, text=True, cwd=root)
+    proc = subprocess.run([sys.executable, "-m", "formation_sim", *args], capture_output=True, text=True, cwd=root)
     assert proc.returncode == 2, proc.stderr
     assert match in proc.stderr and "Traceback" not in proc.stderr
     assert time.monotonic() - start < 30  # refused at once, not after simulating

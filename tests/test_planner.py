@@ -8,8 +8,9 @@ import pytest
 
 from sim.log import log_arrays
 from sim.obstacles import Obstacle
-from sim.planner import place_points, replan, request_for
+from sim.planner import place_points, replan
 from sim.robot import rk4_integrate
+from sim.scenario import request_for
 from sim.simulation import Simulation
 from tests.conftest import run
 from tests.geometry import disc_outside

@@ -173,7 +173,7 @@ def test_a_collision_is_never_silent(tmp_path):
     scenario.write_text(text)
 
     def cli(*extra):
-        cmd = [sys.executable, "-m", "sim", "run", str(scenario), "--out", str(tmp_path / "out"), "--duration", "56"]
+        cmd = [sys.executable, "-m", "formation_sim", "run", str(scenario), "--out", str(tmp_path / "out"), "--duration", "56"]
         return subprocess.run([*cmd, *extra], capture_output=True, text=True)
 
     proc = cli()
@@ -194,7 +194,8 @@ def test_plans_keep_every_place_within_its_torque_limits(example1, t0):
     leader turns. Round a 7 m wide box the planner bounded the leader's torques alone and
     asked robot 3's place for 2.3 times its limit. Checked independently: the places'
     speeds along the plan, differentiated, against beta u_max."""
-    from sim.planner import replan, request_for
+    from sim.planner import replan
+    from sim.scenario import request_for
 
     box = Obstacle.from_vertices(np.array([[-1.0, -4.0], [1.0, -4.0], [1.0, 3.0], [-1.0, 3.0]]))
     sc = turning(example1)
@@ -217,7 +218,7 @@ def test_random_setups_are_safe_and_arrive(seed):
     offsets, 1-2 random obstacles, some moving); `formation-sim bench` runs it over 50
     larger set-ups. No collision (checked independently, densely), no torque beyond a
     limit, every robot within 0.1 m of its place at the end when there is room there."""
-    from sim.random_setups import ARRIVAL, ROOM, random_setup
+    from formation_sim.random_setups import ARRIVAL, ROOM, random_setup
 
     sc = random_setup(seed, max_robots=4, max_obstacles=2)
     sim, _, log = run(sc)

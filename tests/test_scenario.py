@@ -107,7 +107,7 @@ def test_command_line_reports_bad_files_without_traceback(tmp_path: Path):
     bad.write_text(GOOD.replace("[0, 0, 0, 0, 0]", "[0, 0, 0]"))
     for path in (bad, tmp_path / "missing.toml"):
         proc = subprocess.run(
-            [sys.executable, "-m", "sim", "run", str(path), "--out", str(tmp_path / "o")],
+            [sys.executable, "-m", "formation_sim", "run", str(path), "--out", str(tmp_path / "o")],
             capture_output=True,
             text=True,
         )
@@ -117,7 +117,7 @@ def test_command_line_reports_bad_files_without_traceback(tmp_path: Path):
     assert (
         "expected 5 numbers, got 3"
         in subprocess.run(
-            [sys.executable, "-m", "sim", "run", str(bad), "--out", str(tmp_path / "o")], capture_output=True, text=True
+            [sys.executable, "-m", "formation_sim", "run", str(bad), "--out", str(tmp_path / "o")], capture_output=True, text=True
         ).stderr
     )
 

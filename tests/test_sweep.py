@@ -10,9 +10,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from formation_sim.sweep_runner import run_sweep
 from sim.scenario import ScenarioError
 from sim.sweep import SweepSpec, parse_spec, run_outcome
-from sim.sweep_runner import run_sweep
 from tests.conftest import SCENARIOS
 
 OUTCOMES = (
@@ -167,7 +167,7 @@ def test_a_run_replays_alone(local_rows, tmp_path):
         [
             sys.executable,
             "-m",
-            "sim",
+            "formation_sim",
             "run",
             str(out / row["scenario_file"]),
             "--out",
@@ -222,7 +222,7 @@ def test_sigterm_stops_a_sweep_and_its_workers(tmp_path):
 
     out = tmp_path / "sweep"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sim", "sweep", "scenarios/example1.toml", "--out", str(out), "--runs", "6",
+        [sys.executable, "-m", "formation_sim", "sweep", "scenarios/example1.toml", "--out", str(out), "--runs", "6",
          "--workers", "2", "--duration", "60"],
         cwd=SCENARIOS.parent, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.files import write_atomic
+from formation_sim.files import write_atomic
 from sim.scenario import Scenario, ScenarioError
 from sim.sdp import Weights
 from sim.sweep import WEIGHT_NAMES, SweepSpec, run_outcome, run_scenario, scenario_toml
@@ -58,7 +58,7 @@ COLUMNS = [
 def _local(jobs: list[tuple[str, int, int, float | None]], workers: int) -> Iterator[dict[str, Any]]:
     # Spawned workers: no threads or solver state inherited from this process.
     ctx = multiprocessing.get_context("spawn")
-    from sim.cli import quiet_solvers
+    from formation_sim.quiet import quiet_solvers
 
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=quiet_solvers)
     futures = []

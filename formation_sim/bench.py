@@ -12,7 +12,7 @@ Reports medians and p95s (machines are noisy; no timing is asserted anywhere):
   (targets: median <= 0.25 s, p95 <= 0.5 s, effort within 10%); SCIP against HiGHS;
 - sweeps: runs of Example 1 per minute on local worker processes against one process
   (target: close to linear in cores, at least 1.7x on 2);
-- the safety property over random set-ups (`sim.random_setups`, 50 seeds, 8 with
+- the safety property over random set-ups (`formation_sim.random_setups`, 50 seeds, 8 with
   --quick): pass rate, collisions, torques, arrivals.
 """
 
@@ -31,9 +31,9 @@ from sim.avoidance import Avoidance, Need, solve_need
 from sim.controller import ControllerSettings
 from sim.formation import Formation
 from sim.obstacles import Obstacle
-from sim.planner import replan, request_for
+from sim.planner import replan
 from sim.reference import StraightLine
-from sim.scenario import Scenario, load_scenario
+from sim.scenario import Scenario, load_scenario, request_for
 from sim.sdp import RobotSdp
 from sim.simulation import Simulation
 
@@ -162,7 +162,7 @@ def run_bench(quick: bool = False) -> Iterator[str]:
 
 def run_property_bench(quick: bool = False) -> Iterator[str]:
     """The closed loop's safety and liveness over random set-ups (not timed)."""
-    from sim.random_setups import check_setup
+    from formation_sim.random_setups import check_setup
 
     seeds = range(8 if quick else 50)
     yield f"Safety property over {len(seeds)} random set-ups (3-8 robots, any heading, 1-3 obstacles)"
@@ -254,8 +254,8 @@ def run_sweep_bench(quick: bool = False) -> Iterator[str]:
     import os
     import tempfile
 
+    from formation_sim.sweep_runner import run_sweep
     from sim.sweep import SweepSpec
-    from sim.sweep_runner import run_sweep
 
     ex1 = load_scenario(str(SCENARIOS / "example1.toml"))
     runs, duration = (4, 20.0) if quick else (8, 40.0)

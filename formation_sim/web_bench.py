@@ -11,10 +11,10 @@ from dataclasses import replace
 
 import numpy as np
 
+from formation_sim.bench import team_scenario
 from server.app import create_app
 from server.local import CHROMIUM, CHROMIUM_FLAGS, free_port, serving
 from server.settings import Settings
-from sim.bench import team_scenario
 from sim.obstacles import Obstacle
 from sim.scenario import Scenario
 
@@ -108,7 +108,7 @@ def run_soak(minutes: float = 10.0, max_records: int = 14400) -> Iterator[str]:
     """The server at full speed (100x) on the circle scenario, scene included, for
     `minutes`: its memory sampled every 30 s, and the growth as MB per minute (a fit over
     the samples after the first). Not part of the tests: it takes minutes."""
-    from sim.bench import SCENARIOS
+    from formation_sim.bench import SCENARIOS
     from sim.scenario import load_scenario
 
     scenario = replace(load_scenario(str(SCENARIOS / "circle.toml")), duration=1e5)  # never finishes

@@ -1,4 +1,4 @@
-"""The command line, `formation-sim` (also `python -m sim`): the engine's I/O edge.
+"""The command line, `formation-sim` (also `python -m formation_sim`): the engine's I/O edge.
 
 formation-sim run SCENARIO --out DIR [--certificates] [--plots] [--duration S]
 formation-sim theorem SCENARIO [--steps N] [--w-scale C] [--random-w] [--seed S]
@@ -9,40 +9,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
 
+from formation_sim.quiet import quiet_solvers
 from sim.scenario import ScenarioError
 
 EXIT_COLLISION = 3
 """`run`'s exit status when a robot touched an obstacle (2 is a scenario error)."""
-
-
-def quiet_solvers() -> None:
-    """cvxpy warns on every "almost solved" step (the status is logged per solve instead),
-    and HiGHS prints a banner on the first model a process makes: make that one here,
-    with the standard output closed for a moment."""
-    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-    try:
-        import highspy
-    except ImportError:  # pragma: no cover - installed with cvxpy's HiGHS support
-        return
-    sys.stdout.flush()
-    saved, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        highspy.Highs()
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
 
 
 class UsageError(Exception):
@@ -62,7 +41,7 @@ def writable_dir(path: str) -> Path:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from sim.files import save_npz_atomic, write_atomic
+    from formation_sim.files import save_npz_atomic, write_atomic
     from sim.log import certificate_arrays, log_arrays, summary
     from sim.scenario import load_scenario
     from sim.simulation import Simulation
@@ -82,7 +61,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             save_npz_atomic(out / "certificates.npz", certificate_arrays(sim))
             written.append(out / "certificates.npz")
         if args.plots:
-            from sim.plots import write_plots
+            from formation_sim.plots import write_plots
 
             written += write_plots(log, sim.obstacles, scenario.formation.edges, scenario.params.u_max_array, out)
     m = info["metrics"]
@@ -167,9 +146,9 @@ def _vary(items: list[str]) -> dict[str, object]:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    from formation_sim.sweep_runner import run_sweep, study_numbers
     from sim.scenario import load_scenario
     from sim.sweep import parse_spec
-    from sim.sweep_runner import run_sweep, study_numbers
 
     # SIGTERM ends a sweep as Ctrl-C does: its workers are stopped, what finished is kept.
     signal.signal(signal.SIGTERM, _interrupt)
@@ -239,17 +218,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.soak is not None:
-        from server.bench import run_soak
+        from formation_sim.web_bench import run_soak
 
         for line in run_soak(args.soak, args.soak_records):
             print(line, flush=True)
         return 0
-    from sim.bench import run_bench
+    from formation_sim.bench import run_bench
 
     for line in run_bench(quick=args.quick):
         print(line, flush=True)
     try:
-        from server.bench import run_web_bench
+        from formation_sim.web_bench import run_web_bench
     except ImportError as exc:  # the engine's figures stand on their own
         print(f"Web app: skipped ({exc})")
         return 0

@@ -1,0 +1,92 @@
+"""The layers: `sim/` (the pure engine) imports nothing above it, `server/` only the engine,
+`formation_sim/` (the edge) anything; and no module imports itself round a cycle (there
+were two: cli -> server/bench -> sim/bench -> sweep_runner -> cli, and avoidance ->
+planner -> scenario -> avoidance)."""
+
+import ast
+import subprocess
+import sys
+from graphlib import CycleError, TopologicalSorter
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("sim", "server", "formation_sim")
+MAY_IMPORT = {"sim": {"sim"}, "server": {"sim", "server"}, "formation_sim": set(PACKAGES)}
+
+
+def module_name(path: Path, root: Path) -> str:
+    parts = path.relative_to(root).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph(root: Path = ROOT) -> dict[str, set[str]]:
+    """Each project module -> the project modules it imports, anywhere in it (functions too)."""
+    modules = {module_name(p, root): p for pkg in PACKAGES for p in (root / pkg).glob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                found |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                found |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        graph[name] = {m for m in found if m in modules and m != name}
+    return graph
+
+
+def test_the_import_graph_has_no_cycle_and_no_upward_arrow():
+    graph = import_graph()
+    assert len(graph) > 30
+    try:
+        order = list(TopologicalSorter(graph).static_order())
+    except CycleError as exc:
+        pytest.fail(f"import cycle: {' -> '.join(exc.args[1])}")
+    assert set(order) == set(graph)
+    upward = [
+        f"{a} -> {b}" for a, deps in graph.items() for b in deps if b.split(".")[0] not in MAY_IMPORT[a.split(".")[0]]
+    ]
+    assert not upward, upward
+
+
+def test_the_cycle_check_can_fail(tmp_path):
+    """The check above on a tree with the old cycle in it."""
+    for pkg in PACKAGES:
+        (tmp_path / pkg).mkdir()
+    (tmp_path / "sim" / "avoidance.py").write_text("from sim.planner import replan\n")
+    (tmp_path / "sim" / "planner.py").write_text("def f():\n    from sim.scenario import Scenario\n")
+    (tmp_path / "sim" / "scenario.py").write_text("import sim.avoidance\n")
+    with pytest.raises(CycleError):
+        list(TopologicalSorter(import_graph(tmp_path)).static_order())
+
+
+BLOCKED = ("fastapi", "viser", "uvicorn", "matplotlib", "dask", "distributed", "server", "formation_sim")
+IMPORT_ALL_OF_SIM = f"""
+import importlib, pkgutil, sys
+BLOCKED = {BLOCKED!r}
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ImportError(f"the engine imported {{name}}")
+sys.meta_path.insert(0, Block())
+import sim
+for info in pkgutil.iter_modules(sim.__path__):
+    importlib.import_module(f"sim.{{info.name}}")
+loaded = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
+assert not loaded, loaded
+print(len([m for m in sys.modules if m.startswith("sim.")]))
+"""
+
+
+def test_the_engine_loads_without_the_web_plots_or_dask():
+    done = subprocess.run([sys.executable, "-c", IMPORT_ALL_OF_SIM], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert int(done.stdout) == len(list((ROOT / "sim").glob("*.py"))) - 1  # every module (bar __init__)
+
+
+def test_the_blocking_can_fail():
+    """The same check fails for a module that does import the web."""
+    code = IMPORT_ALL_OF_SIM.replace("import sim\n", "import sim\nimport server.app\n", 1)
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode != 0 and "the engine imported server" in done.stderr
