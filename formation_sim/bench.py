@@ -33,11 +33,11 @@ from sim.formation import Formation
 from sim.obstacles import Obstacle
 from sim.planner import replan
 from sim.reference import StraightLine
-from sim.scenario import Scenario, load_scenario, request_for
+from sim.scenario import BUNDLED_SCENARIOS, Scenario, load_scenario, request_for
 from sim.sdp import RobotSdp
 from sim.simulation import Simulation
 
-SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIOS = BUNDLED_SCENARIOS
 
 
 def team_scenario(n_robots: int, workers: int = 2, seed: int = 0) -> Scenario:

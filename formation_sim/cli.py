@@ -43,10 +43,10 @@ def writable_dir(path: str) -> Path:
 def cmd_run(args: argparse.Namespace) -> int:
     from formation_sim.files import save_npz_atomic, write_atomic
     from sim.log import certificate_arrays, log_arrays, summary
-    from sim.scenario import load_scenario
+    from sim.scenario import find_scenario, load_scenario
     from sim.simulation import Simulation
 
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(find_scenario(args.scenario))
     out = writable_dir(args.out)  # before the simulation, so that no result is lost
     start = time.perf_counter()
     with Simulation(scenario) as sim:
@@ -104,10 +104,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_theorem(args: argparse.Namespace) -> int:
-    from sim.scenario import load_scenario
+    from sim.scenario import find_scenario, load_scenario
     from sim.theorem import check_theorem, measured_gain
 
-    res = check_theorem(load_scenario(args.scenario), args.steps, args.w_scale, args.seed, random_w=args.random_w)
+    scenario = load_scenario(find_scenario(args.scenario))
+    res = check_theorem(scenario, args.steps, args.w_scale, args.seed, random_w=args.random_w)
     w_text = f"w uniform in +-{args.w_scale:g}" if args.random_w else f"w = {args.w_scale:g} w* (29)"
     print(f"{w_text}: sum|z|^2 = {res.z_energy:.4f}, gamma^2 r sum|w|^2 = {res.w_energy:.4f}, J*(0) = {res.j0:.4f}")
     print(
@@ -122,7 +123,7 @@ def cmd_theorem(args: argparse.Namespace) -> int:
             print(f"  k = {f.k}: by {100 * f.excess:.1f}% of J*(k): {f.reason}")
     else:
         print(f"per-step decrease holds at all {res.steps - 1} samples")
-    gain, bound = measured_gain(load_scenario(args.scenario), args.steps)
+    gain, bound = measured_gain(scenario, args.steps)
     print(f"measured L2 gain from w to z (from rest, worst of 4 signals) {gain:.3f}; gamma sqrt(r) = {bound:.3f}")
     return 0 if res.holds else 1
 
@@ -147,12 +148,12 @@ def _vary(items: list[str]) -> dict[str, object]:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from formation_sim.sweep_runner import run_sweep, study_numbers
-    from sim.scenario import load_scenario
+    from sim.scenario import find_scenario, load_scenario
     from sim.sweep import parse_spec
 
     # SIGTERM ends a sweep as Ctrl-C does: its workers are stopped, what finished is kept.
     signal.signal(signal.SIGTERM, _interrupt)
-    base = load_scenario(args.scenario)
+    base = load_scenario(find_scenario(args.scenario))
     overrides = _vary(args.vary)
     if args.runs is not None:
         overrides["runs"] = args.runs

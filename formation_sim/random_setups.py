@@ -9,17 +9,16 @@ the obstacles leave room there. The benchmark runs it over many seeds, the tests
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 
 from sim.formation import Formation
 from sim.obstacles import Obstacle
 from sim.reference import StraightLine
-from sim.scenario import Scenario, load_scenario
+from sim.scenario import BUNDLED_SCENARIOS, Scenario, load_scenario
 from sim.simulation import Simulation
 
-SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIOS = BUNDLED_SCENARIOS
 ARRIVAL = 0.1
 """m: how near its place each robot must be at the end."""
 START = -20.0

@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request, status
@@ -22,7 +21,7 @@ from server.loop import LoopBusyError, SimulationLoop
 from server.routes import ROUTERS
 from server.rules import RuleError
 from server.settings import Settings
-from sim.scenario import Scenario, load_scenario
+from sim.scenario import Scenario, find_scenario, load_scenario
 
 MAX_BODY = 1_000_000
 """Bytes a request body may have (a scenario's TOML text is far smaller)."""
@@ -88,7 +87,7 @@ class BodyLimit:
 def initial_scenario(settings: Settings) -> Scenario:
     """The scenario to start with: a name in the scenarios folder, or a path."""
     path = settings.scenarios_dir / f"{settings.scenario}.toml"
-    return load_scenario(str(path if path.exists() else Path(settings.scenario)))
+    return load_scenario(str(path) if path.exists() else find_scenario(settings.scenario))
 
 
 def create_app(settings: Settings | None = None, scenario: Scenario | None = None) -> FastAPI:

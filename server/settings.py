@@ -7,7 +7,11 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-REPO = Path(__file__).resolve().parent.parent
+from sim.scenario import BUNDLED_SCENARIOS
+
+STATIC = Path(__file__).resolve().parent / "static"
+"""The page, shipped with the package (`scenarios/` and `static/` at the top of a checkout
+are links to these)."""
 
 
 class Settings(BaseSettings):
@@ -21,8 +25,8 @@ class Settings(BaseSettings):
     """The 3D scene (viser)."""
     scenario: str = "example1"
     """A name in scenarios_dir or a path to a scenario file."""
-    scenarios_dir: Path = REPO / "scenarios"
-    static_dir: Path = REPO / "static"
+    scenarios_dir: Path = BUNDLED_SCENARIOS
+    static_dir: Path = STATIC
     speed: float = Field(1.0, gt=0, le=100)
     autoplay: bool = True
     max_records: int = Field(14400, ge=10)

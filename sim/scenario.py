@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,6 +23,9 @@ from sim.planner import PlanRequest
 from sim.reference import Circle, Reference, StraightLine, WaypointPath
 from sim.robot import RobotParams
 from sim.sdp import WEIGHT_RANGES, Weights
+
+BUNDLED_SCENARIOS = Path(__file__).resolve().parent / "scenarios"
+"""The scenarios shipped with the package: the paper's examples and a few more."""
 
 
 class ScenarioError(ValueError):
@@ -88,6 +92,17 @@ class Scenario:
     @property
     def n_robots(self) -> int:
         return len(self.initial_states)
+
+
+def find_scenario(name: str) -> str:
+    """A scenario file by path, or else by name among the bundled ones: "example1",
+    "example1.toml" and "scenarios/example1.toml" all find it from any directory (a
+    package installed from a wheel has no scenarios/ folder beside the user)."""
+    if Path(name).exists():
+        return name
+    stem = Path(name).name.removesuffix(".toml")
+    bundled = BUNDLED_SCENARIOS / f"{stem}.toml"
+    return str(bundled) if stem and bundled.exists() else name
 
 
 def load_scenario(path: str) -> Scenario:

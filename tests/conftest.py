@@ -1,12 +1,10 @@
-from pathlib import Path
-
 import pytest
 
 from sim.log import log_arrays, metrics
-from sim.scenario import Scenario, load_scenario
+from sim.scenario import BUNDLED_SCENARIOS, Scenario, load_scenario
 from sim.simulation import Simulation
 
-SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIOS = BUNDLED_SCENARIOS
 
 
 @pytest.fixture(scope="session")

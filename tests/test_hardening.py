@@ -172,6 +172,8 @@ def test_the_gui_obeys_the_api_rules():
             asyncio.run(scene.server.gui._handle_gui_updates("test-client", message))
 
         name = loop.snapshot.scenario_name
+        # The scene's first frame puts the loaded scenario in the dropdown: wait for it.
+        assert wait_for(lambda: scene._scenario_version == loop.snapshot.scenario_version, 15)
         send(scene.scenario, "../../../../tmp/evil")
         send(scene._load_button, None)
         refused = lambda text: next((m for m in scene.refusals if text in m), None)  # noqa: E731

@@ -173,7 +173,17 @@ def test_a_collision_is_never_silent(tmp_path):
     scenario.write_text(text)
 
     def cli(*extra):
-        cmd = [sys.executable, "-m", "formation_sim", "run", str(scenario), "--out", str(tmp_path / "out"), "--duration", "56"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "formation_sim",
+            "run",
+            str(scenario),
+            "--out",
+            str(tmp_path / "out"),
+            "--duration",
+            "56",
+        ]
         return subprocess.run([*cmd, *extra], capture_output=True, text=True)
 
     proc = cli()

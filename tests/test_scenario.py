@@ -117,7 +117,9 @@ def test_command_line_reports_bad_files_without_traceback(tmp_path: Path):
     assert (
         "expected 5 numbers, got 3"
         in subprocess.run(
-            [sys.executable, "-m", "formation_sim", "run", str(bad), "--out", str(tmp_path / "o")], capture_output=True, text=True
+            [sys.executable, "-m", "formation_sim", "run", str(bad), "--out", str(tmp_path / "o")],
+            capture_output=True,
+            text=True,
         ).stderr
     )
 
