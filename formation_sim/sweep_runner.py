@@ -25,7 +25,7 @@ import numpy as np
 
 from formation_sim.files import write_atomic
 from sim.scenario import Scenario, ScenarioError
-from sim.sdp import Weights
+from sim.sdp import WEIGHT_RANGES, Weights
 from sim.sweep import WEIGHT_NAMES, SweepSpec, run_outcome, run_scenario, scenario_toml
 
 COLUMNS = [
@@ -44,11 +44,7 @@ COLUMNS = [
     "safety_interventions",
     "hinf_ratio",
     "wall_time",
-    "q1",
-    "q2",
-    "q3",
-    "r",
-    "gamma",
+    *WEIGHT_RANGES,
     "param_error_max",
     "scenario_file",
     "error",

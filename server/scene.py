@@ -26,7 +26,7 @@ from server.rules import RuleError, check_speed, check_weights, scenario_file
 from server.settings import Settings
 from sim.obstacles import Obstacle
 from sim.scenario import ScenarioError, load_scenario
-from sim.sdp import WEIGHT_RANGES
+from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES
 
 COLOURS = np.array(
     [
@@ -51,13 +51,6 @@ NOTICE_SECONDS = 8.0
 PLOT_PANEL_WIDTH = 560
 """px of the plots' panel: plots of at least 480 x 240 px."""
 GIZMO_SCALE = 3.0
-WEIGHT_HINTS = {
-    "q1": "formation: how much the errors between neighbours' places count (q1 D^T D in Qf)",
-    "q2": "tracking: how much each robot's own heading and speed errors count",
-    "q3": "effort: what the torque corrections cost",
-    "r": "disturbance: the weight of the disturbance w in the cost (with gamma^2)",
-    "gamma": "attenuation level the SDP must guarantee: smaller is more robust, too small is infeasible",
-}
 LEGEND = """**In the scene:** robots in their colours with trails; small spheres: their formation
 places; rings: collision regions (radius + margin); black line: the reference followed;
 grey: the original reference; thick orange: the regenerated detour; grey blocks: obstacles
@@ -210,7 +203,7 @@ class SceneView:
             self.weight_boxes, self.weight_sliders = {}, {}
             for name, (lo, hi) in WEIGHT_RANGES.items():
                 value = float(getattr(snap.weights, name))
-                hint = WEIGHT_HINTS[name]
+                hint = WEIGHT_MEANINGS[name]
                 # No min/max on the box: the page would clamp silently; server.rules refuses and says why.
                 self.weight_boxes[name] = gui.add_number(name, value, step=0.001, hint=hint)
                 self.weight_sliders[name] = gui.add_slider(

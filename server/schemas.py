@@ -6,40 +6,37 @@ import math
 from typing import Annotated
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, create_model, field_validator, model_validator
 
 from server.rules import check_speed
 from sim.obstacles import Obstacle
-from sim.sdp import WEIGHT_RANGES, Weights
+from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES, Weights
 
 Number = Annotated[float, Field(strict=True)]
 """A JSON number: true, false or "1.5" are refused, not converted."""
 
 
-class WeightsModel(BaseModel):
-    q1: float
-    q2: float
-    q3: float
-    r: float
-    gamma: float
-
-    @staticmethod
-    def of(w: Weights) -> WeightsModel:
-        return WeightsModel(q1=w.q1, q2=w.q2, q3=w.q3, r=w.r, gamma=w.gamma)
+class _WeightsBase(BaseModel):
+    @classmethod
+    def of(cls, w: Weights) -> BaseModel:
+        return cls(**w.as_dict())
 
 
-class WeightsUpdate(BaseModel):
+WeightsModel = create_model(
+    "WeightsModel",
+    __base__=_WeightsBase,
+    **{name: (float, Field(description=WEIGHT_MEANINGS[name])) for name in WEIGHT_RANGES},
+)
+"""The weights, fields derived from `sim.sdp.WEIGHT_RANGES` (names never retyped)."""
+
+
+class _WeightsUpdateBase(BaseModel):
     """Any subset of the weights, each within its range (`sim.sdp.WEIGHT_RANGES`); the
     others keep their values."""
 
     model_config = ConfigDict(extra="forbid")
-    q1: Number | None = None
-    q2: Number | None = None
-    q3: Number | None = None
-    r: Number | None = None
-    gamma: Number | None = None
 
-    @field_validator("q1", "q2", "q3", "r", "gamma")
+    @field_validator("*")
     @classmethod
     def _check(cls, v: float | None, info: ValidationInfo) -> float | None:
         lo, hi = WEIGHT_RANGES[info.field_name]
@@ -49,6 +46,13 @@ class WeightsUpdate(BaseModel):
 
     def changes(self) -> dict[str, float]:
         return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
+WeightsUpdate = create_model(
+    "WeightsUpdate",
+    __base__=_WeightsUpdateBase,
+    **{name: (Number | None, Field(None, description=WEIGHT_MEANINGS[name])) for name in WEIGHT_RANGES},
+)
 
 
 Point = tuple[Number, Number]

@@ -405,7 +405,7 @@ class _Parser:
         return tuple(out)
 
     def weights(self, tbl: dict[str, Any]) -> Weights:
-        self.keys(tbl, "[weights]", {"q1", "q2", "q3", "r", "gamma"})
+        self.keys(tbl, "[weights]", set(WEIGHT_RANGES))
         d = Weights()
         vals = {k: self.number(tbl, k, "weights", getattr(d, k), lo=lo, hi=hi) for k, (lo, hi) in WEIGHT_RANGES.items()}
         return Weights(**vals)

@@ -63,7 +63,17 @@ WEIGHT_RANGES: dict[str, tuple[float, float]] = {
     "r": (1e-3, 1e3),
     "gamma": (1e-3, 1e3),
 }
-"""Each weight's valid range, wherever a weight comes from (scenario file, API, slider)."""
+"""Each weight's valid range, wherever a weight comes from (scenario file, API, slider).
+The one home of the weights: their names, ranges, meanings (below) and defaults
+(`Weights`); the API's models, the sliders, the scenario parser and the sweeps derive
+from these."""
+WEIGHT_MEANINGS: dict[str, str] = {
+    "q1": "formation: how much the errors between neighbours' places count (q1 D^T D in Qf)",
+    "q2": "tracking: how much each robot's own heading and speed errors count",
+    "q3": "effort: what the torque corrections cost",
+    "r": "disturbance: the weight of the disturbance w in the cost (with gamma^2)",
+    "gamma": "attenuation level the SDP must guarantee: smaller is more robust, too small is infeasible",
+}
 
 
 @dataclass(frozen=True)

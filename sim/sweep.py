@@ -30,9 +30,10 @@ from sim.formation import stack_eta_sigma
 from sim.log import metrics
 from sim.reference import Circle, StraightLine, WaypointPath
 from sim.scenario import Scenario, ScenarioError, parse_scenario
+from sim.sdp import WEIGHT_RANGES
 from sim.simulation import Simulation
 
-WEIGHT_NAMES = ("q1", "q2", "q3", "r", "gamma")
+WEIGHT_NAMES = tuple(WEIGHT_RANGES)
 
 
 @dataclass(frozen=True)
