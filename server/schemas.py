@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from typing import Annotated
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, create_model, field_validator, model_validator
 
 from server.rules import check_speed
@@ -83,13 +82,8 @@ class ObstacleCreate(BaseModel):
 
     def to_obstacle(self, now: float) -> Obstacle:
         """Raises sim.obstacles.ObstacleError for a polygon that is not convex or empty."""
-        v = np.asarray(self.velocity, float)
-        if self.vertices is not None:
-            ob = Obstacle.from_vertices(np.asarray(self.vertices, float), v)
-        else:
-            ob = Obstacle(np.asarray(self.normals, float), np.asarray(self.offsets, float), v)
         at = now if self.at_time is None else self.at_time
-        return ob.translated(-v * at)
+        return Obstacle.described(self.vertices, self.normals, self.offsets, self.velocity, at)
 
 
 class ObstacleMove(BaseModel):
@@ -123,9 +117,7 @@ class ObstaclePublic(BaseModel):
         poly = ob.finite_polygon(now)
         return ObstaclePublic(
             id=oid,
-            normals=[tuple(n) for n in ob.normals.tolist()],
-            offsets=ob.offsets.tolist(),
-            velocity=tuple(ob.velocity.tolist()),
+            **ob.as_dict(),
             vertices_now=[tuple(p) for p in poly.tolist()],
             centre_now=tuple(ob.centre(now).tolist()),
         )

@@ -246,9 +246,6 @@ def summary(sim: Simulation, wall_time: float) -> dict[str, Any]:
             "places": sc.formation.places.tolist(),
             "frame": "reference" if sc.formation.rotate_with_heading else "world",
         },
-        "obstacles": [
-            {"normals": o.normals.tolist(), "offsets": o.offsets.tolist(), "velocity": o.velocity.tolist()}
-            for o in sim.obstacles
-        ],
+        "obstacles": [o.as_dict() for o in sim.obstacles],
         "metrics": metrics(sim, wall_time),
     }

@@ -64,6 +64,31 @@ class Obstacle:
         offsets = np.sum(normals * pts, axis=1)
         return Obstacle(normals, offsets, np.zeros(2) if velocity is None else np.asarray(velocity, float))
 
+    @staticmethod
+    def described(
+        vertices: np.ndarray | None = None,
+        normals: np.ndarray | None = None,
+        offsets: np.ndarray | None = None,
+        velocity: np.ndarray | None = None,
+        at_time: float = 0.0,
+    ) -> Obstacle:
+        """An obstacle as people write it (a scenario file, the API): corners in order, or
+        half-planes, as they stand at `at_time` while moving at `velocity`; stored as at
+        t = 0. The one place that time shift is made."""
+        v = np.zeros(2) if velocity is None else np.asarray(velocity, float)
+        if vertices is not None:
+            ob = Obstacle.from_vertices(np.asarray(vertices, float), v)
+        elif normals is not None and offsets is not None:
+            ob = Obstacle(np.asarray(normals, float), np.asarray(offsets, float), v)
+        else:
+            raise ObstacleError("give vertices, or normals and offsets")
+        return ob.translated(-v * at_time)
+
+    def as_dict(self) -> dict[str, list]:
+        """The one serialisation (logs, scenario files written back, the API): the
+        half-planes at t = 0 and the velocity; `described(**as_dict())` gives it back."""
+        return {"normals": self.normals.tolist(), "offsets": self.offsets.tolist(), "velocity": self.velocity.tolist()}
+
     def offsets_at(self, t: float) -> np.ndarray:
         """r_p(t) = r_p + a_p . v t: the half-planes at time t on the unmoved normals."""
         return self.offsets + self.normals @ self.velocity * t

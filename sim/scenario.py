@@ -391,15 +391,14 @@ class _Parser:
                 if "vertices" in tbl:
                     if "normals" in tbl or "offsets" in tbl:
                         raise ScenarioError(f"{path}: give vertices or normals and offsets, not both")
-                    obs = Obstacle.from_vertices(self.matrix(tbl, "vertices", path, 2), velocity)
+                    obs = Obstacle.described(self.matrix(tbl, "vertices", path, 2), velocity=velocity, at_time=at_time)
                 else:
                     normals = self.matrix(tbl, "normals", path, 2)
                     offsets = self.vector(tbl, "offsets", path, len(normals))
-                    obs = Obstacle(normals, offsets, velocity)
+                    obs = Obstacle.described(normals=normals, offsets=offsets, velocity=velocity, at_time=at_time)
                 if len(obs.normals) > MAX_CORNERS:
                     raise ScenarioError(f"{path}: at most {MAX_CORNERS} corners or half-planes")
-                # The polygon as written holds at t = at_time; store it at t = 0.
-                out.append(obs.translated(-velocity * at_time))
+                out.append(obs)
             except ObstacleError as exc:
                 raise ScenarioError(f"{path}: {exc}") from None
         return tuple(out)

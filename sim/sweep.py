@@ -273,10 +273,7 @@ def scenario_toml(sc: Scenario) -> str:
             for i, (x, r) in enumerate(zip(sc.initial_states, sc.radii, strict=True))
         ],
         "reference": reference,
-        "obstacles": [
-            {"normals": o.normals.tolist(), "offsets": o.offsets.tolist(), "velocity": o.velocity.tolist()}
-            for o in sc.obstacles
-        ],
+        "obstacles": [o.as_dict() for o in sc.obstacles],
         "weights": {name: getattr(sc.weights, name) for name in WEIGHT_NAMES},
         "controller": {
             "lookahead": sc.controller.lookahead,

@@ -130,3 +130,16 @@ def test_where_an_obstacle_is_for_people(example1):
     np.testing.assert_allclose(strip.centre(0.0), [-0.25, 15.0], atol=1e-9)
     box = Obstacle.from_vertices(np.array([[2, 1], [4, 1], [4, 2], [2, 2]], float), velocity=np.array([1.0, 0]))
     np.testing.assert_allclose(box.centre(3.0), [6.0, 1.5])
+
+
+def test_an_obstacle_round_trips_through_its_one_serialisation():
+    """One serialisation and one time shift for obstacles, wherever they are written."""
+    from sim.obstacles import Obstacle
+
+    moving = Obstacle.described([[0, 0], [2, 0], [2, 1], [0, 1]], velocity=[0.5, -0.25], at_time=4.0)
+    np.testing.assert_allclose(moving.polygon(4.0).min(axis=0), [0.0, 0.0], atol=1e-12)  # as written, at 4 s
+    again = Obstacle.described(**moving.as_dict())
+    for t in (0.0, 4.0, 9.0):
+        np.testing.assert_allclose(again.offsets_at(t), moving.offsets_at(t))
+    with pytest.raises(ValueError, match="give vertices"):
+        Obstacle.described(normals=[[1.0, 0.0]])
