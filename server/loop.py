@@ -24,9 +24,10 @@ from typing import Any, TypeVar
 import numpy as np
 
 from server.rules import MAX_OBSTACLES, RuleError, check_speed
-from sim.avoidance import Need, ReplanEvent, solve_need
+from sim.avoidance import Action, Need, ReplanEvent, solve_need
 from sim.log import collisions, formation_error
 from sim.obstacles import Obstacle
+from sim.planner import OPTIMAL
 from sim.scenario import Scenario, ScenarioError, check_budget
 from sim.sdp import Weights
 from sim.simulation import Simulation, StepRecord
@@ -417,8 +418,8 @@ class SimulationLoop:
             real_time_factor=t / self._wall_stepping if self._wall_stepping > 0 else float("nan"),
             achieved_speed=self._achieved_speed(),
             min_clearance=self._min_clearance.copy(),
-            replans=sum(e.action == "new plan" for e in sim.events),
-            replan_failures=sum(e.status != "optimal" for e in sim.events),
+            replans=sum(e.action == Action.NEW_PLAN for e in sim.events),
+            replan_failures=sum(e.status != OPTIMAL for e in sim.events),
             events=events,
             history={
                 "t": np.array(h["t"]),

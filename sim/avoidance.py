@@ -20,12 +20,22 @@ the time it waited (`Delayed`), since the schedule it missed cannot be caught up
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
 from sim.formation import Formation
 from sim.obstacles import Obstacle, clearance
-from sim.planner import PLAN_SUBSTEPS, ROUTE_DETOUR, Plan, PlannedReference, PlanRequest, replan, rollout
+from sim.planner import (
+    PLAN_SUBSTEPS,
+    ROUTE_DETOUR,
+    STOPPING,
+    Plan,
+    PlannedReference,
+    PlanRequest,
+    replan,
+    rollout,
+)
 from sim.reference import Delayed, Reference, place_states
 from sim.robot import RobotParams
 from sim.routes import Footprint, find_routes
@@ -94,15 +104,23 @@ def plan_request(
     )
 
 
+class Action(StrEnum):
+    """What the team did about a regeneration (a str: logs and the API show the text)."""
+
+    NEW_PLAN = "new plan"
+    KEPT_LAST_PLAN = "kept last plan"
+    """The attempt failed but the conflict is further ahead than the team needs to stop."""
+    STOPPING = "stopping"
+    STILL_STOPPED = "still stopped"
+
+
 @dataclass(frozen=True)
 class ReplanEvent:
     t: float
     reason: str
     status: str
-    """The planner's status ('optimal' or what failed)."""
-    action: str
-    """'new plan', 'kept last plan' (clear for long enough to try again), 'stopping', or
-    'still stopped'."""
+    """The planner's status (OPTIMAL or what failed)."""
+    action: Action
     solve_time: float
     iterations: int
     n_binaries: int
@@ -153,7 +171,7 @@ def stopping_plan(start: np.ndarray, params: RobotParams, period: float, t0: flo
     states, dense = rollout(start, inputs_arr, beta, period)
     dense_t = t0 + period / PLAN_SUBSTEPS * np.arange(len(dense))
     return Plan(
-        status="stopping",
+        status=STOPPING,
         t0=t0,
         period=period,
         inputs=inputs_arr,
@@ -270,12 +288,12 @@ class Avoidance:
         if not s.enabled:
             return None
         if self.plan is not None and t >= self.plan.t_end:
-            if self.plan.status == "stopping":  # still waiting: keep resting where it stopped
+            if self.plan.status == STOPPING:  # still waiting: keep resting where it stopped
                 self._stop(self.current.state(np.array([t]))[0], t)
             else:
                 self.plan, self.current = None, self.base  # back on the original reference
         hits = self._conflicts(self.current, obstacles, t, s.lookahead)
-        stopped = self.plan is not None and self.plan.status == "stopping"
+        stopped = self.plan is not None and self.plan.status == STOPPING
         detour_done = self._detour_no_longer_needed(t, obstacles, hits, stopped)
         if (len(hits) == 0 and not stopped and not detour_done) or t < self._next_attempt:
             return None
@@ -345,7 +363,7 @@ class Avoidance:
         """Stop short now, along the reference followed; attempts resume from rest."""
         self._stop_here(t)
         self.events.append(
-            ReplanEvent(t, "obstacle too near to plan first", "not tried", "stopping", 0.0, 0, 0, 0, np.nan)
+            ReplanEvent(t, "obstacle too near to plan first", "not tried", Action.STOPPING, 0.0, 0, 0, 0, np.nan)
         )
 
     def adopt(self, t: float, need: Need, plan: Plan) -> None:
@@ -356,19 +374,19 @@ class Avoidance:
             self.delay = need.delay
             self.plan, self.current = plan, PlannedReference(self.base, plan)
             self.plans.append(plan)
-            action = "new plan"
+            action = Action.NEW_PLAN
             self._next_attempt = -np.inf
         elif need.stopped:
-            action = "still stopped"
+            action = Action.STILL_STOPPED
             self._next_attempt = t + s.retry_period
         elif need.conflict_in - (t - need.t) > self._stopping_time(need.requests[0].start) + 2.0 * self.period:
             # The conflict is further ahead than the team needs to stop: keep going, and try
             # again at the next sample (the situation changes as the team comes nearer).
-            action = "kept last plan"
+            action = Action.KEPT_LAST_PLAN
             self._next_attempt = t + self.period
         else:
             self._stop_here(t)
-            action = "stopping"
+            action = Action.STOPPING
         self.events.append(
             ReplanEvent(
                 t=need.t,

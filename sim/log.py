@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from sim.avoidance import Action
+from sim.planner import OPTIMAL
 from sim.sdp import worst_disturbance
 from sim.simulation import Simulation
 
@@ -208,8 +210,8 @@ def replan_metrics(sim: Simulation) -> dict[str, Any]:
     ev = sim.avoidance.events
     times = np.array([e.solve_time for e in ev]) * 1e3
     return {
-        "replans": sum(e.action == "new plan" for e in ev),
-        "replan_failures": sum(e.status != "optimal" for e in ev),
+        "replans": sum(e.action == Action.NEW_PLAN for e in ev),
+        "replan_failures": sum(e.status != OPTIMAL for e in ev),
         "replan_time_median_ms": float(np.median(times)) if len(times) else None,
         "replan_time_p95_ms": float(np.percentile(times, 95)) if len(times) else None,
         "replan_events": [

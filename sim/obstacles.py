@@ -165,4 +165,5 @@ def clearance(obstacles: list[Obstacle], positions: np.ndarray, times: np.ndarra
         else:
             d = np.stack([obstacle.signed_distance(p, t) for p, t in zip(positions, times, strict=True)])
         out = np.minimum(out, d)
+    assert out.shape == positions.shape[:2] == (len(times), len(radii)), (out.shape, positions.shape)
     return out - radii[None, :]

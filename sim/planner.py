@@ -55,6 +55,10 @@ from sim.robot import rk4_integrate
 from sim.routes import Footprint, Route, find_routes
 from sim.tracking import tracking_torques
 
+OPTIMAL = "optimal"
+"""A plan's status when every check passed (any other status says what failed)."""
+STOPPING = "stopping"
+"""The status of a plan that brakes the team to rest (`sim.avoidance.stopping_plan`)."""
 PLAN_SUBSTEPS = 10
 """RK4 substeps per period of the nominal rollout (and of its dense check)."""
 ROUTE_TIE = 1.05
@@ -117,7 +121,7 @@ class Plan:
     """A regenerated reference for the leader over [t0, t0 + M T] (or why there is none)."""
 
     status: str
-    """'optimal' when every check passed; otherwise what failed."""
+    """OPTIMAL when every check passed, STOPPING for a stop; otherwise what failed."""
     t0: float
     period: float
     inputs: np.ndarray
@@ -141,7 +145,7 @@ class Plan:
 
     @property
     def ok(self) -> bool:
-        return self.status == "optimal"
+        return self.status == OPTIMAL
 
     @property
     def t_end(self) -> float:
@@ -187,7 +191,9 @@ def _jacobians(xb: np.ndarray, ub: np.ndarray, beta: np.ndarray, period: float) 
     betas = np.broadcast_to(beta, (m, 15, 2))
     out = rk4_integrate(xs, us, betas, period, PLAN_SUBSTEPS)[-1]  # (M, 15, 5)
     jac = (out[:, 1:8] - out[:, 8:15]) / (2 * h)  # (M, 7, 5)
-    return out[:, 0], np.transpose(jac[:, :5], (0, 2, 1)), np.transpose(jac[:, 5:], (0, 2, 1))
+    f, a, b = out[:, 0], np.transpose(jac[:, :5], (0, 2, 1)), np.transpose(jac[:, 5:], (0, 2, 1))
+    assert f.shape == (m, 5) and a.shape == (m, 5, 5) and b.shape == (m, 5, 2), (f.shape, a.shape, b.shape)
+    return f, a, b
 
 
 def place_points(states: np.ndarray, places: np.ndarray, rotate: bool) -> np.ndarray:
@@ -468,7 +474,7 @@ class _Linearisation:
             face = faces[int(np.flatnonzero(values[first : first + len(faces)] == 0)[0])]
             chosen.update({g.key: face for g in groups})
             first += len(faces)
-        return "optimal", np.asarray(z.value), chosen
+        return OPTIMAL, np.asarray(z.value), chosen
 
     def solve_qp(self, faces: dict) -> tuple[str, np.ndarray | None, float]:
         """Faces fixed: a convex QP with the paper's quadratic effort. A group whose face is
@@ -538,7 +544,7 @@ class _Linearisation:
         status = str(sol.status)
         if status not in ("Solved", "AlmostSolved"):
             return status.lower(), None, np.inf
-        return "optimal", np.asarray(sol.x)[:n], float(sol.obj_val)
+        return OPTIMAL, np.asarray(sol.x)[:n], float(sol.obj_val)
 
 
 def first_guess(req: PlanRequest, route: Route | None = None) -> np.ndarray:
@@ -621,7 +627,7 @@ def _refine(
     xb, _ = rollout(req.start, ub, req.beta, req.period)
     trust = np.minimum(QP_TRUST, cap)
     current = merit(req, end, xb, ub)
-    iterations, status = 0, "optimal"
+    iterations, status = 0, OPTIMAL
     while iterations < limit:
         if deadline is not None and time.perf_counter() > deadline:
             return "time_limit", ub, iterations
@@ -630,7 +636,7 @@ def _refine(
         if reselect:
             faces = {}
         qp_status, z, predicted = lin.solve_qp(faces)
-        if qp_status != "optimal" or z is None:
+        if qp_status != OPTIMAL or z is None:
             return qp_status, ub, iterations
         new_u = np.clip(z[lin.nx :].reshape(m, 2), -req.u_max, req.u_max)
         new_x, _ = rollout(req.start, new_u, req.beta, req.period)
@@ -662,7 +668,7 @@ def _checked(req: PlanRequest, end: np.ndarray, status: str, ub: np.ndarray) -> 
     dense_t = req.t0 + req.period * np.arange(len(dense)) / PLAN_SUBSTEPS
     clear = plan_clearance(req, dense_t, dense)
     end_err = float(np.max(np.abs(states[-1] - end)))
-    if status == "optimal":
+    if status == OPTIMAL:
         if end_err > 0.05:
             status = "does_not_rejoin"
         elif clear < 0.5 * req.margin:
@@ -715,9 +721,9 @@ def replan(
             got, u, used = _refine(req, end, first_guess(req, route), {}, MILP_TRUST, deadline, max_iterations, True)
             iterations += used
             got, _ = _checked(req, end, got, u)
-            if got == "optimal" and np.sum(u**2) < best:
+            if got == OPTIMAL and np.sum(u**2) < best:
                 status, ub, best = got, u, float(np.sum(u**2))
-    if status != "optimal":
+    if status != OPTIMAL:
         ub = first_guess(req)
         xb, _ = rollout(req.start, ub, req.beta, req.period)
         t_milp = time.perf_counter()
@@ -731,16 +737,16 @@ def replan(
             else:
                 status, z, faces = lin.solve_milp(req.max_nodes, req.time_limit, milp_solver, milp_block)
             iterations += 1
-            if status == "optimal":
+            if status == OPTIMAL:
                 break
         milp_time = time.perf_counter() - t_milp
         n_binaries, milp_nodes = lin.n_binaries, lin.milp_nodes
-        if status == "optimal" and z is not None:
+        if status == OPTIMAL and z is not None:
             ub = np.clip(z[lin.nx :].reshape(m, 2), -req.u_max, req.u_max)
             status, ub, used = _refine(req, end, ub, faces, milp_trust, deadline, max_iterations - 1)
             iterations += used
     status, (states, dense_t, dense, clear, end_err) = _checked(req, end, status, ub)
-    if status != "optimal" and found is not None and (found.closed_gap or not found.routes):
+    if status != OPTIMAL and found is not None and (found.closed_gap or not found.routes):
         status = found.reason(m, req.period)  # says why, better than the last solver's status
     return Plan(
         status=status,

@@ -229,6 +229,7 @@ def place_states(
     if not rotate:
         xi = xi[..., None, :] + np.concatenate([places, np.zeros((len(places), 3))], axis=1)
         rates = np.broadcast_to(reference.rates(t)[..., None, :], (*t.shape, len(places), 2))
+        assert xi.shape == (*t.shape, len(places), 5), xi.shape  # the shape contract, both branches
         return xi, rates.copy()
     out, place_rates = turning_places(xi, reference.rates(t), reference.rate_derivatives(t), places)
     assert out.shape == (*t.shape, len(places), 5) and place_rates.shape == (*t.shape, len(places), 2)
