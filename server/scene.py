@@ -18,43 +18,22 @@ from pathlib import Path
 
 import numpy as np
 import viser
-import viser.uplot as uplot
 
+from server.drawing import BODY, COLOURS, LEGEND, extrude, grip_point, heading_wxyz, polyline, ring, translated
 from server.guard import guarded_handshakes
 from server.loop import SimulationLoop, Snapshot
+from server.plots import PlotPanel
 from server.rules import RuleError, check_speed, check_weights, scenario_file
 from server.settings import Settings
+from server.status import status_text
 from sim.obstacles import Obstacle
 from sim.scenario import ScenarioError, load_scenario
 from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES
 
-COLOURS = np.array(
-    [
-        [31, 119, 180],
-        [44, 160, 44],
-        [148, 103, 189],
-        [227, 119, 194],
-        [23, 190, 207],
-        [140, 86, 75],
-        [188, 189, 34],
-        [0, 0, 160],
-        [214, 39, 40],
-        [0, 110, 90],
-    ]
-)
-"""Robot colours: none black, grey or orange, which the references and the detour use."""
-BODY = np.array([[0.4, 0.0], [0.1, 0.25], [-0.3, 0.25], [-0.3, -0.25], [0.1, -0.25]])
-"""The robots' outline (m), pointing along +x; scaled to each robot's radius / 0.3."""
 TRAIL = 600
 NOTICE_SECONDS = 8.0
 """s a refusal stays at the top of the status."""
-PLOT_PANEL_WIDTH = 560
-"""px of the plots' panel: plots of at least 480 x 240 px."""
 GIZMO_SCALE = 3.0
-LEGEND = """**In the scene:** robots in their colours with trails; small spheres: their formation
-places; rings: collision regions (radius + margin); black line: the reference followed;
-grey: the original reference; thick orange: the regenerated detour; grey blocks: obstacles
-(drag the gizmo; a red arrow shows where a moving one is in 8 s)."""
 
 
 def log_of(value: float) -> float:
@@ -71,61 +50,6 @@ def scenario_names(directory: Path) -> dict[str, str]:
         except ScenarioError:
             continue
     return names
-
-
-def css_colour(i: int) -> str:
-    """Robot i's colour for the plots, as CSS ("rgb(np.int64(220), ...)" is not a colour)."""
-    r, g, b = (int(c) for c in COLOURS[i % len(COLOURS)])
-    return f"rgb({r}, {g}, {b})"
-
-
-def grip_point(polygon: np.ndarray, towards: np.ndarray) -> np.ndarray:
-    """Where an obstacle's gizmo goes: on its visible part nearest `towards` (the team),
-    half a metre in from the edge (Example 1's strip once had it 15 m from the path)."""
-    a, b = polygon, np.roll(polygon, -1, axis=0)
-    ab = b - a
-    s = np.clip(np.sum((towards - a) * ab, axis=1) / np.sum(ab * ab, axis=1), 0.0, 1.0)
-    edge = a + s[:, None] * ab
-    nearest = edge[np.argmin(np.linalg.norm(edge - towards, axis=1))]
-    inward = polygon.mean(axis=0) - nearest
-    depth = np.linalg.norm(inward)
-    return nearest + inward / depth * min(0.5, 0.5 * depth) if depth > 1e-9 else nearest
-
-
-def translated(a: Obstacle, b: Obstacle) -> bool:
-    """Whether b is a moved copy of a (same faces and velocity; only the offsets differ)."""
-    same_faces = a.normals.shape == b.normals.shape and np.allclose(a.normals, b.normals)
-    return same_faces and np.allclose(a.velocity, b.velocity)
-
-
-def extrude(polygon: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
-    """A prism over a convex polygon (P, 2) (counter-clockwise): vertices, faces."""
-    p = len(polygon)
-    vertices = np.concatenate([np.c_[polygon, np.zeros(p)], np.c_[polygon, np.full(p, height)]]).astype(np.float32)
-    faces = [[p, p + k, p + k + 1] for k in range(1, p - 1)]  # top
-    faces += [[0, k + 1, k] for k in range(1, p - 1)]  # bottom
-    for k in range(p):
-        n = (k + 1) % p
-        faces += [[k, n, p + n], [k, p + n, p + k]]
-    return vertices, np.array(faces, dtype=np.uint32)
-
-
-def heading_wxyz(phi: float) -> tuple[float, float, float, float]:
-    return (float(np.cos(phi / 2)), 0.0, 0.0, float(np.sin(phi / 2)))
-
-
-def ring(radius: float, n: int = 40) -> np.ndarray:
-    a = np.linspace(0, 2 * np.pi, n + 1)
-    pts = np.stack([radius * np.cos(a), radius * np.sin(a), np.full(n + 1, 0.02)], axis=1)
-    return np.stack([pts[:-1], pts[1:]], axis=1)
-
-
-def polyline(points: np.ndarray, z: float = 0.03) -> np.ndarray:
-    """(K, 2) -> segments (K-1, 2, 3); a degenerate segment when K < 2."""
-    if len(points) < 2:
-        points = np.zeros((2, 2)) if len(points) == 0 else np.repeat(points[:1], 2, axis=0)
-    p3 = np.c_[points, np.full(len(points), z)]
-    return np.stack([p3[:-1], p3[1:]], axis=1)
 
 
 class SceneView:
@@ -223,15 +147,7 @@ class SceneView:
             gui.add_markdown(LEGEND)
         self.status = gui.add_markdown("")
         # The plots in a panel of their own, wide enough to read (its width is the user's to change).
-        self.plot_panel = gui.add_panel()
-        with self.plot_panel.add_tab("Plots"):
-            self.plot_u1 = self._add_plot("Torque u1", "u1 (N m)")
-            self.plot_u2 = self._add_plot("Torque u2", "u2 (N m)")
-            self.plot_err = self._add_plot("Errors", "error (m)")
-            self.plot_sdp = self._add_plot("SDP time (slowest robot)", "ms")
-        self.plot_panel.dock_left()
-        self.plot_panel.set_width(PLOT_PANEL_WIDTH)
-        self._plot_robots = -1
+        self.plots = PlotPanel(gui)
 
         # Every value from the browser goes through server.rules, as the HTTP API's do: a
         # refused one is put back (the controls follow the snapshot) and the reason shown.
@@ -341,17 +257,6 @@ class SceneView:
 
         self.loop.submit(fn).add_done_callback(done)
 
-    def _add_plot(self, title: str, unit: str) -> viser.GuiUplotHandle:
-        """A plot with seconds on x (not a clock), its unit on y; series are set per team."""
-        return self.server.gui.add_uplot(
-            (np.zeros(2), np.zeros(2)),
-            (uplot.Series(label="t (s)"), uplot.Series(label=unit, stroke="gray")),
-            title=title,
-            scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=True)},
-            axes=(uplot.Axis(label="t (s)"), uplot.Axis(label=unit)),
-            aspect=2.0,
-        )
-
     # -- scene ---------------------------------------------------------------------------
     def _rebuild_team(self, snap: Snapshot) -> None:
         scene = self.server.scene
@@ -395,7 +300,7 @@ class SceneView:
         self._obstacle_nodes.clear()
         self._scenario_version = snap.scenario_version
         self._followed = None
-        self._plot_robots = -1
+        self.plots.forget_team()
         self._last_plot_version = -1  # the old run's plot lines go at once
         shown = next((stem for stem, name in self._scenario_names.items() if name == snap.scenario_name), None)
         if shown is not None:
@@ -542,93 +447,6 @@ class SceneView:
         a = (t - snap.step_t[k]) / (snap.step_t[k + 1] - snap.step_t[k])
         return (1 - a) * snap.step_state[k] + a * snap.step_state[k + 1], t
 
-    def _update_plots(self, snap: Snapshot) -> None:
-        """New data every step; the series (colours, legend) only when the team changes."""
-        h = snap.history
-        n = len(snap.state)
-        if n != self._plot_robots:
-            self._plot_robots = n
-            robots = [uplot.Series(label=f"robot {i + 1}", stroke=css_colour(i), width=2) for i in range(n)]
-            limit = [
-                uplot.Series(label="limit", stroke="black", dash=[4, 4]),
-                uplot.Series(label="-limit", stroke="black", dash=[4, 4]),
-            ]
-            self._plot_series = {
-                "u": (uplot.Series(label="t (s)"), *robots, *limit),
-                "err": (uplot.Series(label="t (s)"), *robots, uplot.Series(label="formation", stroke="black", width=2)),
-                "sdp": (uplot.Series(label="t (s)"), uplot.Series(label="SDP ms", stroke="purple", width=2)),
-            }
-        t = h["t"] if len(h["t"]) >= 2 else np.zeros(2)
-        empty = len(h["t"]) < 2  # a new run: the old one's lines go
-        for j, handle in enumerate((self.plot_u1, self.plot_u2)):
-            data = (
-                t,
-                *[np.zeros(2) if empty else h["u"][:, i, j] for i in range(n)],
-                np.full(len(t), snap.u_max[j]),
-                np.full(len(t), -snap.u_max[j]),
-            )
-            self._set_plot(handle, self._plot_series["u"], data)
-        errors = [np.zeros(2) if empty else h["track"][:, i] for i in range(n)]
-        self._set_plot(self.plot_err, self._plot_series["err"], (t, *errors, np.zeros(2) if empty else h["formation"]))
-        self._set_plot(self.plot_sdp, self._plot_series["sdp"], (t, np.zeros(2) if empty else h["sdp_ms"]))
-
-    @staticmethod
-    def _set_plot(handle: viser.GuiUplotHandle, series: tuple, data: tuple) -> None:
-        """Called inside the frame's atomic block: series and data reach the page together."""
-        if handle.series != series:
-            handle.series = series
-        handle.data = data
-
-    def _status_text(self, snap: Snapshot, t_shown: float) -> str:
-        rate = self.updates_per_second
-        notice = [f"**Refused:** {self._notice}  "] if time.monotonic() < self._notice_until else []
-        lines = [*notice, f"**{snap.scenario_name}**  "]
-        if snap.finished:
-            lines.append("**scenario finished** (its duration); Play carries on  ")
-        lines.append(f"t = {t_shown:.1f} s, {'running' if snap.running else 'paused'}  ")
-        speed = f"speed asked {snap.speed:g}x"
-        if np.isfinite(snap.achieved_speed):
-            speed += f", achieved {snap.achieved_speed:.2g}x"
-            if snap.achieved_speed < 0.8 * snap.speed:
-                speed += " (**this machine cannot keep up**)"
-        lines.append(speed + "  ")
-        if np.isfinite(snap.real_time_factor):
-            lines.append(
-                f"real-time factor {snap.real_time_factor:.1f}x (simulated s per s of computing: "
-                "the fastest this machine could run it)  "
-            )
-        else:
-            lines.append("real-time factor: not stepped yet  ")
-        lines.append(f"scene {rate or 0:.0f} updates/s  ")
-        if snap.collisions:
-            c = snap.collisions[-1]
-            lines.append(
-                f"**COLLISION** ({len(snap.collisions)}): robot {c['robot']} overlapped an obstacle at "
-                f"t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep  "
-            )
-        h = snap.history
-        if len(h["t"]):
-            formation, track = h["formation"][-1], h["track"][-1].max()
-            lines.append(f"errors now: formation {formation:.3f} m, tracking (worst robot) {track:.3f} m  ")
-        clear = ", ".join(
-            f"{i + 1}: {c:.2f}" if np.isfinite(c) else f"{i + 1}: -" for i, c in enumerate(snap.min_clearance)
-        )
-        lines.append(f"least clearance so far (m) {clear}  ")
-        lines.append(
-            f"replans {snap.replans}, failed attempts {snap.replan_failures}; "
-            f"safety filter braked {snap.safety_interventions} robot-periods  "
-        )
-        for i in range(len(snap.sdp_ms)):
-            fell = i < len(snap.fallback) and snap.fallback[i]
-            reason = snap.fallback_reasons[i] if i < len(snap.fallback_reasons) else ""
-            state = f"fallback law: {reason}" if fell else "SDP solved"
-            lines.append(f"robot {i + 1}: {state} ({snap.sdp_ms[i]:.0f} ms)  ")
-        for e in snap.events[-3:]:
-            lines.append(f"t = {e.t:.1f} s: {e.reason}: {e.status}, {e.action} ({1e3 * e.solve_time:.0f} ms)  ")
-        if snap.error:
-            lines.append(f"**Error:** {snap.error}")
-        return "\n".join(lines)
-
     def _frame(self) -> None:
         snap = self.loop.snapshot
         with self.server.atomic():
@@ -657,7 +475,7 @@ class SceneView:
                     self.plan_shown_at = time.monotonic()  # for the benchmark's latency
                 self._plans_shown = snap.plans_made
                 self._plan.points = polyline(snap.plan_path, 0.05)
-                self._update_plots(snap)
+                self.plots.update(snap)
                 self._show_weights(snap)  # the controls say what the simulation has
                 self.play.label = "Pause" if snap.running else "Play"
                 lo, hi = self.speed.min, self.speed.max
@@ -665,7 +483,8 @@ class SceneView:
                     self.speed.value = snap.speed
             if time.monotonic() - self._last_status > 0.5:
                 self._last_status = time.monotonic()
-                self.status.content = self._status_text(snap, t_shown)
+                notice = self._notice if time.monotonic() < self._notice_until else ""
+                self.status.content = status_text(snap, t_shown, self.updates_per_second, notice)
 
     def _run(self) -> None:
         period = 1.0 / self.settings.scene_rate

@@ -429,7 +429,7 @@ def test_plot_colours_are_css():
     """Robot series were stroked with "rgb(np.int64(220), ...)": faint grey lines, blank swatches."""
     import re
 
-    from server.scene import css_colour
+    from server.drawing import css_colour
 
     for i in range(12):
         assert re.fullmatch(r"rgb\(\d{1,3}, \d{1,3}, \d{1,3}\)", css_colour(i)), css_colour(i)

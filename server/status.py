@@ -1,0 +1,59 @@
+"""The scene's status text: a pure function of the loop's snapshot."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from server.loop import Snapshot
+
+
+def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str = "") -> str:
+    """The status as markdown: what runs, its time and speeds, errors, clearances, replans,
+    each robot's SDP, the latest replanning events; `refused`: a refusal to show on top."""
+    notice = [f"**Refused:** {refused}  "] if refused else []
+    lines = [*notice, f"**{snap.scenario_name}**  "]
+    if snap.finished:
+        lines.append("**scenario finished** (its duration); Play carries on  ")
+    lines.append(f"t = {t_shown:.1f} s, {'running' if snap.running else 'paused'}  ")
+    speed = f"speed asked {snap.speed:g}x"
+    if np.isfinite(snap.achieved_speed):
+        speed += f", achieved {snap.achieved_speed:.2g}x"
+        if snap.achieved_speed < 0.8 * snap.speed:
+            speed += " (**this machine cannot keep up**)"
+    lines.append(speed + "  ")
+    if np.isfinite(snap.real_time_factor):
+        lines.append(
+            f"real-time factor {snap.real_time_factor:.1f}x (simulated s per s of computing: "
+            "the fastest this machine could run it)  "
+        )
+    else:
+        lines.append("real-time factor: not stepped yet  ")
+    lines.append(f"scene {rate or 0:.0f} updates/s  ")
+    if snap.collisions:
+        c = snap.collisions[-1]
+        lines.append(
+            f"**COLLISION** ({len(snap.collisions)}): robot {c['robot']} overlapped an obstacle at "
+            f"t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep  "
+        )
+    h = snap.history
+    if len(h["t"]):
+        formation, track = h["formation"][-1], h["track"][-1].max()
+        lines.append(f"errors now: formation {formation:.3f} m, tracking (worst robot) {track:.3f} m  ")
+    clear = ", ".join(
+        f"{i + 1}: {c:.2f}" if np.isfinite(c) else f"{i + 1}: -" for i, c in enumerate(snap.min_clearance)
+    )
+    lines.append(f"least clearance so far (m) {clear}  ")
+    lines.append(
+        f"replans {snap.replans}, failed attempts {snap.replan_failures}; "
+        f"safety filter braked {snap.safety_interventions} robot-periods  "
+    )
+    for i in range(len(snap.sdp_ms)):
+        fell = i < len(snap.fallback) and snap.fallback[i]
+        reason = snap.fallback_reasons[i] if i < len(snap.fallback_reasons) else ""
+        state = f"fallback law: {reason}" if fell else "SDP solved"
+        lines.append(f"robot {i + 1}: {state} ({snap.sdp_ms[i]:.0f} ms)  ")
+    for e in snap.events[-3:]:
+        lines.append(f"t = {e.t:.1f} s: {e.reason}: {e.status}, {e.action} ({1e3 * e.solve_time:.0f} ms)  ")
+    if snap.error:
+        lines.append(f"**Error:** {snap.error}")
+    return "\n".join(lines)
