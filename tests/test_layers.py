@@ -23,7 +23,7 @@ def module_name(path: Path, root: Path) -> str:
 
 def import_graph(root: Path = ROOT) -> dict[str, set[str]]:
     """Each project module -> the project modules it imports, anywhere in it (functions too)."""
-    modules = {module_name(p, root): p for pkg in PACKAGES for p in (root / pkg).glob("*.py")}
+    modules = {module_name(p, root): p for pkg in PACKAGES for p in (root / pkg).rglob("*.py")}
     graph: dict[str, set[str]] = {}
     for name, path in modules.items():
         found = set()
@@ -71,8 +71,8 @@ class Block:
             raise ImportError(f"the engine imported {{name}}")
 sys.meta_path.insert(0, Block())
 import sim
-for info in pkgutil.iter_modules(sim.__path__):
-    importlib.import_module(f"sim.{{info.name}}")
+for info in pkgutil.walk_packages(sim.__path__, "sim."):
+    importlib.import_module(info.name)
 loaded = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
 assert not loaded, loaded
 print(len([m for m in sys.modules if m.startswith("sim.")]))
@@ -82,7 +82,7 @@ print(len([m for m in sys.modules if m.startswith("sim.")]))
 def test_the_engine_loads_without_the_web_plots_or_dask():
     done = subprocess.run([sys.executable, "-c", IMPORT_ALL_OF_SIM], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    assert int(done.stdout) == len(list((ROOT / "sim").glob("*.py"))) - 1  # every module (bar __init__)
+    assert int(done.stdout) == len(list((ROOT / "sim").rglob("*.py"))) - 1  # every module (bar sim/__init__)
 
 
 def test_the_blocking_can_fail():
