@@ -17,7 +17,7 @@ from fastapi_offline import FastAPIOffline
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.guard import Guard
-from server.loop import LoopBusyError, SimulationLoop
+from server.loop import LoopBusyError, SimulationLoop, UnknownObstacleError
 from server.routes import ROUTERS
 from server.rules import RuleError
 from server.settings import Settings
@@ -129,6 +129,10 @@ def create_app(settings: Settings | None = None, scenario: Scenario | None = Non
         # The default handler echoes the input, and NaN or Infinity in it cannot be JSON.
         detail = json_safe(jsonable_encoder(exc.errors()))
         return JSONResponse({"detail": detail}, status.HTTP_422_UNPROCESSABLE_CONTENT)
+
+    @app.exception_handler(UnknownObstacleError)
+    async def unknown(request: Request, exc: UnknownObstacleError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_404_NOT_FOUND)
 
     @app.exception_handler(RuleError)
     async def refused(request: Request, exc: RuleError) -> JSONResponse:

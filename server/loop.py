@@ -23,7 +23,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from server.rules import MAX_OBSTACLES, RuleError, check_speed
+from server.rules import MAX_OBSTACLES, RuleError, check_speed, check_weights
 from sim.avoidance import Action, Need, ReplanEvent, solve_need
 from sim.log import collisions, formation_error
 from sim.obstacles import Obstacle
@@ -41,6 +41,10 @@ PLAN_POLL = 0.02
 """s between looks at a plan that is due and not in yet."""
 IDLE_WAIT = 0.1
 """s the loop waits at most for a command before it looks at the clock again."""
+
+
+class UnknownObstacleError(RuleError):
+    """No obstacle by that id."""
 
 
 class LoopBusyError(RuntimeError):
@@ -194,6 +198,11 @@ class SimulationLoop:
         self.sim.set_weights(weights)
         return self._publish()
 
+    def update_weights(self, **changes: object) -> Snapshot:
+        """Some weights changed, checked by server.rules: read-modify-write on this thread,
+        so two clients' partial updates both land (the API and the GUI both come here)."""
+        return self.set_weights(check_weights(self.sim.weights, **changes))
+
     def set_running(self, running: bool) -> Snapshot:
         if running and not self.running:
             self._next_step = time.monotonic()
@@ -244,12 +253,24 @@ class SimulationLoop:
         self._apply_obstacles()
         return oid
 
-    def move_obstacle(self, oid: str, delta: np.ndarray) -> Obstacle:
-        self.obstacles[oid] = self.obstacles[oid].translated(delta)
+    def obstacle(self, oid: str) -> Obstacle:
+        """The obstacle by id; UnknownObstacleError (HTTP 404, a notice in the GUI) if none."""
+        if oid not in self.obstacles:
+            raise UnknownObstacleError(f"no obstacle {oid!r}")
+        return self.obstacles[oid]
+
+    def move_obstacle(self, oid: str, delta: np.ndarray | None = None, position: np.ndarray | None = None) -> Obstacle:
+        """Move by `delta`, or put the obstacle's centre at `position` (now)."""
+        ob = self.obstacle(oid)
+        if delta is None:
+            assert position is not None
+            delta = np.asarray(position, float) - ob.centre(self.sim.t)
+        self.obstacles[oid] = ob.translated(np.asarray(delta, float))
         self._apply_obstacles()
         return self.obstacles[oid]
 
     def remove_obstacle(self, oid: str) -> None:
+        self.obstacle(oid)
         del self.obstacles[oid]
         self._apply_obstacles()
 

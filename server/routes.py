@@ -11,8 +11,8 @@ from typing import Annotated, Literal
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 
-from server.loop import SimulationLoop, Snapshot
-from server.rules import RuleError, check_weights, scenario_file, scenario_names
+from server.loop import SimulationLoop, Snapshot, UnknownObstacleError
+from server.rules import RuleError, scenario_file, scenario_names
 from server.schemas import (
     ObstacleCreate,
     ObstacleMove,
@@ -120,17 +120,11 @@ async def read_weights(loop: LoopDep) -> WeightsModel:
 
 @weights_router.put("", response_model=WeightsModel)
 def update_weights(body: WeightsUpdate, loop: LoopDep) -> WeightsModel:
-    # Read-modify-write on the loop's thread, so two clients' partial updates both land.
-    snap = loop.call(lambda: loop.set_weights(check_weights(loop.sim.weights, **body.changes())))
+    snap = loop.call(lambda: loop.update_weights(**body.changes()))
     return WeightsModel.of(snap.weights)
 
 
 obstacles_router = APIRouter(prefix="/api/obstacles", tags=["obstacles"])
-
-
-def _find(loop: SimulationLoop, oid: str) -> None:
-    if oid not in loop.snapshot.obstacles:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no obstacle {oid!r}")
 
 
 @obstacles_router.get("", response_model=list[ObstaclePublic])
@@ -152,34 +146,21 @@ def add_obstacle(body: ObstacleCreate, loop: LoopDep) -> ObstaclePublic:
 
 @obstacles_router.get("/{oid}", response_model=ObstaclePublic)
 async def read_obstacle(oid: str, loop: LoopDep) -> ObstaclePublic:
-    _find(loop, oid)
     snap = loop.snapshot
+    if oid not in snap.obstacles:
+        raise UnknownObstacleError(f"no obstacle {oid!r}")
     return ObstaclePublic.of(oid, snap.obstacles[oid], snap.t)
 
 
 @obstacles_router.put("/{oid}", response_model=ObstaclePublic)
 def move_obstacle(oid: str, body: ObstacleMove, loop: LoopDep) -> ObstaclePublic:
-    def move() -> ObstaclePublic:
-        if oid not in loop.obstacles:
-            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no obstacle {oid!r}")
-        ob = loop.obstacles[oid]
-        if body.delta is not None:
-            delta = np.asarray(body.delta, float)
-        else:
-            delta = np.asarray(body.position, float) - ob.centre(loop.sim.t)
-        return ObstaclePublic.of(oid, loop.move_obstacle(oid, delta), loop.sim.t)
-
-    return loop.call(move)
+    moved = loop.call(lambda: loop.move_obstacle(oid, body.delta, body.position))
+    return ObstaclePublic.of(oid, moved, loop.snapshot.t)
 
 
 @obstacles_router.delete("/{oid}", status_code=status.HTTP_204_NO_CONTENT)
 def remove_obstacle(oid: str, loop: LoopDep) -> Response:
-    def remove() -> None:
-        if oid not in loop.obstacles:
-            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no obstacle {oid!r}")
-        loop.remove_obstacle(oid)
-
-    loop.call(remove)
+    loop.call(lambda: loop.remove_obstacle(oid))
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

@@ -212,7 +212,7 @@ class SceneView:
         @remove.on_click
         def _(_: object) -> None:
             oid = self.obstacle_choice.value
-            self._submit(lambda: loop.remove_obstacle(oid) if oid in loop.obstacles else None)
+            self._submit(lambda: loop.remove_obstacle(oid))
 
     def _slid(self, name: str, log_value: float) -> None:
         """A log10 slider moved: the weight it stands for, unless it sits at today's value."""
@@ -233,7 +233,7 @@ class SceneView:
             self._refuse(str(exc))
             self._show_weights(loop.snapshot)
             return
-        self._submit(lambda: loop.set_weights(check_weights(loop.sim.weights, **{name: value})))
+        self._submit(lambda: loop.update_weights(**{name: value}))
 
     def _show_weights(self, snap: Snapshot) -> None:
         for name in WEIGHT_RANGES:
@@ -429,12 +429,9 @@ class SceneView:
             self._dragging.pop(oid, None)
             loop = self.loop
 
-            def apply() -> None:
-                if oid in loop.obstacles:
-                    ob = loop.obstacles[oid]
-                    loop.move_obstacle(oid, position - np.asarray(self._grip(oid, ob, loop.sim.t))[:2])
-
-            self._submit(apply)
+            # The gizmo sits at the obstacle's centre plus its grip offset: the centre goes there.
+            centre = position - self._grips.get(oid, np.zeros(2))
+            self._submit(lambda: loop.move_obstacle(oid, position=centre))
         else:
             self._dragging[oid] = time.monotonic()
 
