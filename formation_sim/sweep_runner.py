@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 
 from formation_sim.files import write_atomic
-from sim.scenario import Scenario, ScenarioError
+from sim.scenario import Scenario, ScenarioError, scenario_toml
 from sim.sdp import WEIGHT_RANGES, Weights
-from sim.sweep import WEIGHT_NAMES, SweepSpec, run_outcome, run_scenario, scenario_toml
+from sim.sweep import WEIGHT_NAMES, SweepSpec, run_outcome, run_scenario
 
 COLUMNS = [
     "run",

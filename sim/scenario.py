@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -465,3 +465,65 @@ def request_for(
         steps,
         scenario.obstacles if obstacles is None else obstacles,
     )
+
+
+def scenario_toml(sc: Scenario) -> str:
+    """The scenario as a file that `parse_scenario` reads back to the same scenario: the
+    writer beside the reader, so the keys are kept in one module (tests/test_sweep.py
+    round-trips every bundled scenario)."""
+    import tomli_w
+
+    ref = sc.reference
+    if isinstance(ref, StraightLine):
+        reference = {"kind": "line", "start": list(ref.start), "heading": ref.heading, "speed": ref.speed}
+    elif isinstance(ref, Circle):
+        reference = {
+            "kind": "circle",
+            "center": list(ref.center),
+            "radius": ref.radius,
+            "speed": ref.speed,
+            "start_angle": ref.start_angle,
+            "ccw": ref.ccw,
+        }
+    elif isinstance(ref, WaypointPath):
+        reference = {"kind": "waypoints", "points": [list(p) for p in ref.points], "speed": ref.speed}
+    else:
+        raise ScenarioError(f"cannot write a reference of type {type(ref).__name__}")
+    p, f = sc.params, sc.formation
+    data: dict[str, Any] = {
+        "name": sc.name,
+        "description": sc.description,
+        "simulation": {"period": sc.period, "duration": sc.duration, "seed": sc.seed, "substeps": sc.substeps},
+        "robot": {
+            "mass": p.mass,
+            "inertia": p.inertia,
+            "wheel_radius": p.wheel_radius,
+            "half_axle": p.half_axle,
+            "u_max": list(p.u_max),
+            "dbeta_frac": list(p.dbeta_frac),
+            "radius": p.radius,
+        },
+        "robots": [
+            {"initial": x.tolist(), "radius": float(r)}
+            | ({"param_error": sc.param_error[i].tolist()} if sc.param_error is not None else {})
+            for i, (x, r) in enumerate(zip(sc.initial_states, sc.radii, strict=True))
+        ],
+        "reference": reference,
+        "obstacles": [o.as_dict() for o in sc.obstacles],
+        "weights": sc.weights.as_dict(),
+        "controller": {
+            "lookahead": sc.controller.lookahead,
+            "e3_margin": sc.controller.e3_margin,
+            "workers": sc.controller.workers,
+            "safety_filter": sc.controller.safety_filter,
+        },
+        # Every planner setting a scenario file has (all but the internal min_steps).
+        "planner": {f.name: getattr(sc.planner, f.name) for f in fields(sc.planner) if f.name != "min_steps"},
+    }
+    if f.edges:
+        data["formation"] = {
+            "edges": [[i + 1, j + 1] for i, j in f.edges],
+            "offsets": f.offsets.tolist(),
+            "frame": "reference" if f.rotate_with_heading else "world",
+        }
+    return tomli_w.dumps(data)

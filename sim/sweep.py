@@ -5,7 +5,7 @@ from run to run: each robot's true parameters within the bound (uniform in the b
 its corners), the initial positions and headings, the obstacles' positions and speeds, and
 grids of weights (every combination, the runs spread over them in turn). Run n draws its
 variation from its own seed (SeedSequence(spec.seed).spawn), so a run is a pure function of
-(scenario, spec, n): `run_scenario` gives the concrete scenario, which `scenario_toml`
+(scenario, spec, n): `run_scenario` gives the concrete scenario, which `sim.scenario.scenario_toml`
 writes out so that `formation-sim run` replays it alone; `run_outcome` runs it.
 
 The measured H-infinity ratio of a closed-loop run, after Theorem 1 (docs/method.md 5), is
@@ -21,14 +21,13 @@ import itertools
 import math
 import time
 import traceback
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from sim.formation import stack_eta_sigma
 from sim.log import metrics
-from sim.reference import Circle, StraightLine, WaypointPath
 from sim.scenario import Scenario, ScenarioError, parse_scenario
 from sim.sdp import WEIGHT_RANGES
 from sim.simulation import Simulation
@@ -231,63 +230,3 @@ def run_outcome(scenario_text: str, run: int, seed: int, duration: float | None 
         )
     row["wall_time"] = time.perf_counter() - start
     return row
-
-
-def scenario_toml(sc: Scenario) -> str:
-    """The scenario as a file that `parse_scenario` reads back to the same scenario."""
-    import tomli_w
-
-    ref = sc.reference
-    if isinstance(ref, StraightLine):
-        reference = {"kind": "line", "start": list(ref.start), "heading": ref.heading, "speed": ref.speed}
-    elif isinstance(ref, Circle):
-        reference = {
-            "kind": "circle",
-            "center": list(ref.center),
-            "radius": ref.radius,
-            "speed": ref.speed,
-            "start_angle": ref.start_angle,
-            "ccw": ref.ccw,
-        }
-    elif isinstance(ref, WaypointPath):
-        reference = {"kind": "waypoints", "points": [list(p) for p in ref.points], "speed": ref.speed}
-    else:
-        raise ScenarioError(f"cannot write a reference of type {type(ref).__name__}")
-    p, f = sc.params, sc.formation
-    data: dict[str, Any] = {
-        "name": sc.name,
-        "description": sc.description,
-        "simulation": {"period": sc.period, "duration": sc.duration, "seed": sc.seed, "substeps": sc.substeps},
-        "robot": {
-            "mass": p.mass,
-            "inertia": p.inertia,
-            "wheel_radius": p.wheel_radius,
-            "half_axle": p.half_axle,
-            "u_max": list(p.u_max),
-            "dbeta_frac": list(p.dbeta_frac),
-            "radius": p.radius,
-        },
-        "robots": [
-            {"initial": x.tolist(), "radius": float(r)}
-            | ({"param_error": sc.param_error[i].tolist()} if sc.param_error is not None else {})
-            for i, (x, r) in enumerate(zip(sc.initial_states, sc.radii, strict=True))
-        ],
-        "reference": reference,
-        "obstacles": [o.as_dict() for o in sc.obstacles],
-        "weights": {name: getattr(sc.weights, name) for name in WEIGHT_NAMES},
-        "controller": {
-            "lookahead": sc.controller.lookahead,
-            "e3_margin": sc.controller.e3_margin,
-            "workers": sc.controller.workers,
-            "safety_filter": sc.controller.safety_filter,
-        },
-        # Every planner setting a scenario file has (all but the internal min_steps).
-        "planner": {f.name: getattr(sc.planner, f.name) for f in fields(sc.planner) if f.name != "min_steps"},
-    }
-    if f.edges:
-        data["formation"] = {
-            "edges": [[i + 1, j + 1] for i, j in f.edges],
-            "offsets": f.offsets.tolist(),
-            "frame": "reference" if f.rotate_with_heading else "world",
-        }
-    return tomli_w.dumps(data)

@@ -185,8 +185,7 @@ def test_a_run_replays_alone(local_rows, tmp_path):
 
 
 def test_scenario_file_round_trip(example1, example2):
-    from sim.scenario import parse_scenario
-    from sim.sweep import scenario_toml
+    from sim.scenario import parse_scenario, scenario_toml
 
     for sc in (example1, example2, replace(example1, param_error=None)):
         back = parse_scenario(scenario_toml(sc))
