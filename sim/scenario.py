@@ -94,6 +94,11 @@ class Scenario:
         return len(self.initial_states)
 
 
+def settable(settings: type) -> set[str]:
+    """A table's keys: the settings dataclass's own fields (never retyped here)."""
+    return {f.name for f in fields(settings) if f.init}
+
+
 def find_scenario(name: str) -> str:
     """A scenario file by path, or else by name among the bundled ones: "example1",
     "example1.toml" and "scenarios/example1.toml" all find it from any directory (a
@@ -306,7 +311,7 @@ class _Parser:
         )
 
     def robot(self, tbl: dict[str, Any]) -> RobotParams:
-        self.keys(tbl, "[robot]", {"mass", "inertia", "wheel_radius", "half_axle", "u_max", "dbeta_frac", "radius"})
+        self.keys(tbl, "[robot]", settable(RobotParams))
         d = RobotParams()
         pos = dict(lo=0.0, lo_open=True)
         u_max = self.vector(tbl, "u_max", "robot", 2, list(d.u_max))
@@ -410,7 +415,7 @@ class _Parser:
         return Weights(**vals)
 
     def controller(self, tbl: dict[str, Any]) -> ControllerSettings:
-        self.keys(tbl, "[controller]", {"lookahead", "e3_margin", "workers", "safety_filter"})
+        self.keys(tbl, "[controller]", settable(ControllerSettings))
         d = ControllerSettings()
         return ControllerSettings(
             lookahead=self.integer(tbl, "lookahead", "controller", d.lookahead, 0, 200),
@@ -420,21 +425,7 @@ class _Parser:
         )
 
     def planner(self, tbl: dict[str, Any]) -> AvoidanceSettings:
-        self.keys(
-            tbl,
-            "[planner]",
-            {
-                "enabled",
-                "lookahead",
-                "safety_margin",
-                "rejoin_time",
-                "max_steps",
-                "max_nodes",
-                "along_reference",
-                "time_limit",
-                "retry_period",
-            },
-        )
+        self.keys(tbl, "[planner]", settable(AvoidanceSettings) - {"min_steps"})
         d = AvoidanceSettings()
         return AvoidanceSettings(
             enabled=self.boolean(tbl, "enabled", "planner", d.enabled),
