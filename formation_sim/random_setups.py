@@ -121,18 +121,18 @@ def check_setup(seed: int, max_robots: int = 8, max_obstacles: int = 3) -> Setup
         places = sim.places_ahead(sim.t, 0)[0][0]
         end = float(np.max(np.linalg.norm(sim.state[:, :2] - places[:, :2], axis=1)))
         room = bool(np.all([o.signed_distance(places[:, :2], sim.t) > ROOM + sc.radii for o in sim.obstacles]))
-    clear = m["min_clearance"]
+    clear = m.min_clearance
     return SetupOutcome(
         seed=seed,
         n_robots=sc.n_robots,
         rotate=sc.formation.rotate_with_heading,
         n_obstacles=len(sc.obstacles),
         min_clearance=np.inf if clear is None else clear,
-        max_input_ratio=m["max_input_ratio"],
+        max_input_ratio=m.max_input_ratio,
         end_error=end,
         room=room,
-        fallbacks=m["sdp_fallbacks"],
-        interventions=m["safety_interventions"],
-        replans=m["replans"],
-        replan_failures=m["replan_failures"],
+        fallbacks=m.sdp_fallbacks,
+        interventions=m.safety_interventions,
+        replans=m.replans,
+        replan_failures=m.replan_failures,
     )

@@ -19,6 +19,7 @@ Metrics, all over the whole run:
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -172,38 +173,74 @@ def formation_error(positions: np.ndarray, places: np.ndarray, edges: tuple[tupl
     return max((float(np.linalg.norm(err[i] - err[j])) for i, j in edges), default=0.0)
 
 
-def metrics(sim: Simulation, wall_time: float) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Metrics:
+    """What a run came to: `summary.json`'s "metrics" (`as_dict`) and a sweep's row."""
+
+    steps: int
+    min_clearance: float | None
+    """Least disc-to-obstacle distance (m); None with no obstacles."""
+    collided: bool
+    collisions: list[dict]
+    """Each overlap episode: {robot, t_start, t_end, depth}."""
+    max_input_ratio: float
+    u2_variation: list[float]
+    """The chatter of u2 (see the README): its total variation and sign changes, per robot."""
+    u2_sign_flips: list[int]
+    formation_error: float
+    tracking_error: float
+    safety_interventions: int
+    sdp_fallbacks: int
+    sdp_fallback_reasons: dict[str, int]
+    sdp_not_optimal: int
+    sdp_time_median_ms: float
+    sdp_time_p95_ms: float
+    solver_time_median_ms: float | None
+    wall_seconds: float
+    simulated_seconds: float
+    real_time_factor: float | None
+    replans: int
+    replan_failures: int
+    replan_time_median_ms: float | None
+    replan_time_p95_ms: float | None
+    replan_events: list[dict]
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def metrics(sim: Simulation, wall_time: float) -> Metrics:
+    """A run's metrics (at least one step)."""
     log = log_arrays(sim)
-    u_max = sim.scenario.params.u_max_array
     if len(log["t"]) == 0:
-        return {"steps": 0}
+        raise ValueError("no metrics before the first step")
+    u_max = sim.scenario.params.u_max_array
     clear = float(np.min(log["clearance"]))
     last_state, last_place = sim.state, sim.places_ahead(sim.t, 0)[0][0]
     times = log["sdp_time"].ravel() * 1e3
     solver = log["solver_time"].ravel() * 1e3
-    return {
-        "steps": len(log["t"]),
-        "min_clearance": clear if np.isfinite(clear) else None,
-        "collided": bool(np.isfinite(clear) and clear < 0.0),
-        "collisions": collisions(sim.records),
-        "max_input_ratio": float(np.max(np.abs(log["input"]) / u_max)),
-        # The chatter of u2 (see the README): its total variation and sign changes, per robot.
-        "u2_variation": np.sum(np.abs(np.diff(log["input"][:, :, 1], axis=0)), axis=0).tolist(),
-        "u2_sign_flips": np.sum(log["input"][1:, :, 1] * log["input"][:-1, :, 1] < 0, axis=0).tolist(),
-        "formation_error": formation_error(last_state[:, :2], last_place[:, :2], sim.scenario.formation.edges),
-        "tracking_error": float(np.max(np.linalg.norm(last_state[:, :2] - last_place[:, :2], axis=1))),
-        "safety_interventions": int(np.sum(log["safety_intervention"])),
-        "sdp_fallbacks": int(np.sum(log["fallback"])),
-        "sdp_fallback_reasons": dict(Counter(str(x) for x in log["sdp_reason"].ravel() if x)),
-        "sdp_not_optimal": int(np.sum(log["sdp_status"] != "optimal")),
-        "sdp_time_median_ms": float(np.median(times)),
-        "sdp_time_p95_ms": float(np.percentile(times, 95)),
-        "solver_time_median_ms": float(np.nanmedian(solver)) if np.any(np.isfinite(solver)) else None,
-        "wall_seconds": wall_time,
-        "simulated_seconds": sim.t,
-        "real_time_factor": sim.t / wall_time if wall_time > 0 else None,
+    return Metrics(
+        steps=len(log["t"]),
+        min_clearance=clear if np.isfinite(clear) else None,
+        collided=bool(np.isfinite(clear) and clear < 0.0),
+        collisions=collisions(sim.records),
+        max_input_ratio=float(np.max(np.abs(log["input"]) / u_max)),
+        u2_variation=np.sum(np.abs(np.diff(log["input"][:, :, 1], axis=0)), axis=0).tolist(),
+        u2_sign_flips=np.sum(log["input"][1:, :, 1] * log["input"][:-1, :, 1] < 0, axis=0).tolist(),
+        formation_error=formation_error(last_state[:, :2], last_place[:, :2], sim.scenario.formation.edges),
+        tracking_error=float(np.max(np.linalg.norm(last_state[:, :2] - last_place[:, :2], axis=1))),
+        safety_interventions=int(np.sum(log["safety_intervention"])),
+        sdp_fallbacks=int(np.sum(log["fallback"])),
+        sdp_fallback_reasons=dict(Counter(str(x) for x in log["sdp_reason"].ravel() if x)),
+        sdp_not_optimal=int(np.sum(log["sdp_status"] != "optimal")),
+        sdp_time_median_ms=float(np.median(times)),
+        sdp_time_p95_ms=float(np.percentile(times, 95)),
+        solver_time_median_ms=float(np.nanmedian(solver)) if np.any(np.isfinite(solver)) else None,
+        wall_seconds=wall_time,
+        simulated_seconds=sim.t,
+        real_time_factor=sim.t / wall_time if wall_time > 0 else None,
         **replan_metrics(sim),
-    }
+    )
 
 
 def replan_metrics(sim: Simulation) -> dict[str, Any]:
@@ -249,5 +286,5 @@ def summary(sim: Simulation, wall_time: float) -> dict[str, Any]:
             "frame": "reference" if sc.formation.rotate_with_heading else "world",
         },
         "obstacles": [o.as_dict() for o in sim.obstacles],
-        "metrics": metrics(sim, wall_time),
+        "metrics": metrics(sim, wall_time).as_dict() if sim.records else {"steps": 0},
     }

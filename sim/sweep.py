@@ -208,19 +208,18 @@ def run_outcome(scenario_text: str, run: int, seed: int, duration: float | None 
                 {
                     "status": "ok",
                     "error": "",
-                    "collided": m["collided"],
+                    "collided": m.collided,
                     "collision": "; ".join(
-                        f"robot {c['robot']} at t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep"
-                        for c in m["collisions"]
+                        f"robot {c['robot']} at t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep" for c in m.collisions
                     ),
-                    "safety_interventions": m["safety_interventions"],
-                    "min_clearance": m["min_clearance"],
-                    "max_input_ratio": m["max_input_ratio"],
-                    "formation_error": m["formation_error"],
-                    "tracking_error": m["tracking_error"],
-                    "replans": m["replans"],
-                    "replan_failures": m["replan_failures"],
-                    "sdp_fallbacks": m["sdp_fallbacks"],
+                    "safety_interventions": m.safety_interventions,
+                    "min_clearance": m.min_clearance,
+                    "max_input_ratio": m.max_input_ratio,
+                    "formation_error": m.formation_error,
+                    "tracking_error": m.tracking_error,
+                    "replans": m.replans,
+                    "replan_failures": m.replan_failures,
+                    "sdp_fallbacks": m.sdp_fallbacks,
                     "hinf_ratio": hinf_ratio(sim),
                 }
             )

@@ -40,8 +40,8 @@ def test_example1_without_obstacle_converges(example1):
     sc = replace(example1, obstacles=())
     _, m, log = run(sc, 40.0)
     assert_within_limits(sc, log)
-    assert m["sdp_fallbacks"] == 0
-    assert m["formation_error"] < 1e-3 and m["tracking_error"] < 1e-3
+    assert m.sdp_fallbacks == 0
+    assert m.formation_error < 1e-3 and m.tracking_error < 1e-3
     # The errors shrink: after 20 s every robot is within 5 cm of its place and stays there.
     track = np.linalg.norm(log["state"][..., :2] - log["reference"][..., :2], axis=-1)
     assert track[0].max() > 0.9
@@ -54,7 +54,7 @@ def test_converges_with_parameters_off_by_the_full_bound(example1, corner):
     sim, m, log = run(sc, 40.0)
     np.testing.assert_allclose(np.abs(sim.team.dbeta), np.tile(sc.params.dbeta_max, (3, 1)))
     assert_within_limits(sc, log)
-    assert m["formation_error"] < 1e-2 and m["tracking_error"] < 1e-2
+    assert m.formation_error < 1e-2 and m.tracking_error < 1e-2
 
 
 @pytest.mark.slow
@@ -63,7 +63,7 @@ def test_circle_reference(example1, rotate):
     sc = moved_to(example1, Circle((0.0, 0.0), 10.0, 1.0, -np.pi / 2), rotate)
     _, m, log = run(sc, 40.0)
     assert_within_limits(sc, log)
-    assert m["formation_error"] < 1e-2 and m["tracking_error"] < 1e-2
+    assert m.formation_error < 1e-2 and m.tracking_error < 1e-2
     # The team really goes round: the leader has turned by 40 s / 10 s = 4 rad.
     heading = np.unwrap(log["reference"][:, 0, 2])
     assert heading[-1] - heading[0] > 3.5

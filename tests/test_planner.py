@@ -27,14 +27,14 @@ def test_paper_examples_avoid_and_rejoin(name, request):
     sc = request.getfixturevalue(name)
     _, m, log = run(sc)
     assert_no_collision(sc, sc.obstacles, log)
-    assert m["min_clearance"] > 0.1
+    assert m.min_clearance > 0.1
     assert np.all(np.abs(log["input"]) <= sc.params.u_max_array + 1e-12)
-    assert m["replans"] >= 1 and m["replan_failures"] == 0
+    assert m.replans >= 1 and m.replan_failures == 0
     assert set(log["replan_action"]) == {"new plan"}
     # Passed the obstacle, back in formation and on the original reference, on schedule.
     obstacle_x = sc.obstacles[0].polygon(float(log["t"][-1]))[:, 0].max()
     assert log["state"][-1, :, 0].min() > obstacle_x + 5
-    assert m["formation_error"] < 0.02 and m["tracking_error"] < 0.02
+    assert m.formation_error < 0.02 and m.tracking_error < 0.02
     np.testing.assert_allclose(log["reference"][-1, 0], log["original_reference"][-1], atol=1e-9)
     # The detour really left the original reference.
     assert np.max(np.abs(log["reference"][:, 0, 1] - log["original_reference"][:, 1])) > 0.5
@@ -100,8 +100,8 @@ def test_two_obstacles_and_a_diagonal_crossing(example1):
         sc = replace(example1, obstacles=tuple(obstacles), duration=90.0)
         _, m, log = run(sc)
         assert_no_collision(sc, obstacles, log)
-        assert m["replans"] >= 1
-        assert m["formation_error"] < 0.05 and m["tracking_error"] < 0.05
+        assert m.replans >= 1
+        assert m.formation_error < 0.05 and m.tracking_error < 0.05
         assert np.all(np.abs(log["input"]) <= sc.params.u_max_array + 1e-12)
 
 
@@ -141,7 +141,7 @@ def test_example2_as_in_figure_4_waits_on_its_line():
     assert np.abs(log["dense_state"][log["dense_t"] > 15.0][..., 1]).max() < 1.1  # once past the start off formation
     near = (log["t"] > 26.0) & (log["t"] < 45.0)
     assert log["reference"][near, 0, 3].min() < 0.05  # it slowed to a standstill to let the box pass
-    assert m["formation_error"] < 0.1 and m["tracking_error"] < 0.1
+    assert m.formation_error < 0.1 and m.tracking_error < 0.1
 
 
 @pytest.mark.slow

@@ -64,9 +64,9 @@ def test_turning_offsets_round_an_obstacle_on_a_circle():
     sc = turning(load_scenario(str(SCENARIOS / "circle.toml")))
     _, m, log = run(sc, 60.0)
     assert_safe(sc, log)
-    assert m["replans"] >= 1
-    assert m["sdp_fallbacks"] == 0
-    assert m["formation_error"] < 0.02 and m["tracking_error"] < 0.02
+    assert m.replans >= 1
+    assert m.sdp_fallbacks == 0
+    assert m.formation_error < 0.02 and m.tracking_error < 0.02
 
 
 def with_robot(scenario, i, initial):
@@ -86,7 +86,7 @@ def test_a_robot_facing_away_is_driven_to_its_place(example1):
     assert np.any(np.abs(log["input"][:4, 1]) > 0.5)  # it moves at once
     # The fallback hands back to the SDP once the robot has turned round.
     assert not log["fallback"][-20:, 1].any()
-    assert m["formation_error"] < 1e-3 and m["tracking_error"] < 1e-3
+    assert m.formation_error < 1e-3 and m.tracking_error < 1e-3
 
 
 @pytest.mark.slow
@@ -98,7 +98,7 @@ def test_weights_the_sdp_cannot_meet_still_move_the_team(example1):
     assert_safe(sc, log)
     assert log["fallback"].all()
     assert all("gamma too small" in r for r in log["sdp_reason"].ravel())
-    assert m["formation_error"] < 0.05 and m["tracking_error"] < 0.05
+    assert m.formation_error < 0.05 and m.tracking_error < 0.05
 
 
 @pytest.mark.slow
@@ -131,10 +131,10 @@ def test_a_way_round_further_aside_than_three_metres_is_found(example1):
     sc = replace(example1, obstacles=(box,))
     _, m, log = run(sc, 70.0)
     assert_safe(sc, log)
-    assert m["replans"] >= 1 and m["replan_failures"] == 0
+    assert m.replans >= 1 and m.replan_failures == 0
     assert "stopping" not in set(log["replan_action"])
     assert log["state"][-1, :, 0].min() > 10.0  # past the box, on schedule
-    assert m["formation_error"] < 0.02 and m["tracking_error"] < 0.02
+    assert m.formation_error < 0.02 and m.tracking_error < 0.02
 
 
 @pytest.mark.slow
@@ -150,11 +150,11 @@ def test_the_safety_filter_stops_a_robot_short_of_an_obstacle(example1, moving):
     off = replace(example1, obstacles=obstacles, planner=replace(example1.planner, enabled=False))
     unfiltered = replace(off, controller=replace(off.controller, safety_filter=False))
     m0 = run(unfiltered, 56.0)[1]
-    assert m0["min_clearance"] < 0.0 and m0["safety_interventions"] == 0
+    assert m0.min_clearance < 0.0 and m0.safety_interventions == 0
     _, m, log = run(off, 56.0)
     assert_safe(off, log)
-    assert m["min_clearance"] > 0.0
-    assert m["safety_interventions"] > 0
+    assert m.min_clearance > 0.0
+    assert m.safety_interventions > 0
     first = int(np.argmax(log["safety_intervention"].any(axis=1)))
     assert first > 0 and not log["safety_intervention"][:first].any()  # nothing until it matters
 
@@ -254,5 +254,5 @@ def test_a_robot_stopped_against_an_obstacle_turns_away(example1):
     )
     _, m, log = run(sc, 40.0)
     assert_safe(sc, log)
-    assert m["safety_interventions"] > 0
-    assert m["tracking_error"] < 0.1
+    assert m.safety_interventions > 0
+    assert m.tracking_error < 0.1
