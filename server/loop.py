@@ -24,10 +24,9 @@ from typing import Any, TypeVar
 import numpy as np
 
 from server.rules import MAX_OBSTACLES, RuleError, check_speed, check_weights
-from sim.avoidance import Action, Need, ReplanEvent, solve_need
-from sim.log import collisions, formation_error
+from sim.avoidance import Need, ReplanEvent, solve_need
+from sim.log import collisions, formation_error, replan_counts
 from sim.obstacles import Obstacle
-from sim.planner import OPTIMAL
 from sim.scenario import Scenario, ScenarioError, check_budget
 from sim.sdp import Weights
 from sim.simulation import Simulation, StepRecord
@@ -406,6 +405,7 @@ class SimulationLoop:
         plan = sim.active_plan
         plan_path = plan.dense_states[:, :2] if plan is not None and plan.t_end > t else np.zeros((0, 2))
         last = sim.records[-1] if sim.records else None
+        replans, failures = replan_counts(sim.events)
         events = sim.events[-10:]
         h = self._history
         self._snapshot = Snapshot(
@@ -439,8 +439,8 @@ class SimulationLoop:
             real_time_factor=t / self._wall_stepping if self._wall_stepping > 0 else float("nan"),
             achieved_speed=self._achieved_speed(),
             min_clearance=self._min_clearance.copy(),
-            replans=sum(e.action == Action.NEW_PLAN for e in sim.events),
-            replan_failures=sum(e.status != OPTIMAL for e in sim.events),
+            replans=replans,
+            replan_failures=failures,
             events=events,
             history={
                 "t": np.array(h["t"]),

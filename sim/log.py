@@ -19,12 +19,13 @@ Metrics, all over the whole run:
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
-from sim.avoidance import Action
+from sim.avoidance import Action, ReplanEvent
 from sim.planner import OPTIMAL
 from sim.sdp import worst_disturbance
 from sim.simulation import Simulation
@@ -243,12 +244,18 @@ def metrics(sim: Simulation, wall_time: float) -> Metrics:
     )
 
 
+def replan_counts(events: Sequence[ReplanEvent]) -> tuple[int, int]:
+    """Plans adopted, and attempts that failed (the summary's and the live status's)."""
+    return sum(e.action == Action.NEW_PLAN for e in events), sum(e.status != OPTIMAL for e in events)
+
+
 def replan_metrics(sim: Simulation) -> dict[str, Any]:
-    ev = sim.avoidance.events
+    ev = sim.events
     times = np.array([e.solve_time for e in ev]) * 1e3
+    replans, failures = replan_counts(ev)
     return {
-        "replans": sum(e.action == Action.NEW_PLAN for e in ev),
-        "replan_failures": sum(e.status != OPTIMAL for e in ev),
+        "replans": replans,
+        "replan_failures": failures,
         "replan_time_median_ms": float(np.median(times)) if len(times) else None,
         "replan_time_p95_ms": float(np.percentile(times, 95)) if len(times) else None,
         "replan_events": [
