@@ -291,11 +291,24 @@ def test_controls_plots_and_views_say_what_is_true(live, browser):
     assert "gamma" in scene._notice
     page.wait_for_function("document.body.innerText.includes('Refused')", timeout=5000)
 
-    # The top-down preset (key T in the page at /) looks straight down at the team.
-    assert api("POST", "/api/view/top") == 204
+    # The top-down preset: key t in the page at / looks straight down at the team.
+    home = browser.new_page(viewport={"width": 1200, "height": 800})
+    home.goto(http + "/")
+    home.wait_for_function("document.getElementById('status').textContent.includes('real-time factor')")
+    assert "-x" not in home.locator("#status").inner_text()  # it once read "real-time factor -x"
+    home.locator("h1").click()  # the page, not the embedded scene, has the focus
+
+    def looks_down() -> bool:
+        direction = np.asarray(client.camera.look_at) - np.asarray(client.camera.position)
+        return direction[2] / np.linalg.norm(direction) < -0.99
+
+    assert not looks_down()
+    home.keyboard.press("t")
+    wait_for(looks_down, 10, "the key t to give a top-down view")
+    home.close()
+    assert api("POST", "/api/view/top") == 204  # the same through the API
     time.sleep(1.0)
-    direction = np.asarray(client.camera.look_at) - np.asarray(client.camera.position)
-    assert direction[2] / np.linalg.norm(direction) < -0.99
+    assert looks_down()
     canvas = page.locator("canvas").first.bounding_box()
     assert_team_in_view(loop, client, canvas)
 
