@@ -25,33 +25,14 @@ import numpy as np
 
 from formation_sim.files import write_atomic
 from sim.scenario import Scenario, ScenarioError, scenario_toml
-from sim.sdp import WEIGHT_RANGES, Weights
-from sim.sweep import WEIGHT_NAMES, SweepSpec, run_outcome, run_scenario
+from sim.sdp import Weights
+from sim.sweep import WEIGHT_NAMES, RunRow, SweepSpec, run_outcome, run_scenario
 
-COLUMNS = [
-    "run",
-    "seed",
-    "status",
-    "collided",
-    "collision",
-    "min_clearance",
-    "max_input_ratio",
-    "formation_error",
-    "tracking_error",
-    "replans",
-    "replan_failures",
-    "sdp_fallbacks",
-    "safety_interventions",
-    "hinf_ratio",
-    "wall_time",
-    *WEIGHT_RANGES,
-    "param_error_max",
-    "scenario_file",
-    "error",
-]
+COLUMNS = [name for name in RunRow(0, 0).as_dict() if name != "traceback"]
+"""runs.csv's columns: a RunRow's fields, the weights flattened."""
 
 
-def _local(jobs: list[tuple[str, int, int, float | None]], workers: int) -> Iterator[dict[str, Any]]:
+def _local(jobs: list[tuple[str, int, int, float | None]], workers: int) -> Iterator[RunRow]:
     # Spawned workers: no threads or solver state inherited from this process.
     ctx = multiprocessing.get_context("spawn")
     from formation_sim.quiet import quiet_solvers
@@ -73,7 +54,7 @@ def _local(jobs: list[tuple[str, int, int, float | None]], workers: int) -> Iter
             p.join(timeout=10)
 
 
-def _dask(jobs: list[tuple[str, int, int, float | None]], scheduler: Any) -> Iterator[dict[str, Any]]:
+def _dask(jobs: list[tuple[str, int, int, float | None]], scheduler: Any) -> Iterator[RunRow]:
     """On a Dask cluster: `scheduler` is an address or a distributed.Client / LocalCluster."""
     from distributed import Client
     from distributed import as_completed as dask_completed
@@ -98,8 +79,8 @@ def run_sweep(
     duration: float | None = None,
     resume: bool = False,
     progress: bool = True,
-    runner: Callable[..., Iterable[dict[str, Any]]] | None = None,
-) -> list[dict[str, Any]]:
+    runner: Callable[..., Iterable[RunRow]] | None = None,
+) -> list[RunRow]:
     out.mkdir(parents=True, exist_ok=True)
     spec_file = out / "sweep.json"
     spec_json = json.dumps({"spec": asdict(spec), "duration": duration, "scenario": base.name}, indent=2)
@@ -117,9 +98,9 @@ def run_sweep(
             except json.JSONDecodeError:  # a row torn by an interruption: that run is done again
                 continue
             if isinstance(row, dict) and "run" in row:
-                done[row["run"]] = row
+                done[row["run"]] = RunRow.of(row)
         # Only whole rows stay, so that what is appended starts on a line of its own.
-        write_atomic(results, "".join(json.dumps(r, default=_json_default) + "\n" for r in done.values()))
+        write_atomic(results, "".join(json.dumps(r.as_dict(), default=_json_default) + "\n" for r in done.values()))
     (out / "runs").mkdir(exist_ok=True)
     jobs = []
     for run, seed in enumerate(spec.seeds()):
@@ -141,14 +122,14 @@ def run_sweep(
         from tqdm import tqdm
 
         bar = tqdm(total=spec.runs, initial=len(done), unit="run", desc="sweep")
-    failures = sum(r["status"] != "ok" for r in done.values())
+    failures = sum(r.status != "ok" for r in done.values())
     with results.open("a") as f:
         for row in stream:
-            row["scenario_file"] = f"runs/{row['run']:05d}.toml"
-            f.write(json.dumps(row, default=_json_default) + "\n")
+            row.scenario_file = f"runs/{row.run:05d}.toml"
+            f.write(json.dumps(row.as_dict(), default=_json_default) + "\n")
             f.flush()
-            done[row["run"]] = row
-            failures += row["status"] != "ok"
+            done[row.run] = row
+            failures += row.status != "ok"
             if bar is not None:
                 bar.set_postfix(failures=failures)
                 bar.update(1)
@@ -173,7 +154,8 @@ def _json_default(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not JSON")
 
 
-def write_table(rows: list[dict[str, Any]], path: Path) -> None:
+def write_table(runs: list[RunRow], path: Path) -> None:
+    rows = [r.as_dict() for r in runs]
     buf = io.StringIO(newline="")
     writer = csv.DictWriter(buf, fieldnames=COLUMNS, extrasaction="ignore")
     writer.writeheader()
@@ -182,7 +164,8 @@ def write_table(rows: list[dict[str, Any]], path: Path) -> None:
     write_atomic(path, buf.getvalue())
 
 
-def study_numbers(rows: list[dict[str, Any]]) -> dict[str, Any]:
+def study_numbers(runs: list[RunRow]) -> dict[str, Any]:
+    rows = [r.as_dict() for r in runs]
     ok = [r for r in rows if r["status"] == "ok"]
 
     def values(key: str) -> np.ndarray:
@@ -218,15 +201,16 @@ def _nan(v: Any) -> bool:
     return isinstance(v, float) and math.isnan(v)
 
 
-def write_report(rows: list[dict[str, Any]], spec: SweepSpec, base: Scenario, out: Path) -> None:
+def write_report(runs: list[RunRow], spec: SweepSpec, base: Scenario, out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    numbers = study_numbers(rows)
+    numbers = study_numbers(runs)
+    numbers["measured_gain"] = measured_gains(base, [r for r in runs if r.status == "ok"])
+    rows = [r.as_dict() for r in runs]  # the report reads the table's columns
     ok = [r for r in rows if r["status"] == "ok"]
-    numbers["measured_gain"] = measured_gains(base, ok)
     figures = []
 
     def hist(key: str, title: str, xlabel: str, name: str) -> None:
@@ -280,12 +264,12 @@ img{{max-width:48%;margin:4px}}</style></head><body>
     write_atomic(out / "report.json", json.dumps(numbers, indent=2))
 
 
-def measured_gains(base: Scenario, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def measured_gains(base: Scenario, runs: list[RunRow]) -> list[dict[str, Any]]:
     """For each set of weights the runs used: the closed loop's measured L2 gain from w to
     z on the LPV model (`theorem.measured_gain`, 30 samples), beside gamma sqrt(r)."""
     from sim.theorem import measured_gain
 
-    combos = sorted({tuple(r[k] for k in WEIGHT_NAMES) for r in rows})
+    combos = sorted({tuple(r.weights[k] for k in WEIGHT_NAMES) for r in runs})
     out = []
     for combo in combos:
         gain, bound = measured_gain(replace(base, weights=Weights(**dict(zip(WEIGHT_NAMES, combo, strict=True)))), 30)

@@ -21,7 +21,7 @@ import itertools
 import math
 import time
 import traceback
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -187,45 +187,73 @@ def hinf_ratio(sim: Simulation) -> float:
     return z2 / (w2 + j0) if w2 + j0 > 0 else float("nan")
 
 
-def run_outcome(scenario_text: str, run: int, seed: int, duration: float | None = None) -> dict[str, Any]:
+@dataclass
+class RunRow:
+    """One run of a study: what it was, what it came to, or why it failed. `as_dict` is its
+    row in results.jsonl and runs.csv (the weights flattened into q1 ... gamma)."""
+
+    run: int
+    seed: int
+    status: str = "ok"
+    """'ok' or 'failed'."""
+    collided: bool | None = None
+    collision: str = ""
+    min_clearance: float | None = None
+    max_input_ratio: float | None = None
+    formation_error: float | None = None
+    tracking_error: float | None = None
+    replans: int | None = None
+    replan_failures: int | None = None
+    sdp_fallbacks: int | None = None
+    safety_interventions: int | None = None
+    hinf_ratio: float | None = None
+    wall_time: float = 0.0
+    weights: dict[str, float] = field(default_factory=dict)
+    param_error_max: float | None = None
+    scenario_file: str = ""
+    error: str = ""
+    traceback: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        flat = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "weights"}
+        at = list(flat).index("param_error_max")
+        items = list(flat.items())
+        return dict(items[:at] + [(n, self.weights.get(n)) for n in WEIGHT_NAMES] + items[at:])
+
+    @staticmethod
+    def of(row: dict[str, Any]) -> RunRow:
+        """A row read back (results.jsonl)."""
+        known = {f.name for f in fields(RunRow)} - {"weights"}
+        weights = {n: row[n] for n in WEIGHT_NAMES if row.get(n) is not None}
+        return RunRow(**{k: v for k, v in row.items() if k in known}, weights=weights)
+
+
+def run_outcome(scenario_text: str, run: int, seed: int, duration: float | None = None) -> RunRow:
     """Run one scenario (as TOML text, so that it travels to any worker) and summarise it.
     Never raises: a failure is a row with its error."""
     import warnings
 
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
     start = time.perf_counter()
-    row: dict[str, Any] = {"run": run, "seed": seed}
+    row = RunRow(run, seed)
     try:
         scenario = parse_scenario(scenario_text)
-        row.update({name: getattr(scenario.weights, name) for name in WEIGHT_NAMES})
-        row["param_error_max"] = (
-            float(np.max(np.abs(scenario.param_error))) if scenario.param_error is not None else None
-        )
+        row.weights = scenario.weights.as_dict()
+        if scenario.param_error is not None:
+            row.param_error_max = float(np.max(np.abs(scenario.param_error)))
         with Simulation(scenario) as sim:
             sim.run(duration)
             m = metrics(sim, time.perf_counter() - start)
-            row.update(
-                {
-                    "status": "ok",
-                    "error": "",
-                    "collided": m.collided,
-                    "collision": "; ".join(
-                        f"robot {c['robot']} at t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep" for c in m.collisions
-                    ),
-                    "safety_interventions": m.safety_interventions,
-                    "min_clearance": m.min_clearance,
-                    "max_input_ratio": m.max_input_ratio,
-                    "formation_error": m.formation_error,
-                    "tracking_error": m.tracking_error,
-                    "replans": m.replans,
-                    "replan_failures": m.replan_failures,
-                    "sdp_fallbacks": m.sdp_fallbacks,
-                    "hinf_ratio": hinf_ratio(sim),
-                }
+            row.collided, row.safety_interventions = m.collided, m.safety_interventions
+            row.collision = "; ".join(
+                f"robot {c['robot']} at t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep" for c in m.collisions
             )
+            row.min_clearance, row.max_input_ratio = m.min_clearance, m.max_input_ratio
+            row.formation_error, row.tracking_error = m.formation_error, m.tracking_error
+            row.replans, row.replan_failures, row.sdp_fallbacks = m.replans, m.replan_failures, m.sdp_fallbacks
+            row.hinf_ratio = hinf_ratio(sim)
     except Exception as exc:  # recorded, never fatal to the sweep
-        row.update(
-            {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=5)}
-        )
-    row["wall_time"] = time.perf_counter() - start
+        row.status, row.error = "failed", f"{type(exc).__name__}: {exc}"
+        row.traceback = traceback.format_exc(limit=5)
+    row.wall_time = time.perf_counter() - start
     return row

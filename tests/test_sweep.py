@@ -46,7 +46,7 @@ def spec():
 
 
 def outcomes(rows):
-    return [{k: r[k] for k in OUTCOMES} for r in rows]
+    return [{k: r.as_dict()[k] for k in OUTCOMES} for r in rows]
 
 
 @pytest.fixture(scope="module")
@@ -75,9 +75,9 @@ def test_local_and_dask_give_the_same_rows(example1, spec, local_rows, tmp_path)
     from distributed import Client, LocalCluster
 
     _, rows = local_rows
-    assert [r["run"] for r in rows] == list(range(12))
-    assert all(r["status"] == "ok" for r in rows)
-    assert {r["gamma"] for r in rows} == {1.2, 2.0}
+    assert [r.run for r in rows] == list(range(12))
+    assert all(r.status == "ok" for r in rows)
+    assert {r.weights["gamma"] for r in rows} == {1.2, 2.0}
     with (
         LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
         Client(cluster) as client,
@@ -132,8 +132,8 @@ def test_a_failing_run_is_recorded(example1, tmp_path):
             )
 
     rows = run_sweep(example1, spec, tmp_path, duration=4.0, progress=False, runner=one_breaks)
-    assert [r["status"] for r in rows] == ["ok", "ok", "failed", "ok"]
-    assert "unknown key 'broken'" in rows[2]["error"] and rows[2]["seed"] == spec.seeds()[2]
+    assert [r.status for r in rows] == ["ok", "ok", "failed", "ok"]
+    assert "unknown key 'broken'" in rows[2].error and rows[2].seed == spec.seeds()[2]
     with (tmp_path / "runs.csv").open() as f:
         table = list(csv.DictReader(f))
     assert table[2]["status"] == "failed" and "broken" in table[2]["error"]
@@ -169,7 +169,7 @@ def test_a_run_replays_alone(local_rows, tmp_path):
             "-m",
             "formation_sim",
             "run",
-            str(out / row["scenario_file"]),
+            str(out / row.scenario_file),
             "--out",
             str(tmp_path),
             "--duration",
@@ -180,8 +180,8 @@ def test_a_run_replays_alone(local_rows, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     m = json.loads((tmp_path / "summary.json").read_text())["metrics"]
-    assert m["min_clearance"] == pytest.approx(row["min_clearance"], abs=1e-12)
-    assert m["formation_error"] == pytest.approx(row["formation_error"], abs=1e-12)
+    assert m["min_clearance"] == pytest.approx(row.min_clearance, abs=1e-12)
+    assert m["formation_error"] == pytest.approx(row.formation_error, abs=1e-12)
 
 
 def test_scenario_file_round_trip(example1, example2):
@@ -258,7 +258,7 @@ def test_the_hinf_ratio_of_a_row_recomputed_from_its_log(local_rows):
 
     out, rows = local_rows
     row = rows[5]
-    sc = load_scenario(str(out / row["scenario_file"]))
+    sc = load_scenario(str(out / row.scenario_file))
     with Simulation(sc) as sim:
         sim.run(DURATION)
         log, cert, dbeta = log_arrays(sim), certificate_arrays(sim), sim.team.dbeta
@@ -271,5 +271,5 @@ def test_the_hinf_ratio_of_a_row_recomputed_from_its_log(local_rows):
     w_true = dbeta / sc.params.dbeta_max * log["input"]  # w_j = dbeta_j u_j / dbeta_j,max
     w2 = w.gamma**2 * w.r * np.sum(w_true**2)
     j0 = float(np.sum(cert["alpha1"][0] + cert["alpha2"][0]))
-    assert row["hinf_ratio"] == pytest.approx(z2 / (w2 + j0), rel=1e-9)
-    assert 0.0 < row["hinf_ratio"] < 1.0
+    assert row.hinf_ratio == pytest.approx(z2 / (w2 + j0), rel=1e-9)
+    assert 0.0 < row.hinf_ratio < 1.0
