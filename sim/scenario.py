@@ -333,25 +333,27 @@ class _Parser:
     def reference(self, tbl: dict[str, Any]) -> Reference:
         kind = tbl.get("kind", "line")
         if kind == "line":
-            self.keys(tbl, "[reference]", {"kind", "start", "heading", "speed"})
-            start = self.vector(tbl, "start", "reference", 2, [0.0, 0.0])
+            self.keys(tbl, "[reference]", {"kind"} | settable(StraightLine))
+            d = StraightLine()
+            start = self.vector(tbl, "start", "reference", 2, list(d.start))
             return StraightLine(
                 start=(float(start[0]), float(start[1])),
-                heading=self.number(tbl, "heading", "reference", 0.0),
-                speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0),
+                heading=self.number(tbl, "heading", "reference", d.heading),
+                speed=self.number(tbl, "speed", "reference", d.speed, lo=0.0, hi=10.0),
             )
         if kind == "circle":
-            self.keys(tbl, "[reference]", {"kind", "center", "radius", "speed", "start_angle", "ccw"})
-            center = self.vector(tbl, "center", "reference", 2, [0.0, 0.0])
+            self.keys(tbl, "[reference]", {"kind"} | settable(Circle))
+            d = Circle()
+            center = self.vector(tbl, "center", "reference", 2, list(d.center))
             return Circle(
                 center=(float(center[0]), float(center[1])),
-                radius=self.number(tbl, "radius", "reference", 10.0, lo=0.5, hi=1e5),
-                speed=self.number(tbl, "speed", "reference", 1.0, lo=0.0, hi=10.0),
-                start_angle=self.number(tbl, "start_angle", "reference", -math.pi / 2),
-                ccw=self.boolean(tbl, "ccw", "reference", True),
+                radius=self.number(tbl, "radius", "reference", d.radius, lo=0.5, hi=1e5),
+                speed=self.number(tbl, "speed", "reference", d.speed, lo=0.0, hi=10.0),
+                start_angle=self.number(tbl, "start_angle", "reference", d.start_angle),
+                ccw=self.boolean(tbl, "ccw", "reference", d.ccw),
             )
         if kind == "waypoints":
-            self.keys(tbl, "[reference]", {"kind", "points", "speed"})
+            self.keys(tbl, "[reference]", {"kind"} | settable(WaypointPath))
             pts = self.matrix(tbl, "points", "reference", 2)
             if len(pts) < 2:
                 raise ScenarioError("reference.points: at least 2 waypoints")
