@@ -75,7 +75,9 @@ def run_web_bench(quick: bool = False) -> Iterator[str]:
             for n in range(2 if quick else 5):
                 time.sleep(1.5)
                 # Let go on the reference the team follows, 8 s ahead (reference_path spans -10..30 s).
-                centre = loop.snapshot.reference_path[int((10.0 + 8.0) / 0.25)] + np.array([0.0, 0.2 * (-1) ** n])
+                centre = loop.snapshot.drawing.reference_path[int((10.0 + 8.0) / 0.25)] + np.array(
+                    [0.0, 0.2 * (-1) ** n]
+                )
                 box = Obstacle.from_vertices(centre + np.array([[-0.6, -0.6], [0.6, -0.6], [0.6, 0.6], [-0.6, 0.6]]))
                 made = loop.snapshot.plans_made
                 let_go = time.monotonic()

@@ -67,6 +67,24 @@ HISTORY = 240
 
 
 @dataclass(frozen=True)
+class Drawing:
+    """The presentation part of a snapshot: paths to draw, the last period for smooth motion,
+    the plots' history."""
+
+    step_t: np.ndarray
+    """Times of the last period's states `step_state` (S + 1,), for smooth display."""
+    step_state: np.ndarray
+    published: float
+    """time.monotonic() when this step was published."""
+    reference_path: np.ndarray
+    """The leader's reference being followed, from 10 s back to 30 s ahead, (K, 2)."""
+    original_path: np.ndarray
+    plan_path: np.ndarray
+    """The active regenerated reference (leader), (P, 2), empty when none."""
+    history: dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
 class Snapshot:
     """What the loop last published; readers never see the simulation itself."""
 
@@ -79,21 +97,11 @@ class Snapshot:
     """Simulated seconds per wall second asked for; inf: as fast as it goes."""
     state: np.ndarray
     place: np.ndarray
-    step_t: np.ndarray
-    """Times of the last period's states `step_state` (S + 1,), for smooth display."""
-    step_state: np.ndarray
-    published: float
-    """time.monotonic() when this step was published."""
     weights: Weights
     obstacles: dict[str, Obstacle]
     radii: np.ndarray
     margin: float
     u_max: np.ndarray
-    reference_path: np.ndarray
-    """The leader's reference being followed, from 10 s back to 30 s ahead, (K, 2)."""
-    original_path: np.ndarray
-    plan_path: np.ndarray
-    """The active regenerated reference (leader), (P, 2), empty when none."""
     plans_made: int
     fallback: np.ndarray
     statuses: tuple[str, ...]
@@ -116,7 +124,8 @@ class Snapshot:
     replans: int
     replan_failures: int
     events: tuple[ReplanEvent, ...]
-    history: dict[str, np.ndarray] = field(repr=False)
+    drawing: Drawing = field(repr=False)
+    """What the scene and the plots draw (not the simulation's state)."""
     error: str | None = None
 
 
@@ -417,17 +426,11 @@ class SimulationLoop:
             speed=self.speed,
             state=sim.state.copy(),
             place=sim.places_ahead(t, 0)[0][0],
-            step_t=self._step_t,
-            step_state=self._step_state,
-            published=time.monotonic(),
             weights=sim.weights,
             obstacles=dict(self.obstacles),
             radii=self.scenario.radii,
             margin=self.scenario.planner.safety_margin,
             u_max=self.scenario.params.u_max_array,
-            reference_path=ref,
-            original_path=orig,
-            plan_path=plan_path,
             plans_made=sim.plans_made,
             fallback=last.decision.fallback.copy() if last else np.zeros(self.scenario.n_robots, bool),
             statuses=tuple(r.status for r in last.decision.results) if last else (),
@@ -442,13 +445,21 @@ class SimulationLoop:
             replans=replans,
             replan_failures=failures,
             events=events,
-            history={
-                "t": np.array(h["t"]),
-                "u": np.array(h["u"]).reshape(-1, self.scenario.n_robots, 2),
-                "track": np.array(h["track"]).reshape(-1, self.scenario.n_robots),
-                "formation": np.array(h["formation"]),
-                "sdp_ms": np.array(h["sdp_ms"]),
-            },
+            drawing=Drawing(
+                step_t=self._step_t,
+                step_state=self._step_state,
+                published=time.monotonic(),
+                reference_path=ref,
+                original_path=orig,
+                plan_path=plan_path,
+                history={
+                    "t": np.array(h["t"]),
+                    "u": np.array(h["u"]).reshape(-1, self.scenario.n_robots, 2),
+                    "track": np.array(h["track"]).reshape(-1, self.scenario.n_robots),
+                    "formation": np.array(h["formation"]),
+                    "sdp_ms": np.array(h["sdp_ms"]),
+                },
+            ),
             error=self.error,
         )
         return self._snapshot

@@ -48,7 +48,7 @@ class PlotPanel:
 
     def update(self, snap: Snapshot) -> None:
         """New data every step; the series (colours, legend) only when the team changes."""
-        h = snap.history
+        h = snap.drawing.history
         n = len(snap.state)
         if n != self._robots:
             self._robots = n

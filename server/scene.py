@@ -279,13 +279,13 @@ class SceneView:
                 scene.add_line_segments(f"/trails/{i}", polyline(np.zeros((0, 2))), colour, thickness=0.04)
             )
         self._reference = scene.add_line_segments(
-            "/reference/followed", polyline(snap.reference_path), (40, 40, 40), thickness=0.05
+            "/reference/followed", polyline(snap.drawing.reference_path), (40, 40, 40), thickness=0.05
         )
         self._original = scene.add_line_segments(
-            "/reference/original", polyline(snap.original_path), (170, 170, 170), thickness=0.03
+            "/reference/original", polyline(snap.drawing.original_path), (170, 170, 170), thickness=0.03
         )
         self._plan = scene.add_line_segments(
-            "/reference/plan", polyline(snap.plan_path, 0.05), (255, 140, 0), thickness=0.08
+            "/reference/plan", polyline(snap.drawing.plan_path, 0.05), (255, 140, 0), thickness=0.08
         )
         self._team_handles = [
             *self._robots,
@@ -347,7 +347,7 @@ class SceneView:
         points = snap.state[:, :2]
         if kind == "scene":
             shapes = [ob.finite_polygon(snap.t, 20.0) for ob in snap.obstacles.values()]
-            points = np.concatenate([points, snap.reference_path, snap.original_path, *shapes])
+            points = np.concatenate([points, snap.drawing.reference_path, snap.drawing.original_path, *shapes])
         centre = np.r_[0.5 * (points.min(axis=0) + points.max(axis=0)), 0.0]
         extent = 0.5 * float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) + 2.0
         for client in self.server.get_clients().values():
@@ -437,12 +437,14 @@ class SceneView:
 
     def _display_state(self, snap: Snapshot) -> tuple[np.ndarray, float]:
         """The team at the display time: the last period replayed at the chosen speed."""
-        if not snap.running or not np.isfinite(snap.speed) or len(snap.step_t) < 2:
+        if not snap.running or not np.isfinite(snap.speed) or len(snap.drawing.step_t) < 2:
             return snap.state, snap.t
-        t = min(snap.step_t[0] + (time.monotonic() - snap.published) * snap.speed, snap.step_t[-1])
-        k = int(np.clip(np.searchsorted(snap.step_t, t) - 1, 0, len(snap.step_t) - 2))
-        a = (t - snap.step_t[k]) / (snap.step_t[k + 1] - snap.step_t[k])
-        return (1 - a) * snap.step_state[k] + a * snap.step_state[k + 1], t
+        t = min(
+            snap.drawing.step_t[0] + (time.monotonic() - snap.drawing.published) * snap.speed, snap.drawing.step_t[-1]
+        )
+        k = int(np.clip(np.searchsorted(snap.drawing.step_t, t) - 1, 0, len(snap.drawing.step_t) - 2))
+        a = (t - snap.drawing.step_t[k]) / (snap.drawing.step_t[k + 1] - snap.drawing.step_t[k])
+        return (1 - a) * snap.drawing.step_state[k] + a * snap.drawing.step_state[k + 1], t
 
     def _frame(self) -> None:
         snap = self.loop.snapshot
@@ -466,12 +468,12 @@ class SceneView:
                 self._last_plot_version = snap.version
                 for i, node in enumerate(self._trail_nodes):
                     node.points = polyline(np.array(self._trails[i]))
-                self._reference.points = polyline(snap.reference_path)
-                self._original.points = polyline(snap.original_path)
+                self._reference.points = polyline(snap.drawing.reference_path)
+                self._original.points = polyline(snap.drawing.original_path)
                 if snap.plans_made != self._plans_shown:
                     self.plan_shown_at = time.monotonic()  # for the benchmark's latency
                 self._plans_shown = snap.plans_made
-                self._plan.points = polyline(snap.plan_path, 0.05)
+                self._plan.points = polyline(snap.drawing.plan_path, 0.05)
                 self.plots.update(snap)
                 self._show_weights(snap)  # the controls say what the simulation has
                 self.play.label = "Pause" if snap.running else "Play"

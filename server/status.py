@@ -35,7 +35,7 @@ def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str
             f"**COLLISION** ({len(snap.collisions)}): robot {c['robot']} overlapped an obstacle at "
             f"t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep  "
         )
-    h = snap.history
+    h = snap.drawing.history
     if len(h["t"]):
         formation, track = h["formation"][-1], h["track"][-1].max()
         lines.append(f"errors now: formation {formation:.3f} m, tracking (worst robot) {track:.3f} m  ")
