@@ -75,6 +75,7 @@ def test_circle_reference(example1, rotate):
         np.testing.assert_allclose(rel, sc.formation.places[1:], atol=0.05)
 
 
+@pytest.mark.slow
 def test_waypoint_reference(example1):
     sc = moved_to(example1, WaypointPath(((0.0, -10.0), (15.0, -5.0), (25.0, 5.0), (40.0, 0.0))))
     log = run(sc, 30.0)[2]

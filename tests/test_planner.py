@@ -105,6 +105,7 @@ def test_two_obstacles_and_a_diagonal_crossing(example1):
         assert np.all(np.abs(log["input"]) <= sc.params.u_max_array + 1e-12)
 
 
+@pytest.mark.slow
 def test_obstacle_dropped_on_the_team(example1):
     # A box over the leader from the start: no plan can exist; the team stops, retries, and nothing crashes.
     box = Obstacle.from_vertices(np.array([[-52.0, -0.6], [-49.5, -0.6], [-49.5, 0.6], [-52.0, 0.6]]))
