@@ -414,8 +414,9 @@ class SimulationLoop:
         plan = sim.active_plan
         plan_path = plan.dense_states[:, :2] if plan is not None and plan.t_end > t else np.zeros((0, 2))
         last = sim.records[-1] if sim.records else None
-        replans, failures = replan_counts(sim.events)
-        events = sim.events[-10:]
+        all_events = sim.events
+        replans, failures = replan_counts(all_events)
+        events = all_events[-10:]
         h = self._history
         self._snapshot = Snapshot(
             version=next(self._versions),

@@ -23,7 +23,7 @@ from server.drawing import BODY, COLOURS, LEGEND, extrude, grip_point, heading_w
 from server.guard import guarded_handshakes
 from server.loop import SimulationLoop, Snapshot
 from server.plots import PlotPanel
-from server.rules import RuleError, check_speed, check_weights, scenario_file
+from server.rules import RuleError, check_speed, check_weights, scenario_file, scenario_names
 from server.settings import Settings
 from server.status import status_text
 from sim.obstacles import Obstacle
@@ -41,15 +41,16 @@ def log_of(value: float) -> float:
     return round(math.log10(value), 2)
 
 
-def scenario_names(directory: Path) -> dict[str, str]:
-    """The scenarios on offer: file stem -> the name inside (unreadable files left out)."""
-    names = {}
-    for path in sorted(directory.glob("*.toml")):
+def scenario_titles(directory: Path) -> dict[str, str]:
+    """The scenarios on offer (`server.rules.scenario_names`), each with the name inside it:
+    the dropdown shows the loaded one by it (unreadable files left out)."""
+    titles = {}
+    for stem in scenario_names(directory):
         try:
-            names[path.stem] = load_scenario(str(path)).name
+            titles[stem] = load_scenario(str(scenario_file(stem, directory))).name
         except ScenarioError:
             continue
-    return names
+    return titles
 
 
 class SceneView:
@@ -116,8 +117,8 @@ class SceneView:
             self.speed = gui.add_slider(
                 "Speed (x real time)", min=0.25, max=20.0, step=0.25, initial_value=min(max(snap.speed, 0.25), 20.0)
             )
-            self._scenario_names = scenario_names(self.settings.scenarios_dir)
-            names = list(self._scenario_names) or ["-"]
+            self._scenario_titles = scenario_titles(self.settings.scenarios_dir)
+            names = list(self._scenario_titles) or ["-"]
             self.scenario = gui.add_dropdown("Scenario", names, initial_value=names[0])
             self._load_button = load = gui.add_button("Load scenario", hint="starts paused at 1x")
         with gui.add_folder("Weights"):
@@ -302,7 +303,7 @@ class SceneView:
         self._followed = None
         self.plots.forget_team()
         self._last_plot_version = -1  # the old run's plot lines go at once
-        shown = next((stem for stem, name in self._scenario_names.items() if name == snap.scenario_name), None)
+        shown = next((stem for stem, name in self._scenario_titles.items() if name == snap.scenario_name), None)
         if shown is not None:
             self.scenario.value = shown  # the dropdown says what runs
         centre = snap.state[:, :2].mean(axis=0)

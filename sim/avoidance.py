@@ -170,22 +170,7 @@ def stopping_plan(start: np.ndarray, params: RobotParams, period: float, t0: flo
     inputs_arr = np.array(inputs)
     states, dense = rollout(start, inputs_arr, beta, period)
     dense_t = t0 + period / PLAN_SUBSTEPS * np.arange(len(dense))
-    return Plan(
-        status=STOPPING,
-        t0=t0,
-        period=period,
-        inputs=inputs_arr,
-        states=states,
-        dense_t=dense_t,
-        dense_states=dense,
-        min_clearance=np.nan,
-        end_error=np.nan,
-        iterations=0,
-        n_binaries=0,
-        solve_time=0.0,
-        milp_time=0.0,
-        beta=beta,
-    )
+    return Plan(STOPPING, t0, period, inputs_arr, states, dense_t, dense, beta)
 
 
 class Avoidance:

@@ -65,17 +65,18 @@ class Plan:
     dense_t: np.ndarray
     dense_states: np.ndarray
     """The rollout at every substep, (M S + 1, 5)."""
-    min_clearance: float
-    """Least distance from any robot's disc (at its place) to any obstacle, densely."""
-    end_error: float
-    iterations: int
-    n_binaries: int
-    solve_time: float
-    """Wall time (s): reported, never used to decide anything in a headless run."""
-    milp_time: float
     beta: np.ndarray
-    milp_nodes: int = 0
     """The nominal betas of the rollout."""
+    min_clearance: float = np.nan
+    """Least distance from any robot's disc (at its place) to any obstacle, densely (nan:
+    not checked, as for a stop)."""
+    end_error: float = np.nan
+    iterations: int = 0
+    n_binaries: int = 0
+    solve_time: float = 0.0
+    """Wall time (s): reported, never used to decide anything in a headless run."""
+    milp_time: float = 0.0
+    milp_nodes: int = 0
 
     @property
     def ok(self) -> bool:
