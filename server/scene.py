@@ -121,6 +121,8 @@ class SceneView:
             names = list(self._scenario_titles) or ["-"]
             self.scenario = gui.add_dropdown("Scenario", names, initial_value=names[0])
             self._load_button = load = gui.add_button("Load scenario", hint="starts paused at 1x")
+        with gui.add_folder("Status"):  # near the top: what is true now comes first
+            self.status = gui.add_markdown("")
         with gui.add_folder("Weights"):
             gui.add_markdown(
                 "Each from 0.001 to 1000, as in the API and scenario files: type a value, or slide its log10."
@@ -146,7 +148,6 @@ class SceneView:
                 "scene": gui.add_button("Fit scene", hint="G"),
             }
             gui.add_markdown(LEGEND)
-        self.status = gui.add_markdown("")
         # The plots in a panel of their own, wide enough to read (its width is the user's to change).
         self.plots = PlotPanel(gui)
 
