@@ -5,8 +5,8 @@ solves its SDP (27) (`sdp.RobotSdp`) and applies u_i = u_d + u_cei + u~_ei*(k|k)
 each robot's desired state is its formation place (`reference.place_states`), so the
 feedforward u_p = u_d + u_cei is that place's nominal torque and e~_i = xi_i - xi_place.
 
-All robots are solved at once on a thread pool: Clarabel releases the GIL while it
-solves, so on 2 cores two SDPs run truly in parallel.
+All robots are solved at once on a thread pool: a solve is almost all inside Clarabel,
+which releases the GIL, so on 2 cores two SDPs run truly in parallel (1.9x measured).
 
 [gap] Fallback. When robot i's SDP is infeasible or fails (a gamma too small for the
 weights; a stopped reference, where v_d = 0 leaves the y-error uncontrollable, docs/method.md 2; a
@@ -91,9 +91,10 @@ class TeamController:
         self.params, self.formation, self.period, self.settings = params, formation, period, settings
         self.b1 = b1_matrix(period, params.dbeta_max)
         self.b2 = b2_matrix(period, params.beta_nominal)
-        n = formation.n_robots
-        self._sdps: list[dict[int, RobotSdp]] = [{} for _ in range(n)]
-        workers = min(settings.workers, n)
+        self._sdps: dict[int, RobotSdp] = {}
+        """One SDP per vertex count, shared by the robots: they have the same B1, B2, and a
+        solve changes nothing in it."""
+        workers = min(settings.workers, formation.n_robots)
         self._pool = ThreadPoolExecutor(workers, thread_name_prefix="sdp") if workers > 1 else None
 
     def close(self) -> None:
@@ -127,12 +128,13 @@ class TeamController:
             )
         return out
 
-    def _solve(self, i: int, data: SdpInput, weights: Weights, q_i: float) -> SdpResult:
-        n_vertices = data.vertices.shape[0]
-        sdp = self._sdps[i].get(n_vertices)
-        if sdp is None:
-            sdp = self._sdps[i][n_vertices] = RobotSdp(self.b1, self.b2, n_vertices)
-        return sdp.solve(data, weights, q_i)
+    def _sdp(self, n_vertices: int) -> RobotSdp:
+        if n_vertices not in self._sdps:
+            self._sdps[n_vertices] = RobotSdp(self.b1, self.b2, n_vertices)
+        return self._sdps[n_vertices]
+
+    def _solve(self, data: SdpInput, weights: Weights, q_i: float) -> SdpResult:
+        return self._sdp(data.vertices.shape[0]).solve(data, weights, q_i)
 
     def diagnose(
         self, i: int, data: SdpInput, result: SdpResult, place: np.ndarray, e3: float, weights: Weights
@@ -147,7 +149,7 @@ class TeamController:
         if np.any(data.lo > data.hi):
             return "(27e): the place's feedforward torque is beyond the limit"
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
-        relaxed = self._solve(i, data, replace(weights, gamma=GAMMA_LARGE), q_i)
+        relaxed = self._solve(data, replace(weights, gamma=GAMMA_LARGE), q_i)
         if relaxed.ok:
             return (
                 f"(27c)-(27d): {result.status.split(':')[0]} at gamma = {weights.gamma:g}, "
@@ -168,7 +170,9 @@ class TeamController:
         inputs = self.sdp_inputs(e_tilde, places_ahead, u_place, weights)
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
         n = len(inputs)
-        results = self._map(lambda i: self._solve(i, inputs[i], weights, q_i), range(n))
+        for data in inputs:  # built here, once, not by two threads at a time
+            self._sdp(data.vertices.shape[0])
+        results = self._map(lambda i: self._solve(inputs[i], weights, q_i), range(n))
         solved = np.array([res.ok and bool(np.all(np.isfinite(res.u))) for res in results])
         fallback = ~solved
         u_tilde = np.zeros((n, 2))

@@ -71,11 +71,13 @@ class Team:
 
 def dynamics(state: np.ndarray, u: np.ndarray, beta: np.ndarray) -> np.ndarray:
     """Right-hand side of (1). state (..., 5), u (..., 2), beta (..., 2) -> (..., 5)."""
-    phi, v, omega = state[..., 2], state[..., 3], state[..., 4]
-    return np.stack(
-        [v * np.cos(phi), v * np.sin(phi), omega, beta[..., 0] * u[..., 0], beta[..., 1] * u[..., 1]],
-        axis=-1,
-    )
+    phi, v = state[..., 2], state[..., 3]
+    out = np.empty((*np.broadcast_shapes(state.shape[:-1], u.shape[:-1], beta.shape[:-1]), 5))
+    out[..., 0] = v * np.cos(phi)
+    out[..., 1] = v * np.sin(phi)
+    out[..., 2] = state[..., 4]
+    out[..., 3:] = beta * u
+    return out
 
 
 def rk4_integrate(state: np.ndarray, u: np.ndarray, beta: np.ndarray, period: float, substeps: int) -> np.ndarray:

@@ -14,8 +14,10 @@ Problem 4 for robot i at sample k is solved by Lemma 1 as the SDP
 with P = alpha2 Z^-1, K = Y Z^-1 and the worst disturbance (29)
 w* = g^-2 (r I - g^-2 B1^T P B1)^-1 B1^T P (A e + B2 u).
 
-Each problem is built once per vertex count with cvxpy Parameters (DPP) and re-solved
-with Clarabel; weights are Parameters too, so retuning needs no rebuild.
+Each problem is modelled once per vertex count in cvxpy, with the data, the weights and
+the vertices as one parameter vector (DPP), and its Clarabel data probed once as an
+affine map of that vector (`_compile`); a solve is a matrix product and one call of
+Clarabel, which releases the GIL. Retuning needs no rebuild.
 
 Numerics (docs/method.md 2): as the error vanishes alpha2 and Z go to zero and the SDP degenerates.
 The SDP is homogeneous in the error: replacing e by e/s and the bounds by lo/s, hi/s
@@ -37,8 +39,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import clarabel
 import cvxpy as cp
 import numpy as np
+from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
+from cvxpy.reductions.solvers.conic_solvers.conic_solver import ConicSolver
+from scipy import sparse
 
 ALPHA2_MIN = 1e-2
 STRICT_EPS = 1e-7
@@ -46,9 +52,19 @@ BOUND_CAP = 1e4
 SCALE_FLOOR = 1e-6
 """Errors below this (m, rad, ...) are solved at this scale: 1e-9 made Clarabel fail."""
 OK_STATUSES = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
-SOLVER_OPTS: dict = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6, "tol_feas": 1e-7}
-"""Clarabel's tolerances on the normalised problem: feasibility 1e-7 on its own scaled form,
-the optimality gap 1e-6 (about 10% fewer iterations at no visible cost in u)."""
+SOLVER_OPTS: dict = {
+    "tol_gap_abs": 1e-6,
+    "tol_gap_rel": 1e-6,
+    "tol_feas": 1e-7,
+    "chordal_decomposition_enable": False,
+    "iterative_refinement_enable": False,
+}
+"""Clarabel's settings on the normalised problem: feasibility 1e-7 on its own scaled form,
+the optimality gap 1e-6 (about 10% fewer iterations at no visible cost in u). Measured on
+Example 1's 240 SDPs of 40 s: chordal decomposition (it splits the LMIs with identity
+blocks) and iterative refinement cost 13.2 ms a solve, without them 10.0 ms, every
+certificate still within LMI_TOLERANCE (worst -3.8e-6). Equilibration off saves 0.8 ms
+more but is kept: the weights span six decades."""
 LMI_TOLERANCE = 1e-5
 """What the certificates are checked against: each LMI's least eigenvalue at unit error
 scale (tests/lmi.py) is at least -LMI_TOLERANCE. Measured: -2.1e-7 over Example 1,
@@ -142,94 +158,187 @@ def worst_disturbance(p: np.ndarray, b1: np.ndarray, x_next: np.ndarray, weights
     return g2 * np.linalg.solve(m, b1.T @ p @ x_next)
 
 
+def _symmetric(vec: cp.Expression, n: int) -> cp.Expression:
+    """The n x n symmetric matrix whose lower triangle, column by column, is vec."""
+    rows, cols = _lower_triangle(n)
+    place = np.zeros((n * n, len(rows)))
+    place[rows + n * cols, np.arange(len(rows))] = 1.0
+    place[cols + n * rows, np.arange(len(rows))] = 1.0
+    return cp.reshape(place @ vec, (n, n), order="F")
+
+
+def _lower_triangle(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of an n x n lower triangle, column by column."""
+    cols, rows = np.triu_indices(n)
+    return rows, cols
+
+
+@dataclass(frozen=True)
+class _ConeProgram:
+    """Clarabel's data of the SDP as an affine function of the parameter vector theta:
+    A(theta) = csc(a_values @ [theta, 1], a_indices, a_indptr), b(theta) = b_values @ [theta, 1]."""
+
+    q: np.ndarray
+    a_values: np.ndarray
+    a_indices: np.ndarray
+    a_indptr: np.ndarray
+    a_shape: tuple[int, int]
+    b_values: np.ndarray
+    cones: list
+
+
+def _compile(problem: cp.Problem, theta: cp.Parameter) -> _ConeProgram:
+    """Clarabel's (q, A, b) of `problem` as affine maps of theta, probed once through cvxpy.
+
+    A DPP problem's canonical data are affine in its parameters, so the data at theta = 0
+    and at each unit vector give the whole map. A solve is then one small matrix product
+    and Clarabel's own call: cvxpy's per-solve work (parameters in, solution out, about
+    2.5 ms here, holding the GIL) is gone, and two threads solve two SDPs truly at once."""
+    probes = np.vstack([np.zeros(theta.size), np.eye(theta.size)])
+    a_dense, b_dense, q = [], [], None
+    for value in probes:
+        theta.value = value
+        data = problem.get_problem_data(cp.CLARABEL)[0]
+        a_dense.append(data[cp.settings.A].toarray())
+        b_dense.append(np.asarray(data[cp.settings.B], dtype=float))
+        q = data[cp.settings.C] if q is None else q
+        if not np.array_equal(q, data[cp.settings.C]):
+            raise ValueError("the objective must not depend on the parameters")
+    dims = data[ConicSolver.DIMS]
+    a0, b0 = a_dense[0], b_dense[0]
+    a_slopes = np.stack([a - a0 for a in a_dense[1:]], axis=-1)  # (rows, cols, p)
+    b_slopes = np.stack([b - b0 for b in b_dense[1:]], axis=-1)
+    pattern = (a0 != 0) | np.any(a_slopes != 0, axis=-1)
+    # Column-major order of the pattern's entries gives the CSC structure.
+    cols, rows = np.nonzero(pattern.T)
+    a_values = np.column_stack([a_slopes[rows, cols], a0[rows, cols]])
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=a0.shape[1]))])
+    cones = [clarabel.ZeroConeT(dims.zero)] if dims.zero else []
+    cones += [clarabel.NonnegativeConeT(dims.nonneg)] if dims.nonneg else []
+    cones += [clarabel.SecondOrderConeT(k) for k in dims.soc]
+    cones += [clarabel.PSDTriangleConeT(k) for k in dims.psd]
+    if dims.exp or dims.p3d or getattr(dims, "pnd", None):
+        raise ValueError("unexpected cones in the SDP")
+    return _ConeProgram(
+        q=np.asarray(q, dtype=float),
+        a_values=a_values,
+        a_indices=rows.astype(np.int64),
+        a_indptr=indptr.astype(np.int64),
+        a_shape=a0.shape,
+        b_values=np.column_stack([b_slopes, b0]),
+        cones=cones,
+    )
+
+
 class RobotSdp:
-    """Robot i's SDP (27a)-(27e) for a fixed vertex count, built once, re-solved often."""
+    """The SDP (27a)-(27e) for a fixed vertex count: modelled once in cvxpy, solved by
+    Clarabel directly (`_compile`). `solve` changes nothing in the object, so one instance
+    serves every robot, from any thread."""
 
     def __init__(self, b1: np.ndarray, b2: np.ndarray, n_vertices: int) -> None:
         self.b1, self.b2, self.n_vertices = b1, b2, n_vertices
         n, m = b2.shape
         w = b1.shape[1]
         bbt = b1 @ b1.T
-        # Few Parameters, since cvxpy checks each value on assignment: the vertices stacked
-        # in one, and the scalars [Hbar, sqrt(q3), sqrt(q_i), r, 1/gamma, 1/(gamma^2 r)] in one.
-        self.ae = cp.Parameter(n)
-        self.stacked_vertices = cp.Parameter((n * n_vertices, n))
-        self.lo, self.hi = cp.Parameter(m), cp.Parameter(m)
-        self.scalars = cp.Parameter(6, nonneg=True)
-        self.hbar, self.sqrt_q3, self.sqrt_qi = self.scalars[0], self.scalars[1], self.scalars[2]
-        self.r, self.g_inv, self.w_scale = self.scalars[3], self.scalars[4], self.scalars[5]
-        self.vertices = [self.stacked_vertices[n * k : n * (k + 1), :] for k in range(n_vertices)]
+        tri = n * (n + 1) // 2
+        # One parameter vector: [A e (n), the vertices stacked (L n x n, row-major), lo (m),
+        # hi (m), Hbar, sqrt(q3), sqrt(q_i), r, 1/gamma, 1/(gamma^2 r)].
+        self.theta = theta = cp.Parameter(n + n * n * n_vertices + 2 * m + 6)
+        ae = theta[:n]
+        at = n + n * n * n_vertices
+        stacked = cp.reshape(theta[n:at], (n * n_vertices, n), order="C")
+        lo, hi = theta[at : at + m], theta[at + m : at + 2 * m]
+        hbar, sqrt_q3, sqrt_qi, r, g_inv, w_scale = (theta[at + 2 * m + k] for k in range(6))
+        # One variable vector: [alpha1, alpha2, u (m), Z (lower triangle), Y (m x n, by
+        # columns), S (lower triangle)], so a solution is read by slicing.
+        self._size = 2 + m + tri + m * n + tri
+        self.x = x = cp.Variable(self._size)
+        a1, a2, u = x[0], x[1], x[2 : 2 + m]
+        z = _symmetric(x[2 + m : 2 + m + tri], n)
+        y = cp.reshape(x[2 + m + tri : 2 + m + tri + m * n], (m, n), order="F")
+        s = _symmetric(x[2 + m + tri + m * n :], n)
+        self._slices = (slice(2, 2 + m), slice(2 + m, 2 + m + tri), slice(2 + m + tri, 2 + m + tri + m * n))
 
-        self.alpha1, self.alpha2 = cp.Variable(), cp.Variable()
-        self.u = cp.Variable(m)
-        self.z = cp.Variable((n, n), symmetric=True)
-        self.y = cp.Variable((m, n))
-
-        a1, a2, u, z, y = self.alpha1, self.alpha2, self.u, self.z, self.y
-        x_next = cp.reshape(self.ae + b2 @ u, (n, 1), order="F")
+        x_next = cp.reshape(ae + b2 @ u, (n, 1), order="F")
         u_col = cp.reshape(u, (m, 1), order="F")
-        z_w = z - a2 * (self.w_scale * bbt)
+        z_w = z - a2 * (w_scale * bbt)
         cons = [
             a2 >= ALPHA2_MIN,
             cp.bmat(
                 [
-                    [cp.reshape(a1 - self.hbar, (1, 1), order="F"), self.sqrt_q3 * u_col.T],
-                    [self.sqrt_q3 * u_col, np.eye(m)],
+                    [cp.reshape(a1 - hbar, (1, 1), order="F"), sqrt_q3 * u_col.T],
+                    [sqrt_q3 * u_col, np.eye(m)],
                 ]
             )
             >> 0,  # (27a)
             cp.bmat([[np.ones((1, 1)), x_next.T], [x_next, z_w]]) >> 0,  # (27b)
-            cp.bmat([[self.r * a2 * np.eye(w), self.g_inv * a2 * b1.T], [self.g_inv * a2 * b1, z]])
+            cp.bmat([[r * a2 * np.eye(w), g_inv * a2 * b1.T], [g_inv * a2 * b1, z]])
             >> STRICT_EPS * np.eye(w + n),  # (27c)
-            u >= self.lo,  # (27e)
-            u <= self.hi,
+            u >= lo,  # (27e)
+            u <= hi,
         ]
         # (27d), in an equivalent smaller form: with G = (q_i Z Z + q3 Y^T Y) / alpha2,
         # Schur on the alpha2 blocks turns (27d) into [[Z - G, X_n^T], [X_n, Zw]] >= 0,
         # X_n = A_n Z + B2 Y. One shared S >= G (a 12x12 LMI, by Schur again) and
         # [[Z - S, X_n^T], [X_n, Zw]] >= 0 per vertex (10x10) hold iff (27d) holds
         # (S = G one way, Z - G >= Z - S the other), and cost a fraction of L 17x17 cones.
-        self.s = s = cp.Variable((n, n), symmetric=True)
-        stacked = cp.vstack([self.sqrt_qi * z, self.sqrt_q3 * y])
-        cons.append(cp.bmat([[s, stacked.T], [stacked, a2 * np.eye(n + m)]]) >> 0)
-        for a_n in self.vertices:
-            x_n = a_n @ z + b2 @ y
+        gains = cp.vstack([sqrt_qi * z, sqrt_q3 * y])
+        cons.append(cp.bmat([[s, gains.T], [gains, a2 * np.eye(n + m)]]) >> 0)
+        for k in range(n_vertices):
+            x_n = stacked[n * k : n * (k + 1), :] @ z + b2 @ y
             cons.append(cp.bmat([[z - s, x_n.T], [x_n, z_w]]) >> 0)
         self.problem = cp.Problem(cp.Minimize(a1 + a2), cons)
         assert self.problem.is_dcp(dpp=True)
+        self._program = _compile(self.problem, theta)
+        if self._program.a_shape[1] != self._size:
+            raise ValueError("cvxpy added variables of its own; the solution could not be read")
+        self._no_quadratic = sparse.csc_matrix((self._size, self._size))
+        self._settings = clarabel.DefaultSettings()
+        self._settings.verbose = False
+        for key, value in SOLVER_OPTS.items():
+            setattr(self._settings, key, value)
 
-    def solve(self, data: SdpInput, weights: Weights, q_i: float) -> SdpResult:
-        """Solve (27) for one robot at one sample; q_i is the scalar of Q_i = q_i I."""
+    def parameters(self, data: SdpInput, weights: Weights, q_i: float) -> tuple[np.ndarray, float]:
+        """theta for `data` at unit error scale, and the scale s (see the module's Numerics)."""
         if data.vertices.shape[0] != self.n_vertices:
             raise ValueError(f"built for {self.n_vertices} vertices, got {data.vertices.shape[0]}")
         scale = max(float(np.linalg.norm(data.ae)), np.sqrt(max(data.hbar, 0.0)), SCALE_FLOOR)
-        self.ae.value = data.ae / scale
-        self.stacked_vertices.value = data.vertices.reshape(-1, data.vertices.shape[-1])
         # Far-away bounds are capped: a normalised |u| of BOUND_CAP means a gain |K| of that
         # order, orders of magnitude above any solution seen, and huge bounds hurt accuracy.
-        self.lo.value = np.maximum(data.lo / scale, -BOUND_CAP)
-        self.hi.value = np.minimum(data.hi / scale, BOUND_CAP)
-        self.scalars.value = np.array(
+        theta = np.concatenate(
             [
-                max(float(data.hbar), 0.0) / scale**2,
-                np.sqrt(weights.q3),
-                np.sqrt(q_i),
-                weights.r,
-                1.0 / weights.gamma,
-                1.0 / (weights.gamma**2 * weights.r),
+                data.ae / scale,
+                data.vertices.ravel(),
+                np.maximum(data.lo / scale, -BOUND_CAP),
+                np.minimum(data.hi / scale, BOUND_CAP),
+                [
+                    max(float(data.hbar), 0.0) / scale**2,
+                    np.sqrt(weights.q3),
+                    np.sqrt(q_i),
+                    weights.r,
+                    1.0 / weights.gamma,
+                    1.0 / (weights.gamma**2 * weights.r),
+                ],
             ]
         )
+        return theta, scale
+
+    def solve(self, data: SdpInput, weights: Weights, q_i: float) -> SdpResult:
+        """Solve (27) for one robot at one sample; q_i is the scalar of Q_i = q_i I."""
+        theta, scale = self.parameters(data, weights, q_i)
+        prog = self._program
+        ones = np.append(theta, 1.0)
+        a = sparse.csc_matrix((prog.a_values @ ones, prog.a_indices, prog.a_indptr), shape=prog.a_shape)
         start = time.perf_counter()
         try:
-            self.problem.solve(solver=cp.CLARABEL, **SOLVER_OPTS)
-            status = str(self.problem.status)
-        except cp.SolverError as exc:
-            status = f"solver_error: {exc}"
+            b = prog.b_values @ ones
+            solution = clarabel.DefaultSolver(self._no_quadratic, prog.q, a, b, prog.cones, self._settings).solve()
+            status = CLARABEL.STATUS_MAP.get(str(solution.status), cp.SOLVER_ERROR)
+            solver_time = float(solution.solve_time)
+        except (RuntimeError, ValueError) as exc:  # Clarabel's own errors
+            status, solver_time = f"solver_error: {exc}", np.nan
         elapsed = time.perf_counter() - start
-        stats = self.problem.solver_stats
-        solver_time = float(stats.solve_time) if stats and stats.solve_time else np.nan
-        ok = status in OK_STATUSES and self.u.value is not None
-        if not ok:
+        if status not in OK_STATUSES:
             return SdpResult(
                 status,
                 False,
@@ -241,15 +350,21 @@ class RobotSdp:
                 elapsed,
                 solver_time,
             )
+        x = np.asarray(solution.x)
+        n = self.b2.shape[0]
+        u_part, z_part, y_part = (x[sl] for sl in self._slices)
+        z = np.zeros((n, n))
+        rows, cols = _lower_triangle(n)
+        z[rows, cols] = z[cols, rows] = z_part
         s2 = scale**2
         return SdpResult(
             status=status,
             ok=True,
-            u=scale * np.asarray(self.u.value),
-            alpha1=s2 * float(self.alpha1.value),
-            alpha2=s2 * float(self.alpha2.value),
-            z=s2 * np.asarray(self.z.value),
-            y=s2 * np.asarray(self.y.value),
+            u=scale * u_part,
+            alpha1=s2 * float(x[0]),
+            alpha2=s2 * float(x[1]),
+            z=s2 * z,
+            y=s2 * y_part.reshape(self.b2.shape[1], n, order="F"),
             solve_time=elapsed,
             solver_time=solver_time,
         )

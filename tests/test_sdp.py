@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from sim.controller import TeamController
+from sim.controller import ControllerSettings, TeamController
 from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation
 from sim.robot import RobotParams
@@ -167,3 +167,38 @@ def test_the_polytope_holds_this_sample_and_the_next(example1):
             assert in_hull(np.array([nxt[r, c] for r, c in entries]), verts), (rec.t, i, e3, e3 + T * e[4])
             checked += 1
     assert checked == 3 * 40
+
+
+def test_direct_clarabel_call_solves_the_modelled_problem():
+    # The solve skips cvxpy: its data are an affine map probed once (sdp._compile). The
+    # same parameters through cvxpy's own Clarabel path give the same solution.
+    rng = np.random.default_rng(21)
+    for curved in (False, True):
+        data = random_case(rng, curved)
+        sdp = RobotSdp(B1, B2, len(data.vertices))
+        weights = Weights(q1=3.0, q3=0.5, r=2.0, gamma=1.5)
+        res = sdp.solve(data, weights, Q_I)
+        theta, scale = sdp.parameters(data, weights, Q_I)
+        sdp.theta.value = theta
+        sdp.problem.solve(solver="CLARABEL", tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
+        x = sdp.x.value
+        assert res.ok and sdp.problem.status == "optimal"
+        assert res.u == pytest.approx(scale * x[2:4], rel=1e-3, abs=1e-5 * scale)
+        assert res.alpha1 + res.alpha2 == pytest.approx(scale**2 * (x[0] + x[1]), rel=1e-4)
+
+
+def test_threads_give_the_serial_decisions():
+    formation = Formation(3, ((0, 1), (0, 2)), np.array([[-2.0, -1.5], [-2.0, 1.5]]))
+    rng = np.random.default_rng(4)
+    places = np.zeros((2, 3, 5))
+    places[..., 3] = 1.0
+    errors = rng.normal(size=(4, 3, 5)) * 0.3
+    decisions = []
+    for workers in (1, 3):
+        ctl = TeamController(P, formation, T, ControllerSettings(workers=workers))
+        try:
+            decisions.append([ctl.decide(e, places, np.zeros((3, 2)), Weights()) for e in errors])
+        finally:
+            ctl.close()
+    for serial, threaded in zip(*decisions, strict=True):
+        assert np.array_equal(serial.u, threaded.u)
