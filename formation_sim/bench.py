@@ -1,11 +1,13 @@
 """`formation-sim bench`: speed figures measured in one run on this machine.
 
 Reports medians and p95s (machines are noisy; no timing is asserted anywhere):
-- the per-robot SDP time inside the closed loop of Example 1, the solver's own share of
-  it and the overhead outside the solver relative to the solver's time (target <= 15%);
-- the same SDPs solved with cvxpy's default solver for comparison;
-- the closed loop's real-time factor (simulated s per wall s) for 3, 6 and 12 robots
-  (targets: >= 10 for Example 1's 3 robots, >= 1 for 12), and 1 vs 2 solver threads;
+- the per-robot SDP (Example 1's, one at a time): median and p95 per vertex count, and
+  how many certificates pass the eigenvalue check of (27a)-(27e) (targets: <= 5 ms, <= 10 ms);
+- the closed loop for 3, 6 and 12 robots on 1 and 2 threads: real-time factors, the
+  speed-up (target >= 1.8x for 6+ robots) and whether the inputs are identical;
+- `formation-sim run` as a new process: Example 1 (target >= 20x real time), 12 robots
+  (>= 10x), the 50 robots of team50.toml (>= 1x), and the process start alone;
+- 50 and 200 robots with their SDPs on a Dask LocalCluster against local threads;
 - replanning (Problem 3, as the closed loop's trigger poses it): per case (Examples 1 and
   2, three obstacles, a box head-on), over 20 seeds of obstacle placements, the median and
   p95 time, how many planned, and the effort against the MILP's without blocking binaries
@@ -25,7 +27,6 @@ from pathlib import Path
 
 import cvxpy as cp
 import numpy as np
-from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
 
 from sim.avoidance import Avoidance, Need, solve_need
 from sim.controller import ControllerSettings
@@ -34,7 +35,7 @@ from sim.obstacles import Obstacle
 from sim.planner import replan
 from sim.reference import StraightLine
 from sim.scenario import BUNDLED_SCENARIOS, Scenario, load_scenario, request_for
-from sim.sdp import RobotSdp
+from sim.sdp import LMI_TOLERANCE, compiled_sdp, lmi_margins
 from sim.simulation import Simulation
 
 SCENARIOS = BUNDLED_SCENARIOS
@@ -73,91 +74,122 @@ def _loop(scenario: Scenario, duration: float) -> tuple[float, Simulation]:
 
 
 def run_bench(quick: bool = False) -> Iterator[str]:
-    duration = 20.0 if quick else 40.0
-    ex1 = load_scenario(str(SCENARIOS / "example1.toml"))
-    ex1 = replace(ex1, obstacles=(), planner=replace(ex1.planner, enabled=False))
-    yield f"Closed loop of Example 1 (3 robots, no obstacle), {duration:.0f} s simulated"
-    rtf, sim = _loop(ex1, duration)
-    results = [res for r in sim.records for res in r.decision.results]
-    total = np.array([r.solve_time for r in results]) * 1e3
-    n_vertices = sorted({d.vertices.shape[0] for r in sim.records for d in r.decision.inputs})
-    yield (
-        f"  per-robot SDP in the loop ({len(results)} solves, 2 threads, vertices {n_vertices}): "
-        f"median {np.median(total):.1f} ms, p95 {np.percentile(total, 95):.1f} ms"
-    )
-    yield f"  real-time factor with 2 threads: {rtf:.1f}x (target >= 10x)"
-    # The same solves again on one thread, timing the solver call itself apart from cvxpy.
-    q_i = ex1.formation.q_scalar(ex1.weights.q1, ex1.weights.q2)
-    sdps: dict[int, RobotSdp] = {}
-    inside: list[float] = []
-    original = CLARABEL.solve_via_data
-
-    def timed(self, *args, **kwargs):
-        start = time.perf_counter()
-        try:
-            return original(self, *args, **kwargs)
-        finally:
-            inside.append(time.perf_counter() - start)
-
-    CLARABEL.solve_via_data = timed
-    whole, own = [], []
-    try:
-        for d in [d for r in sim.records for d in r.decision.inputs]:
-            sdp = sdps.setdefault(
-                d.vertices.shape[0], RobotSdp(sim.controller.b1, sim.controller.b2, d.vertices.shape[0])
-            )
-            res = sdp.solve(d, ex1.weights, q_i)
-            whole.append(res.solve_time)
-            own.append(res.solver_time)
-    finally:
-        CLARABEL.solve_via_data = original
-    whole_a, call_a, own_a = np.array(whole), np.array(inside), np.array(own)
-    yield (
-        f"  one thread: per solve median {np.median(whole_a) * 1e3:.1f} ms; the Clarabel call (set-up and "
-        f"solve) {np.median(call_a) * 1e3:.1f} ms, of which its reported solve {np.median(own_a) * 1e3:.1f} ms"
-    )
-    yield (
-        f"  overhead outside the solver call (cvxpy: parameters in, solution out): median "
-        f"{np.median((whole_a - call_a) / call_a):.1%} of the solver's time (target <= 15%); counting "
-        f"Clarabel's set-up as overhead too: {np.median((whole_a - own_a) / own_a):.1%}"
-    )
-
-    # The same SDPs with cvxpy's default solver (SCS for SDPs).
-    inputs = [
-        d for r in sim.records[:: max(1, len(sim.records) // (4 if quick else 10))] for d in r.decision.inputs[:1]
-    ]
-    sdp = RobotSdp(sim.controller.b1, sim.controller.b2, inputs[0].vertices.shape[0])
-    q_i = ex1.formation.q_scalar(ex1.weights.q1, ex1.weights.q2)
-    default_times, statuses, default_name = [], [], ""
-    for d in inputs:
-        if d.vertices.shape[0] != sdp.n_vertices:
-            continue
-        sdp.solve(d, ex1.weights, q_i)  # loads the parameters
-        start = time.perf_counter()
-        sdp.problem.solve()
-        default_times.append(time.perf_counter() - start)
-        statuses.append(sdp.problem.status)
-        default_name = sdp.problem.solver_stats.solver_name
-    clarabel_ms = np.median(whole_a) * 1e3
-    default_ms = np.median(default_times) * 1e3
-    yield (
-        f"  same SDP with cvxpy's default solver ({default_name}): median {default_ms:.1f} ms "
-        f"over {len(default_times)} solves ({default_ms / clarabel_ms:.1f}x Clarabel); "
-        f"statuses {sorted(set(statuses))}"
-    )
-
-    yield "Real-time factor by team size (simulated s per wall s, 2 solver threads)"
-    for n in (3, 6, 12):
-        rtf, sim = _loop(team_scenario(n), duration / 2)
-        per = np.median([res.solve_time for r in sim.records for res in r.decision.results]) * 1e3
-        step = np.median([r.wall_time for r in sim.records]) * 1e3
-        yield f"  {n:2d} robots: {rtf:5.1f}x real time, step median {step:.0f} ms, SDP median {per:.1f} ms"
-    rtf1, _ = _loop(team_scenario(3, workers=1), duration / 2)
-    rtf2, _ = _loop(team_scenario(3, workers=2), duration / 2)
-    yield f"  3 robots, 1 thread {rtf1:.1f}x vs 2 threads {rtf2:.1f}x: speed-up {rtf2 / rtf1:.2f}"
+    yield from run_sdp_bench(quick)
+    yield from run_team_bench(quick)
+    yield from run_shell_bench(quick)
+    yield from run_cluster_bench(quick)
     yield from run_replan_bench(quick)
     yield from run_sweep_bench(quick)
     yield from run_property_bench(quick)
+
+
+def _percentiles(ms: np.ndarray) -> str:
+    return f"median {np.median(ms):.1f} ms, p95 {np.percentile(ms, 95):.1f} ms"
+
+
+def run_sdp_bench(quick: bool = False) -> Iterator[str]:
+    """Example 1's SDPs (a closed loop without obstacles), solved again one at a time."""
+    duration = 20.0 if quick else 40.0
+    ex1 = load_scenario(str(SCENARIOS / "example1.toml"))
+    ex1 = replace(ex1, obstacles=(), planner=replace(ex1.planner, enabled=False))
+    _, sim = _loop(ex1, duration)
+    inputs = [d for r in sim.records for d in r.decision.inputs]
+    q_i = ex1.formation.q_scalar(ex1.weights.q1, ex1.weights.q2)
+    b1, b2 = sim.controller.b1, sim.controller.b2
+    yield (
+        f"Per-robot SDP (27), Example 1's {len(inputs)} of {duration:.0f} s, one at a time "
+        "(targets: median <= 5 ms, p95 <= 10 ms, every certificate valid)"
+    )
+    results = [compiled_sdp(b1, b2, d.vertices.shape[0]).solve(d, ex1.weights, q_i) for d in inputs]
+    whole = np.array([r.solve_time for r in results]) * 1e3
+    own = np.array([r.solver_time for r in results]) * 1e3
+    margins = [lmi_margins(r, d, b1, b2, ex1.weights, q_i) for r, d in zip(results, inputs, strict=True) if r.ok]
+    valid = sum(min(m.values()) >= -LMI_TOLERANCE and m["27c"] > 0 for m in margins)
+    yield f"  {_percentiles(whole)}; Clarabel's own {np.median(own):.1f} ms"
+    for n_vertices in sorted({d.vertices.shape[0] for d in inputs}):
+        ms = np.array([w for w, d in zip(whole, inputs, strict=True) if d.vertices.shape[0] == n_vertices])
+        yield f"  {n_vertices} vertices: {len(ms)} solves, {_percentiles(ms)}"
+    worst = min(min(m.values()) for m in margins)
+    yield (
+        f"  certificates valid by eigenvalues of (27a)-(27e), (27d) in its 17x17 form: {valid}/{len(results)} "
+        f"(least eigenvalue {worst:.1e}, tolerance {LMI_TOLERANCE:g})"
+    )
+
+
+def run_team_bench(quick: bool = False) -> Iterator[str]:
+    duration = 10.0 if quick else 20.0
+    yield f"Closed loop by team size, {duration:.0f} s simulated (real-time factor: simulated s per wall s)"
+    for n in (3, 6, 12):
+        rtf1, serial = _loop(team_scenario(n, workers=1), duration)
+        rtf2, threaded = _loop(team_scenario(n, workers=2), duration)
+        same = all(np.array_equal(a.u, b.u) for a, b in zip(serial.records, threaded.records, strict=True))
+        per = np.median([res.solve_time for r in threaded.records for res in r.decision.results]) * 1e3
+        yield (
+            f"  {n:2d} robots: 1 thread {rtf1:5.1f}x, 2 threads {rtf2:5.1f}x real time: speed-up {rtf2 / rtf1:.2f} "
+            f"(target >= 1.8 for 6+), inputs identical: {same}; SDP median {per:.1f} ms"
+        )
+
+
+def _shell_run(scenario: str, duration: float | None = None) -> float:
+    """Wall seconds of `formation-sim run` as a new process, from the shell."""
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as out:
+        cmd = [sys.executable, "-m", "formation_sim", "run", scenario, "--out", out]
+        cmd += [] if duration is None else ["--duration", f"{duration:g}"]
+        start = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        return time.perf_counter() - start
+
+
+def run_shell_bench(quick: bool = False) -> Iterator[str]:
+    import subprocess
+    import sys
+    import tempfile
+
+    from sim.scenario import scenario_toml
+
+    yield "`formation-sim run` from the shell (process start, SDPs built, run, log written)"
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import formation_sim.cli, sim.simulation"], check=True)
+    yield f"  process start and imports: {time.perf_counter() - start:.2f} s"
+    ex1 = load_scenario(str(SCENARIOS / "example1.toml"))
+    wall = _shell_run("example1")
+    yield f"  Example 1 ({ex1.duration:.0f} s): {wall:.1f} s, {ex1.duration / wall:.1f}x real time (target >= 20x)"
+    with tempfile.TemporaryDirectory() as tmp:
+        twelve = Path(tmp) / "team12.toml"
+        twelve.write_text(scenario_toml(replace(team_scenario(12), name="team12")))
+        sim_s = 20.0 if quick else 40.0
+        wall = _shell_run(str(twelve), sim_s)
+        yield f"  12 robots ({sim_s:.0f} s): {wall:.1f} s, {sim_s / wall:.1f}x real time (target >= 10x)"
+    team50 = load_scenario(str(SCENARIOS / "team50.toml"))
+    sim_s = 10.0 if quick else team50.duration
+    wall = _shell_run("team50", sim_s)
+    yield f"  50 robots, team50 ({sim_s:.0f} s): {wall:.1f} s, {sim_s / wall:.2f}x real time (target >= 1x)"
+
+
+def run_cluster_bench(quick: bool = False) -> Iterator[str]:
+    """The robots' SDPs on a Dask LocalCluster (`run --scheduler`) against this process's threads."""
+    from distributed import Client, LocalCluster
+
+    duration = 3.0 if quick else 10.0
+    yield f"Robots' SDPs on a Dask LocalCluster (2 worker processes) vs 2 threads, {duration:.0f} s simulated"
+    with (
+        LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
+        for n in (50, 200):
+            scenario = team_scenario(n)
+            rtf_local, local = _loop(scenario, duration)
+            remote_sc = replace(scenario, controller=replace(scenario.controller, workers=2))
+            with Simulation(remote_sc, executor=client.get_executor()) as sim:
+                start = time.perf_counter()
+                sim.run(duration)
+                rtf_remote = sim.t / (time.perf_counter() - start)
+            same = all(np.array_equal(a.u, b.u) for a, b in zip(local.records, sim.records, strict=True))
+            yield f"  {n:3d} robots: threads {rtf_local:.2f}x, cluster {rtf_remote:.2f}x real time; same inputs: {same}"
 
 
 def run_property_bench(quick: bool = False) -> Iterator[str]:

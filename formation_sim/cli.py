@@ -1,6 +1,6 @@
 """The command line, `formation-sim` (also `python -m formation_sim`): the engine's I/O edge.
 
-formation-sim run SCENARIO --out DIR [--certificates] [--plots] [--duration S]
+formation-sim run SCENARIO --out DIR [--certificates] [--plots] [--duration S] [--scheduler ADDR]
 formation-sim theorem SCENARIO [--steps N] [--w-scale C] [--random-w] [--seed S]
 formation-sim bench [--quick]
 """
@@ -8,17 +8,20 @@ formation-sim bench [--quick]
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
 import tempfile
 import time
+from concurrent.futures import Executor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from formation_sim.quiet import quiet_solvers
-from sim.scenario import ScenarioError
+from sim.scenario import Scenario, ScenarioError
 
 EXIT_COLLISION = 3
 """`run`'s exit status when a robot touched an obstacle (2 is a scenario error)."""
@@ -40,6 +43,20 @@ def writable_dir(path: str) -> Path:
     return out
 
 
+def _cluster(scenario: Scenario, address: str, stack: contextlib.ExitStack) -> tuple[Scenario, Executor]:
+    """The robots' SDPs on the Dask cluster at `address`, in as many batches a sample as
+    the cluster has threads."""
+    from distributed import Client
+
+    try:
+        client = stack.enter_context(Client(address, timeout="3s"))
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise UsageError(f"--scheduler {address}: cannot reach a Dask scheduler there ({exc})") from exc
+    threads = max(1, sum(client.nthreads().values()))
+    controller = replace(scenario.controller, workers=threads)
+    return replace(scenario, controller=controller), client.get_executor()
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from formation_sim.files import save_npz_atomic, write_atomic
     from sim.log import certificate_arrays, log_arrays, summary
@@ -48,8 +65,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(find_scenario(args.scenario))
     out = writable_dir(args.out)  # before the simulation, so that no result is lost
-    start = time.perf_counter()
-    with Simulation(scenario) as sim:
+    with contextlib.ExitStack() as stack:
+        executor = None
+        if args.scheduler is not None:
+            scenario, executor = _cluster(scenario, args.scheduler, stack)
+        start = time.perf_counter()
+        sim = stack.enter_context(Simulation(scenario, executor=executor))
         sim.run(args.duration)
         wall = time.perf_counter() - start
         log = log_arrays(sim)
@@ -275,6 +296,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--allow-collision",
         action="store_true",
         help=f"exit 0 even when a robot touched an obstacle (else {EXIT_COLLISION}; the log is written either way)",
+    )
+    run.add_argument(
+        "--scheduler",
+        default=None,
+        help="a Dask scheduler address (tcp://HOST:PORT): solve the robots' SDPs on that cluster",
     )
     run.set_defaults(fn=cmd_run)
     th = sub.add_parser("theorem", help="check Theorem 1 on the LPV error model")

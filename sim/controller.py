@@ -20,7 +20,7 @@ never left with zero torque because its SDP cannot help it.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import TypeVar
 
@@ -29,7 +29,7 @@ import numpy as np
 from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation, hbar
 from sim.robot import RobotParams, saturate
-from sim.sdp import WEIGHT_RANGES, RobotSdp, SdpInput, SdpResult, Weights
+from sim.sdp import WEIGHT_RANGES, SdpInput, SdpResult, Weights, compiled_sdp, solve_sdps
 from sim.tracking import tracking_torques
 
 T = TypeVar("T")
@@ -46,7 +46,9 @@ class ControllerSettings:
     e3_margin: float = 0.1
     """rad: Omega_i(k) covers e3 from min(e3, e3 + T e5, 0) - margin to max(...) + margin."""
     workers: int = 2
-    """Threads solving the robots' SDPs concurrently (1: one after another)."""
+    """Threads solving the robots' SDPs concurrently (1: one after another); with an
+    executor of the caller's (a cluster), the number of tasks each sample's SDPs are
+    split into."""
     safety_filter: bool = True
     """Check every input against the obstacles before it is applied (`sim.safety`)."""
 
@@ -87,13 +89,15 @@ class TeamController:
         formation: Formation,
         period: float,
         settings: ControllerSettings = ControllerSettings(),
+        executor: Executor | None = None,
     ) -> None:
+        """executor: where the SDPs are solved instead of this process's threads (a Dask
+        cluster's `Client.get_executor()`): the robots are sent in `settings.workers`
+        batches to `sdp.solve_sdps`, and each worker keeps its compiled problems."""
         self.params, self.formation, self.period, self.settings = params, formation, period, settings
         self.b1 = b1_matrix(period, params.dbeta_max)
         self.b2 = b2_matrix(period, params.beta_nominal)
-        self._sdps: dict[int, RobotSdp] = {}
-        """One SDP per vertex count, shared by the robots: they have the same B1, B2, and a
-        solve changes nothing in it."""
+        self._executor = executor
         workers = min(settings.workers, formation.n_robots)
         self._pool = ThreadPoolExecutor(workers, thread_name_prefix="sdp") if workers > 1 else None
 
@@ -128,13 +132,19 @@ class TeamController:
             )
         return out
 
-    def _sdp(self, n_vertices: int) -> RobotSdp:
-        if n_vertices not in self._sdps:
-            self._sdps[n_vertices] = RobotSdp(self.b1, self.b2, n_vertices)
-        return self._sdps[n_vertices]
-
     def _solve(self, data: SdpInput, weights: Weights, q_i: float) -> SdpResult:
-        return self._sdp(data.vertices.shape[0]).solve(data, weights, q_i)
+        return compiled_sdp(self.b1, self.b2, data.vertices.shape[0]).solve(data, weights, q_i)
+
+    def _solve_all(self, inputs: list[SdpInput], weights: Weights, q_i: float) -> list[SdpResult]:
+        if self._executor is None:
+            for data in inputs:  # built here, once, not by two threads at a time
+                compiled_sdp(self.b1, self.b2, data.vertices.shape[0])
+            return self._map(lambda i: self._solve(inputs[i], weights, q_i), range(len(inputs)))
+        batches = [list(b) for b in np.array_split(np.arange(len(inputs)), min(self.settings.workers, len(inputs)))]
+        k = len(batches)
+        work = [[inputs[i] for i in b] for b in batches]
+        tasks = self._executor.map(solve_sdps, [self.b1] * k, [self.b2] * k, work, [weights] * k, [q_i] * k)
+        return [res for batch in tasks for res in batch]
 
     def diagnose(
         self, i: int, data: SdpInput, result: SdpResult, place: np.ndarray, e3: float, weights: Weights
@@ -170,9 +180,7 @@ class TeamController:
         inputs = self.sdp_inputs(e_tilde, places_ahead, u_place, weights)
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
         n = len(inputs)
-        for data in inputs:  # built here, once, not by two threads at a time
-            self._sdp(data.vertices.shape[0])
-        results = self._map(lambda i: self._solve(inputs[i], weights, q_i), range(n))
+        results = self._solve_all(inputs, weights, q_i)
         solved = np.array([res.ok and bool(np.all(np.isfinite(res.u))) for res in results])
         fallback = ~solved
         u_tilde = np.zeros((n, 2))

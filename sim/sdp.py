@@ -36,6 +36,7 @@ status, and the caller decides the fallback.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -149,6 +150,41 @@ class SdpResult:
     def k(self) -> np.ndarray:
         """K_i = Y Z^-1, shape (2, 5)."""
         return self.y @ np.linalg.inv(self.z)
+
+
+def lmi_margins(
+    res: SdpResult, data: SdpInput, b1: np.ndarray, b2: np.ndarray, weights: Weights, q_i: float
+) -> dict[str, float]:
+    """The least eigenvalue of each LMI (27a)-(27d), (27d) in the paper's 17x17 form at
+    every vertex, and the least slack of (27e), at unit error scale (see Numerics): a
+    certificate holds when all are >= -LMI_TOLERANCE and (27c) > 0. For the benchmark;
+    tests/lmi.py is the tests' own, independent check."""
+    s = max(float(np.linalg.norm(data.ae)), np.sqrt(max(data.hbar, 0.0)), SCALE_FLOOR)
+    z, y, a1, a2 = res.z / s**2, res.y / s**2, res.alpha1 / s**2, res.alpha2 / s**2
+    u, ae = res.u / s, data.ae / s
+    n, m = b2.shape
+    zw = z - a2 / (weights.gamma**2 * weights.r) * b1 @ b1.T
+    x = (ae + b2 @ u)[:, None]
+    q3 = np.sqrt(weights.q3)
+    mats = {
+        "27a": np.block([[np.array([[a1 - data.hbar / s**2]]), q3 * u[None]], [q3 * u[:, None], np.eye(m)]]),
+        "27b": np.block([[np.ones((1, 1)), x.T], [x, zw]]),
+        "27c": np.block([[weights.r * a2 * np.eye(m), a2 / weights.gamma * b1.T], [a2 / weights.gamma * b1, z]]),
+    }
+    for k, a_n in enumerate(data.vertices):
+        xn = a_n @ z + b2 @ y
+        mats[f"27d[{k}]"] = np.block(
+            [
+                [z, xn.T, np.sqrt(q_i) * z, q3 * y.T],
+                [xn, zw, np.zeros((n, n + m))],
+                [np.sqrt(q_i) * z, np.zeros((n, n)), a2 * np.eye(n), np.zeros((n, m))],
+                [q3 * y, np.zeros((m, 2 * n)), a2 * np.eye(m)],
+            ]
+        )
+    out = {name: float(np.linalg.eigvalsh(mat).min()) for name, mat in mats.items()}
+    lo, hi = np.maximum(data.lo / s, -BOUND_CAP), np.minimum(data.hi / s, BOUND_CAP)
+    out["27e"] = float(min(np.min(u - lo), np.min(hi - u)))
+    return out
 
 
 def worst_disturbance(p: np.ndarray, b1: np.ndarray, x_next: np.ndarray, weights: Weights) -> np.ndarray:
@@ -368,3 +404,20 @@ class RobotSdp:
             solve_time=elapsed,
             solver_time=solver_time,
         )
+
+
+def compiled_sdp(b1: np.ndarray, b2: np.ndarray, n_vertices: int) -> RobotSdp:
+    """The SDP for these B1, B2 and vertex count, built once per process and kept: every
+    robot, thread and task of the process solves the same instance (building one takes
+    about 0.25 s; a cluster worker keeps its own)."""
+    return _compiled(b1.tobytes(), b1.shape, b2.tobytes(), b2.shape, n_vertices)
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled(b1: bytes, b1_shape: tuple, b2: bytes, b2_shape: tuple, n_vertices: int) -> RobotSdp:
+    return RobotSdp(np.frombuffer(b1).reshape(b1_shape), np.frombuffer(b2).reshape(b2_shape), n_vertices)
+
+
+def solve_sdps(b1: np.ndarray, b2: np.ndarray, batch: list[SdpInput], weights: Weights, q_i: float) -> list[SdpResult]:
+    """Several robots' SDPs, one after another: the task a process pool or a cluster runs."""
+    return [compiled_sdp(b1, b2, data.vertices.shape[0]).solve(data, weights, q_i) for data in batch]

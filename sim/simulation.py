@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import time
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,6 +64,9 @@ class Simulation:
     scenario: Scenario
     max_records: int | None = None
     """Keep only the latest records (a long-running server); None keeps them all."""
+    executor: Executor | None = None
+    """Where the robots' SDPs are solved instead of this process's threads (a Dask
+    cluster's executor, `formation-sim run --scheduler`); the results are the same."""
     live: bool = False
     """A run watched live (the server): the planner may also stop on its wall-clock
     time_limit. Headless runs never let the clock decide anything, so the same scenario
@@ -84,7 +88,7 @@ class Simulation:
         self.state = np.array(sc.initial_states, dtype=float)
         self.weights = sc.weights
         self.obstacles = list(sc.obstacles)
-        self.controller = TeamController(sc.params, sc.formation, sc.period, sc.controller)
+        self.controller = TeamController(sc.params, sc.formation, sc.period, sc.controller, self.executor)
         self.avoidance = Avoidance(
             sc.planner, sc.params, sc.formation, sc.radii, sc.period, sc.reference, live=self.live
         )

@@ -14,6 +14,8 @@ from sim.sdp import LMI_TOLERANCE
 from tests.conftest import SCENARIOS
 from tests.lmi import lmi_min_eigs
 
+RUN = [sys.executable, "-m", "formation_sim", "run"]
+
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
@@ -143,3 +145,31 @@ def test_plots_draw_a_moving_obstacle_where_it_is(example2):
     assert min(tt for tt, _ in frames) == 0.0 and max(tt for tt, _ in frames) == t[-1]
     static = obstacle_times(Obstacle.from_vertices(np.array([[0, 0], [1, 0], [0, 1.0]])), t, 30.0)
     assert len(static) == 1
+
+
+@pytest.mark.slow
+def test_run_on_a_dask_cluster_gives_the_same_log(run_dir, tmp_path):
+    # `run --scheduler`: the robots' SDPs solved on a LocalCluster's worker processes.
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        proc = subprocess.run(
+            [*RUN, "example1", "--out", str(tmp_path), "--duration", "6", "--scheduler", cluster.scheduler_address],
+            capture_output=True,
+            text=True,
+        )
+        assert proc.returncode == 0, proc.stderr
+    local, remote = np.load(run_dir / "log.npz"), np.load(tmp_path / "log.npz")
+    for key in ("state", "input", "dense_state", "sdp_status"):
+        np.testing.assert_array_equal(local[key], remote[key])
+
+
+@pytest.mark.slow
+def test_run_refuses_an_unreachable_scheduler(tmp_path):
+    proc = subprocess.run(
+        [*RUN, "example1", "--out", str(tmp_path), "--duration", "1", "--scheduler", "tcp://127.0.0.1:9"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and "cannot reach a Dask scheduler" in proc.stderr, proc.stderr

@@ -1,6 +1,8 @@
 """Lemma 1's SDP: every LMI of the returned solution checked by eigenvalues with numpy,
 the inputs within bounds; infeasible set-ups give a status, and the loop a fallback."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.optimize import linprog
@@ -9,7 +11,7 @@ from sim.controller import ControllerSettings, TeamController
 from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation
 from sim.robot import RobotParams
-from sim.sdp import LMI_TOLERANCE, RobotSdp, SdpInput, Weights, worst_disturbance
+from sim.sdp import LMI_TOLERANCE, RobotSdp, SdpInput, Weights, lmi_margins, worst_disturbance
 from tests.lmi import lmi_min_eigs
 
 P = RobotParams()
@@ -202,3 +204,34 @@ def test_threads_give_the_serial_decisions():
             ctl.close()
     for serial, threaded in zip(*decisions, strict=True):
         assert np.array_equal(serial.u, threaded.u)
+
+
+def test_the_benchmarks_certificate_check_agrees_with_the_tests():
+    rng = np.random.default_rng(5)
+    data = random_case(rng, True)
+    weights = Weights(q2=2.0, gamma=1.4)
+    res = RobotSdp(B1, B2, len(data.vertices)).solve(data, weights, Q_I)
+    ours = lmi_margins(res, data, B1, B2, weights, Q_I)
+    theirs = lmi_min_eigs(
+        Z=res.z,
+        Y=res.y,
+        alpha1=res.alpha1,
+        alpha2=res.alpha2,
+        u=res.u,
+        Ae=data.ae,
+        vertices=data.vertices,
+        Hbar=data.hbar,
+        lo=data.lo,
+        hi=data.hi,
+        B1=B1,
+        B2=B2,
+        Q=Q_I,
+        q3=weights.q3,
+        gamma=weights.gamma,
+        r=weights.r,
+    )
+    assert ours.keys() == theirs.keys()
+    assert all(ours[k] == pytest.approx(theirs[k], abs=1e-9) for k in ours)
+    # A certificate made wrong (Z shrunk) fails both.
+    bad = replace(res, z=0.5 * res.z)
+    assert min(lmi_margins(bad, data, B1, B2, weights, Q_I).values()) < -LMI_TOLERANCE
