@@ -2,6 +2,8 @@
 
 formation-sim run SCENARIO --out DIR [--certificates] [--plots] [--duration S] [--scheduler ADDR]
 formation-sim theorem SCENARIO [--steps N] [--w-scale C] [--random-w] [--seed S]
+formation-sim export RUN [--html FILE] [--mp4 FILE] [--gif FILE] [--fps N] [--speed X]
+formation-sim replay RUN [--host H] [--port P]
 formation-sim bench [--quick]
 """
 
@@ -238,6 +240,83 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _recording(source: str) -> dict:
+    from server.replay import RecordingError, load_run, recording
+
+    try:
+        log, info = load_run(Path(source))
+    except RecordingError as exc:
+        raise UsageError(str(exc)) from None
+    return recording(log, info)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from formation_sim.files import write_atomic
+
+    if not (args.html or args.mp4 or args.gif):
+        raise UsageError("say what to write: --html FILE, --mp4 FILE or --gif FILE")
+    for path in (args.html, args.mp4, args.gif):
+        if path and not Path(path).resolve().parent.is_dir():
+            raise UsageError(f"{path}: no such directory to write it in")
+    rec = _recording(args.run)
+    if args.html:
+        from server.replay import page
+
+        start = time.perf_counter()
+        text = page(rec)
+        write_atomic(Path(args.html), text)
+        print(f"wrote {args.html} ({len(text.encode()) / 1e6:.2f} MB in {time.perf_counter() - start:.2f} s)")
+    for path, kind in ((args.mp4, "mp4"), (args.gif, "gif")):
+        if path:
+            from formation_sim.video import write_video
+
+            start = time.perf_counter()
+            try:
+                frames = write_video(rec, Path(path), kind, fps=args.fps, speed=args.speed)
+            except ValueError as exc:
+                raise UsageError(str(exc)) from None
+            print(f"wrote {path} ({frames} frames in {time.perf_counter() - start:.1f} s)")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Serve the recording's page on this machine until Ctrl-C (nothing is solved)."""
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    from server.replay import page
+
+    body = page(_recording(args.run)).encode()
+
+    class Handler(BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            if self.path.split("?")[0] not in ("/", "/index.html"):
+                self.send_error(404, "the replay is at /")
+                return
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html; charset=utf-8")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args: object) -> None:  # quiet
+            pass
+
+    try:
+        httpd = ThreadingHTTPServer((args.host, args.port), Handler)
+    except OSError as exc:
+        raise UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}") from None
+    print(
+        f"formation-sim: replaying {args.run}: open http://{args.host}:{httpd.server_port}/ (Ctrl-C ends)", flush=True
+    )
+    try:
+        httpd.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        httpd.server_close()
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.soak is not None:
         from formation_sim.web_bench import run_soak
@@ -334,6 +413,19 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--viser-port", type=_port, default=None, help="3D scene port (default 8080)")
     serve.add_argument("--scenario", default=None, help="scenario name or file to start with (default example1)")
     serve.set_defaults(fn=cmd_serve)
+    export = sub.add_parser("export", help="a recorded run as one offline HTML page, or as a video")
+    export.add_argument("run", help="a run's output directory, a sweep's run directory, or a log.npz")
+    export.add_argument("--html", default=None, metavar="FILE", help="the replay page, one self-contained file")
+    export.add_argument("--mp4", default=None, metavar="FILE", help="a top-down video (ffmpeg from imageio-ffmpeg)")
+    export.add_argument("--gif", default=None, metavar="FILE", help="the same as an animated GIF")
+    export.add_argument("--fps", type=lambda s: int(_positive(s)), default=20, help="video frames per second")
+    export.add_argument("--speed", type=_positive, default=4.0, help="simulated seconds per video second")
+    export.set_defaults(fn=cmd_export)
+    replay = sub.add_parser("replay", help="open a recorded run's replay page in the browser (no solver)")
+    replay.add_argument("run", help="a run's output directory, a sweep's run directory, or a log.npz")
+    replay.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    replay.add_argument("--port", type=lambda s: 0 if s == "0" else _port(s), default=8001, help="port (0: any free)")
+    replay.set_defaults(fn=cmd_replay)
     bench = sub.add_parser("bench", help="print speed figures")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument(

@@ -12,6 +12,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 
 from server.loop import SimulationLoop, Snapshot, UnknownObstacleError
+from server.replay import page, recording
 from server.rules import RuleError, scenario_file, scenario_names
 from server.schemas import (
     ObstacleCreate,
@@ -96,6 +97,20 @@ def download_log(loop: LoopDep) -> Response:
         buf.getvalue(),
         media_type="application/octet-stream",
         headers={"Content-Disposition": 'attachment; filename="log.npz"'},
+    )
+
+
+@state_router.get("/replay.html", response_class=Response)
+def download_replay(loop: LoopDep) -> Response:
+    """The run so far as one self-contained page (server.replay): it opens offline."""
+    view, wall = loop.call(loop.log_view)
+    if not view.records:
+        raise HTTPException(409, "nothing to replay yet: the run has no steps")
+    rec = recording(log_arrays(view), summary(view, wall), name=view.scenario.name)
+    return Response(
+        page(rec),
+        media_type="text/html",
+        headers={"Content-Disposition": 'attachment; filename="replay.html"'},
     )
 
 

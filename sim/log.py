@@ -18,6 +18,7 @@ Metrics, all over the whole run:
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -65,6 +66,17 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "step_wall_time": np.array([r.wall_time for r in recs]),
         "original_reference": np.stack([r.original for r in recs]),
         **replan_arrays(sim),
+        **obstacle_arrays(sim),
+    }
+
+
+def obstacle_arrays(sim: Simulation) -> dict[str, np.ndarray]:
+    """The obstacles the run had, set by set (a drag, an API edit): obstacle_t (S,) when
+    each set began, obstacle_sets (S,) each as JSON, a list of `Obstacle.as_dict`."""
+    history = sim.obstacle_history
+    return {
+        "obstacle_t": np.array([t for t, _ in history]),
+        "obstacle_sets": np.array([json.dumps([ob.as_dict() for ob in obs]) for _, obs in history], dtype=str),
     }
 
 

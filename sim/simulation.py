@@ -77,6 +77,8 @@ class Simulation:
     weights: Weights = field(init=False)
     obstacles: list[Obstacle] = field(init=False)
     records: list[StepRecord] = field(init=False, default_factory=list)
+    obstacle_history: list[tuple[float, tuple[Obstacle, ...]]] = field(init=False, default_factory=list)
+    """Every set of obstacles the run has had, with the time it began: what a replay draws."""
 
     def __post_init__(self) -> None:
         sc = self.scenario
@@ -88,6 +90,7 @@ class Simulation:
         self.state = np.array(sc.initial_states, dtype=float)
         self.weights = sc.weights
         self.obstacles = list(sc.obstacles)
+        self.obstacle_history = [(0.0, tuple(self.obstacles))]
         self.controller = TeamController(sc.params, sc.formation, sc.period, sc.controller, self.executor)
         self.avoidance = Avoidance(
             sc.planner, sc.params, sc.formation, sc.radii, sc.period, sc.reference, live=self.live
@@ -165,6 +168,7 @@ class Simulation:
         rest shared and only read): logs are built from it off the thread that steps."""
         view = copy.copy(self)
         view.records, view.state, view.obstacles = list(self.records), self.state.copy(), list(self.obstacles)
+        view.obstacle_history = list(self.obstacle_history)
         view.avoidance = copy.copy(self.avoidance)
         view.avoidance.events, view.avoidance.plans = list(self.avoidance.events), list(self.avoidance.plans)
         return view
@@ -184,6 +188,9 @@ class Simulation:
 
     def set_obstacles(self, obstacles: list[Obstacle]) -> None:
         self.obstacles = list(obstacles)
+        if self.obstacle_history and self.obstacle_history[-1][0] == self.t:
+            self.obstacle_history.pop()  # changed twice at one time: the last one counts
+        self.obstacle_history.append((self.t, tuple(self.obstacles)))
         self.avoidance.obstacles_changed()
 
     # -- Step 4 for a caller that solves Problem 3 elsewhere (a live loop, on a worker) --------
