@@ -135,9 +135,11 @@ def recording(log: Mapping[str, np.ndarray], summary: Mapping[str, Any], name: s
     metrics = summary.get("metrics", {})
     radius = summary.get("robot_radius") or log.get("robot_radius", np.full(n, 0.3)).tolist()
     u_max = summary.get("u_max") or log.get("u_max", np.array([2.0, 1.0])).tolist()
-    # summary.json numbers robots from 1, as people do.
-    numbered = summary.get("formation", {}).get("edges") or [(1, j) for j in range(2, n + 1)]
-    edges = tuple((i - 1, j - 1) for i, j in numbered)
+    if "formation_edges" in log:
+        edges = tuple((int(i), int(j)) for i, j in log["formation_edges"])
+    else:  # an older log: summary.json's edges, which number robots from 1 as people do
+        numbered = summary.get("formation", {}).get("edges") or [(1, j) for j in range(2, n + 1)]
+        edges = tuple((i - 1, j - 1) for i, j in numbered)
     plans = []
     if len(log.get("plan_t", [])):
         for k in np.unique(log["plan_index"]):
@@ -145,7 +147,7 @@ def recording(log: Mapping[str, np.ndarray], summary: Mapping[str, Any], name: s
             plans.append({"t": float(log["plan_t"][rows][0]), "xy": _rounded(log["plan_state"][rows, :2])})
     sdp_ms = np.asarray(log.get("sdp_time", np.zeros((len(t), n)))) * 1e3
     return {
-        "name": name or str(summary.get("scenario", "")) or "a recorded run",
+        "name": name or str(summary.get("scenario") or log.get("scenario_name", "")) or "a recorded run",
         "n": n,
         "period": float(summary.get("period", t[1] - t[0] if len(t) > 1 else 0.5)),
         "radius": [float(r) for r in radius],

@@ -67,6 +67,11 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "original_reference": np.stack([r.original for r in recs]),
         **replan_arrays(sim),
         **obstacle_arrays(sim),
+        # What a replay needs beside the states, so that a log.npz stands on its own.
+        "scenario_name": np.array(sim.scenario.name),
+        "robot_radius": np.asarray(sim.scenario.radii, dtype=float),
+        "u_max": sim.scenario.params.u_max_array,
+        "formation_edges": np.array(sim.scenario.formation.edges, dtype=int).reshape(-1, 2),
     }
 
 

@@ -227,3 +227,19 @@ def test_live_metrics_in_the_state(client):
         s = client.post("/api/step").json()
     assert len(s["min_clearance"]) == 3 and all(c > 0.5 for c in s["min_clearance"])
     assert s["achieved_speed"] is None  # paused: nothing achieved
+
+
+def test_replay_download(client, tmp_path):
+    assert client.get("/api/replay.html").status_code == 409  # nothing recorded yet
+    for _ in range(4):
+        client.post("/api/step")
+    r = client.get("/api/replay.html")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert "Example 1" in r.text and "RECORDING_BASE64" not in r.text
+    # The downloaded log replays too (formation-sim replay / export take a log.npz alone).
+    (tmp_path / "log.npz").write_bytes(client.get("/api/log.npz").content)
+    from server.replay import load_run, recording
+
+    rec = recording(*load_run(tmp_path / "log.npz"))
+    assert rec["n"] == 3 and len(rec["t"]) == 4 and rec["name"].startswith("Example 1")
+    assert rec["u_max"] == [2.0, 1.0] and rec["radius"] == [0.3, 0.3, 0.3]
