@@ -14,6 +14,17 @@ PANEL_WIDTH = 560
 """px of the plots' panel: plots of at least 480 x 240 px."""
 
 
+def up_to(data: tuple, t: float) -> tuple:
+    """The plot's data (x, *series) up to time t, the last point interpolated at t: the
+    timeline's time is where the lines end. (A vertical line would need a series that is
+    NaN elsewhere, and viser's plots draw nothing of a series that begins with NaN.)"""
+    x, series = np.asarray(data[0], float), [np.asarray(s, float) for s in data[1:]]
+    keep = int(np.searchsorted(x, t, side="right"))
+    if keep == 0 or x[keep - 1] == t:
+        return (x[: max(keep, 1)], *[s[: max(keep, 1)] for s in series])
+    return (np.r_[x[:keep], t], *[np.r_[s[:keep], np.interp(t, x, s)] for s in series])
+
+
 class PlotPanel:
     """Four plots in a docked panel. The series (colours, legend) are sent once per team,
     the data at every step; a new run's empty history clears the old lines."""
@@ -30,6 +41,7 @@ class PlotPanel:
         self.panel.set_width(PANEL_WIDTH)
         self._robots = -1
         self._series: dict[str, tuple] = {}
+        self._marker_at: float | None = None
 
     def forget_team(self) -> None:
         """A new team (reset, load): the series are sent again at the next update."""
@@ -46,8 +58,10 @@ class PlotPanel:
             aspect=2.0,
         )
 
-    def update(self, snap: Snapshot) -> None:
-        """New data every step; the series (colours, legend) only when the team changes."""
+    def update(self, snap: Snapshot, marker: float | None = None) -> None:
+        """New data every step; the series (colours, legend) only when the team changes.
+        marker: a time the timeline shows: the plots end there."""
+        self._marker_at = marker
         h = snap.drawing.history
         n = len(snap.state)
         if n != self._robots:
@@ -76,9 +90,10 @@ class PlotPanel:
         self._set_plot(self.errors, self._series["err"], (t, *errors, np.zeros(2) if empty else h["formation"]))
         self._set_plot(self.sdp, self._series["sdp"], (t, np.zeros(2) if empty else h["sdp_ms"]))
 
-    @staticmethod
-    def _set_plot(handle: viser.GuiUplotHandle, series: tuple, data: tuple) -> None:
+    def _set_plot(self, handle: viser.GuiUplotHandle, series: tuple, data: tuple) -> None:
         """Called inside the frame's atomic block: series and data reach the page together."""
+        if self._marker_at is not None and all(len(d) == len(data[0]) for d in data):
+            data = up_to(data, self._marker_at)
         if handle.series != series:
             handle.series = series
         handle.data = data

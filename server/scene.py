@@ -26,6 +26,7 @@ from server.plots import PlotPanel
 from server.rules import RuleError, check_speed, check_weights, scenario_file, scenario_names
 from server.settings import Settings
 from server.status import status_text
+from server.timeline import Timeline, obstacles_at, plan_at, sample_index
 from sim.obstacles import Obstacle
 from sim.scenario import ScenarioError, load_scenario
 from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES
@@ -87,6 +88,10 @@ class SceneView:
         self._team_handles: list = []
         self._plans_shown = 0
         self.plan_shown_at = 0.0
+        self._recorded_obstacles: list = []
+        self._drawn_time: float | None = None
+        self.timeline_drawn_at = 0.0
+        """The time the timeline last drew (None: live)."""
         self.server.scene.add_grid(
             "/grid", width=400, height=120, cell_size=1.0, section_size=5.0, position=(0.0, 0.0, -0.01)
         )
@@ -121,6 +126,7 @@ class SceneView:
             names = list(self._scenario_titles) or ["-"]
             self.scenario = gui.add_dropdown("Scenario", names, initial_value=names[0])
             self._load_button = load = gui.add_button("Load scenario", hint="starts paused at 1x")
+        self.timeline = Timeline(gui, loop)
         with gui.add_folder("Status"):  # near the top: what is true now comes first
             self.status = gui.add_markdown("")
         with gui.add_folder("Weights"):
@@ -448,19 +454,71 @@ class SceneView:
         a = (t - snap.drawing.step_t[k]) / (snap.drawing.step_t[k + 1] - snap.drawing.step_t[k])
         return (1 - a) * snap.drawing.step_state[k] + a * snap.drawing.step_state[k + 1], t
 
+    def _draw_recorded(self, t: float) -> None:
+        """The run as it was at time t (the timeline), from its recording: robots, trails,
+        places, the plan then in use, the obstacles then (the live ones' gizmos hidden)."""
+        tl = self.timeline
+        d, k = sample_index(tl.dense_t, t), sample_index(tl.sample_t, t)
+        for i, robot in enumerate(self._robots[: tl.pose.shape[1]]):
+            x, y, phi = tl.pose[d, i]
+            robot.position = (float(x), float(y), 0.0)
+            robot.wxyz = heading_wxyz(float(phi))
+            self._trail_nodes[i].points = polyline(tl.pose[: d + 1, i, :2])
+            self._places[i].position = (float(tl.place[k, i, 0]), float(tl.place[k, i, 1]), 0.12)
+        self._plan.points = polyline(plan_at(tl.recording, t), 0.05)
+        self._follow(tl.pose[d])  # the camera goes with the team shown
+        for control, _ in self._obstacle_nodes.values():
+            control.visible = False
+        for handle in self._recorded_obstacles:
+            handle.remove()
+        self._recorded_obstacles = []
+        for n, poly in enumerate(obstacles_at(tl.recording, t)):
+            verts, faces = extrude(poly, 0.6)
+            node = self.server.scene.add_mesh_simple(
+                f"/timeline/obstacle-{n}", verts, faces, color=(90, 90, 100), opacity=0.8
+            )
+            self._recorded_obstacles.append(node)
+
+    def _end_recorded(self) -> None:
+        """Back to live: the live obstacles again, the recorded ones gone."""
+        for handle in self._recorded_obstacles:
+            handle.remove()
+        self._recorded_obstacles = []
+        for control, _ in self._obstacle_nodes.values():
+            control.visible = True
+        self._drawn_time = None
+        self._last_plot_version = -1  # the live trails, plan and plots at once
+
     def _frame(self) -> None:
         snap = self.loop.snapshot
         with self.server.atomic():
             if snap.scenario_version != self._scenario_version:
                 self._rebuild_team(snap)
+            self.timeline.refresh(snap)
             state, t_shown = self._display_state(snap)
+            for i in range(len(self._robots)):
+                trail = self._trails[i]
+                if not trail or np.hypot(*(trail[-1] - state[i, :2])) > 0.05:
+                    trail.append(state[i, :2].copy())
+            shown = self.timeline.shown
+            if shown is not None and self.timeline.recording is not None:
+                if shown != self._drawn_time:
+                    self._drawn_time = shown
+                    self._draw_recorded(shown)
+                    self.timeline_drawn_at = time.monotonic()
+                    self.plots.update(snap, marker=shown)
+                    self._last_status = 0.0
+                if snap.version != self._last_plot_version:
+                    self._last_plot_version = snap.version
+                    self._sync_controls(snap)
+                self._finish_frame(snap, t_shown)
+                return
+            if self._drawn_time is not None:
+                self._end_recorded()
             for i, robot in enumerate(self._robots):
                 x, y, phi = state[i, :3]
                 robot.position = (float(x), float(y), 0.0)
                 robot.wxyz = heading_wxyz(float(phi))
-                trail = self._trails[i]
-                if not trail or np.hypot(*(trail[-1] - state[i, :2])) > 0.05:
-                    trail.append(state[i, :2].copy())
                 self._places[i].position = (float(snap.place[i, 0]), float(snap.place[i, 1]), 0.12)
             self._sync_obstacles(snap, t_shown)
             if time.monotonic() - self._last_follow > 0.2:
@@ -477,15 +535,27 @@ class SceneView:
                 self._plans_shown = snap.plans_made
                 self._plan.points = polyline(snap.drawing.plan_path, 0.05)
                 self.plots.update(snap)
-                self._show_weights(snap)  # the controls say what the simulation has
-                self.play.label = "Pause" if snap.running else "Play"
-                lo, hi = self.speed.min, self.speed.max
-                if abs(self.speed.value - snap.speed) > 1e-9 and lo <= snap.speed <= hi:
-                    self.speed.value = snap.speed
-            if time.monotonic() - self._last_status > 0.5:
-                self._last_status = time.monotonic()
-                notice = self._notice if time.monotonic() < self._notice_until else ""
-                self.status.content = status_text(snap, t_shown, self.updates_per_second, notice)
+                self._sync_controls(snap)
+            self._finish_frame(snap, t_shown)
+
+    def _sync_controls(self, snap: Snapshot) -> None:
+        """The controls say what the simulation has."""
+        self._show_weights(snap)
+        self.play.label = "Pause" if snap.running else "Play"
+        lo, hi = self.speed.min, self.speed.max
+        if abs(self.speed.value - snap.speed) > 1e-9 and lo <= snap.speed <= hi:
+            self.speed.value = snap.speed
+
+    def _finish_frame(self, snap: Snapshot, t_shown: float) -> None:
+        """The status, twice a second (at once after a refusal or a jump on the timeline)."""
+        if time.monotonic() - self._last_status > 0.5:
+            self._last_status = time.monotonic()
+            notice = self._notice if time.monotonic() < self._notice_until else ""
+            text = status_text(snap, t_shown, self.updates_per_second, notice)
+            shown = self.timeline.shown
+            if shown is not None:
+                text = f"**Showing t = {shown:.2f} s** of the run (Live returns to now)  \n" + text
+            self.status.content = text
 
     def _run(self) -> None:
         period = 1.0 / self.settings.scene_rate

@@ -341,3 +341,60 @@ def test_controls_plots_and_views_say_what_is_true(live, browser):
     page.wait_for_function("document.body.innerText.includes('scenario finished')", timeout=10000)
     page.screenshot(path=str(ARTIFACTS / "browser-finished.png"))
     page.close()
+
+
+def test_timeline_scrubs_the_live_run(browser):
+    """Issue 14: drag the timeline back and the scene shows the run as it was (robots, plan,
+    the plots' marker, the status) while the simulation goes on; a marker's event in 'Jump
+    to' goes there; Live comes back to now."""
+    from sim.log import log_arrays
+
+    http_port, viser_port = free_port(), free_port()
+    app = create_app(Settings(port=http_port, viser_port=viser_port, autoplay=False))
+    with serving(app, http_port):
+        loop, scene = app.state.loop, app.state.scene
+        for _ in range(82):  # 41 s: past Example 1's replan at 36.5 s
+            loop.call(loop.step_once)
+        page = browser.new_page(viewport={"width": 1600, "height": 1000})
+        known = set(scene.server.get_clients())
+        page.goto(f"http://127.0.0.1:{viser_port}/")
+        page.wait_for_selector("canvas", timeout=30000)
+        newest_client(scene, known)
+        wait_for(lambda: len(scene.timeline.jump.options) == 2, 20, "the replan among the events")
+        log = log_arrays(loop.call(loop.log_view)[0])
+
+        # The time slider (the one that ends at the run's time), dragged to its start by keys.
+        sliders = page.locator("[role=slider]")
+        ends = sliders.evaluate_all("ss => ss.map(s => s.getAttribute('aria-valuemax'))")
+        time_slider = sliders.nth(ends.index("41"))
+        loop.call(lambda: loop.set_running(True))  # the run goes on meanwhile
+        time_slider.focus()
+        page.keyboard.press("Home")
+        wait_for(lambda: scene.timeline.shown == 0.0 and scene._drawn_time == 0.0, 10, "the timeline at 0 s")
+        shown = np.array([robot.position[:2] for robot in scene._robots])
+        assert np.allclose(shown, log["dense_state"][0, :, :2], atol=2e-3)
+        assert np.ptp(scene._plan.points[..., :2]) == 0  # no plan yet at 0 s (an empty line is one point)
+        wait_for(lambda: "Showing t = 0.00 s" in scene.status.content, 5, "the status to say what is shown")
+        assert scene.plots.u1.data[0][-1] == 0.0  # the plots end at the time shown
+        wait_for(lambda: loop.snapshot.t > 42.0, 20, "the run to go on")
+        assert scene.timeline.shown == 0.0
+
+        # Jump to the replan: the plan is drawn, the obstacle as it was.
+        boxes = page.locator("input:not([type=hidden])")
+        boxes.nth(boxes.evaluate_all("is => is.map(i => i.value)").index("-")).click()
+        page.get_by_role("option", name="36.5 s", exact=False).first.click()
+        wait_for(lambda: scene._drawn_time == 36.5, 10, "the jump to the replan")
+        k = int(np.searchsorted(log["dense_t"], 36.5))
+        shown = np.array([robot.position[:2] for robot in scene._robots])
+        assert np.allclose(shown, log["dense_state"][k, :, :2], atol=2e-3)
+        assert np.ptp(scene._plan.points[..., 0]) > 10 and len(scene._recorded_obstacles) == 1
+        page.screenshot(path=str(ARTIFACTS / "browser-timeline.png"))
+
+        # Live: the robots where the run is now.
+        page.get_by_role("button", name="Live").click()
+        wait_for(lambda: scene.timeline.shown is None and scene._drawn_time is None, 10, "Live")
+        time.sleep(0.5)
+        shown = np.array([robot.position[:2] for robot in scene._robots])
+        assert np.linalg.norm(shown - loop.snapshot.state[:, :2], axis=1).max() < 1.0
+        assert scene._recorded_obstacles == []
+        page.close()
