@@ -11,10 +11,13 @@ from typing import Annotated, Literal
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 
+from server.links import LinkError, make_link, scenario_of_link
 from server.loop import SimulationLoop, Snapshot, UnknownObstacleError
 from server.replay import page, recording
 from server.rules import RuleError, scenario_file, scenario_names
 from server.schemas import (
+    LinkOpen,
+    LinkPublic,
     ObstacleCreate,
     ObstacleMove,
     ObstaclePublic,
@@ -202,6 +205,25 @@ def load(body: ScenarioLoad, loop: LoopDep, request: Request) -> StatePublic:
             scenario = parse_scenario(body.toml)
     except ScenarioError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"scenario: {exc}") from None
+    return state_of(loop.call(lambda: loop.load_scenario(scenario)), request)
+
+
+@control_router.get("/link", response_model=LinkPublic)
+def read_link(loop: LoopDep, request: Request) -> LinkPublic:
+    """A link to this set-up (scenario, weights, obstacles, seed): open it on any server."""
+    directory: Path = request.app.state.settings.scenarios_dir
+    scenario, weights, obstacles = loop.call(lambda: (loop.scenario, loop.sim.weights, list(loop.obstacles.values())))
+    token = make_link(scenario, weights, obstacles, directory)
+    return LinkPublic(setup=token, link=f"{str(request.base_url).rstrip('/')}/?setup={token}")
+
+
+@control_router.post("/link", response_model=StatePublic)
+def open_link(body: LinkOpen, loop: LoopDep, request: Request) -> StatePublic:
+    """Load the set-up a link holds, from t = 0 (422 with the reason for a bad link)."""
+    try:
+        scenario = scenario_of_link(body.setup, request.app.state.settings.scenarios_dir)
+    except LinkError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
     return state_of(loop.call(lambda: loop.load_scenario(scenario)), request)
 
 

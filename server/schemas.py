@@ -135,6 +135,18 @@ class ScenarioLoad(BaseModel):
         return self
 
 
+class LinkPublic(BaseModel):
+    setup: str
+    """The set-up token (server.links)."""
+    link: str
+    """This server's page with the token: `/?setup=...`."""
+
+
+class LinkOpen(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    setup: str = Field(..., max_length=400_000)
+
+
 class SpeedModel(BaseModel):
     model_config = ConfigDict(extra="forbid")
     speed: Number = Field(..., description="simulated seconds per wall second, from 0.01 to 100")

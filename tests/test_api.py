@@ -243,3 +243,78 @@ def test_replay_download(client, tmp_path):
     rec = recording(*load_run(tmp_path / "log.npz"))
     assert rec["n"] == 3 and len(rec["t"]) == 4 and rec["name"].startswith("Example 1")
     assert rec["u_max"] == [2.0, 1.0] and rec["radius"] == [0.3, 0.3, 0.3]
+
+
+def _unpacked(token: str) -> dict:
+    import base64
+    import zlib
+
+    body = token.removeprefix("v1.")
+    return json.loads(zlib.decompress(base64.urlsafe_b64decode(body + "=" * (-len(body) % 4))))
+
+
+def test_link_rebuilds_the_set_up(client):
+    # Change what a link carries, take the link, load another scenario, open the link.
+    assert client.put("/api/weights", json={"gamma": 2.5, "q1": 3.0}).status_code == 200
+    oid = client.get("/api/obstacles").json()[0]["id"]
+    moved = client.put(f"/api/obstacles/{oid}", json={"delta": [0.0, 2.0]}).json()
+    client.post("/api/obstacles", json={"vertices": [[5, -1], [6, -1], [6, 1], [5, 1]], "velocity": [-0.1, 0]})
+    for _ in range(3):
+        client.post("/api/step")
+    r = client.get("/api/link")
+    assert r.status_code == 200
+    token, link = r.json()["setup"], r.json()["link"]
+    assert link.startswith("http://127.0.0.1") and link.endswith(f"/?setup={token}")
+    assert _unpacked(token)["name"] == "example1"  # a shipped scenario goes by name
+    assert client.post("/api/scenario", json={"name": "example2"}).status_code == 200
+    state = client.post("/api/link", json={"setup": token}).json()
+    assert state["scenario"].startswith("Example 1") and state["t"] == 0.0 and not state["running"]
+    assert client.get("/api/weights").json() == {"q1": 3.0, "q2": 1.0, "q3": 1.0, "r": 1.0, "gamma": 2.5}
+    obstacles = client.get("/api/obstacles").json()
+    assert len(obstacles) == 2
+    assert obstacles[0]["vertices_now"] == moved["vertices_now"]
+    assert obstacles[1]["velocity"] == [-0.1, 0.0]
+
+
+def test_link_of_a_scenario_given_as_toml(client):
+    from sim.scenario import BUNDLED_SCENARIOS
+
+    text = (BUNDLED_SCENARIOS / "example1.toml").read_text().replace("duration = 80.0", "duration = 12.0")
+    assert client.post("/api/scenario", json={"toml": text}).status_code == 200
+    token = client.get("/api/link").json()["setup"]
+    assert "toml" in _unpacked(token) and "duration = 12.0" in _unpacked(token)["toml"]
+    client.post("/api/scenario", json={"name": "example2"})
+    assert client.post("/api/link", json={"setup": token}).status_code == 200
+    assert client.get("/api/summary.json").json()["scenario"].startswith("Example 1")
+
+
+def test_bad_links_are_refused_in_words(client):
+    import base64
+    import zlib
+
+    def pack(data) -> str:
+        raw = zlib.compress(json.dumps(data).encode() if not isinstance(data, bytes) else data)
+        return "v1." + base64.urlsafe_b64encode(raw).decode()
+
+    good = _unpacked(client.get("/api/link").json()["setup"])
+    cases = {
+        "v2.abc": "not a formation-sim set-up link",
+        "v1." + "A" * 50: "damaged",
+        client.get("/api/link").json()["setup"][:-12]: "damaged",
+        pack(b" " * 5_000_000): "more than 1000000 bytes",
+        pack([1, 2]): "not a table",
+        pack({**good, "weights": {**good["weights"], "gamma": 0}}): "gamma",
+        pack({**good, "weights": {"speed": 3.0}}): "unknown weights",
+        pack({**good, "name": "../../etc/passwd"}): "name",
+        pack({**good, "name": "no-such-scenario"}): "no-such-scenario",
+        pack({**good, "extra": 1}): "extra",
+        pack({**good, "obstacles": [{"vertices": [[0, 0], [1, 1], [2, 2]]}]}): "refused",
+        pack({**good, "obstacles": [{"vertices": [[0, 0], [1, 0], [1, 1]]}] * 65}): "65",
+        pack({"toml": "[simulation]\nperiod = -1\n", "weights": {}}): "period",
+    }
+    for token, words in cases.items():
+        r = client.post("/api/link", json={"setup": token})
+        assert r.status_code == 422, token[:40]
+        assert words in json.dumps(r.json()["detail"]), (words, r.json())
+    assert client.post("/api/link", json={"setup": "x" * 400_001}).status_code == 422
+    assert client.get("/api/state").json()["scenario"].startswith("Example 1")  # nothing was loaded

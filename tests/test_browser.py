@@ -398,3 +398,32 @@ def test_timeline_scrubs_the_live_run(browser):
         assert np.linalg.norm(shown - loop.snapshot.state[:, :2], axis=1).max() < 1.0
         assert scene._recorded_obstacles == []
         page.close()
+
+
+def test_copy_link_and_open_it(live, browser):
+    """Issue 14: "Copy link" gives this set-up's link; opening it loads the set-up, and a
+    tampered one says why in the page (and loads nothing)."""
+    app, http, _ = live
+    loop = app.state.loop
+    loop.call(lambda: loop.update_weights(gamma=3.0))
+    context = browser.new_context(viewport={"width": 1200, "height": 800})
+    context.grant_permissions(["clipboard-read", "clipboard-write"], origin=http)
+    home = context.new_page()
+    home.goto(http + "/")
+    home.locator("#copy-link").click()
+    home.wait_for_function("document.getElementById('link').value.includes('?setup=v1.')", timeout=10000)
+    link = home.locator("#link").input_value()
+    assert home.evaluate("navigator.clipboard.readText()") == link
+    loop.call(lambda: loop.update_weights(gamma=1.2))
+
+    home.goto(link)
+    home.wait_for_function("document.getElementById('link-status').textContent.includes('loaded')", timeout=10000)
+    assert loop.snapshot.weights.gamma == 3.0 and loop.snapshot.t == 0.0
+    assert "setup=" not in home.url  # a reload does not load it again
+
+    loaded = loop.snapshot.scenario_version
+    home.goto(link[:-10] + "xyz")
+    home.wait_for_function("document.getElementById('link-status').textContent.includes('cannot be used')")
+    assert "damaged" in home.locator("#link-status").inner_text()
+    assert loop.snapshot.scenario_version == loaded
+    context.close()
