@@ -94,7 +94,72 @@ def run_web_bench(quick: bool = False) -> Iterator[str]:
                 f"{np.median(extra) * 1e3:.0f} ms, max {np.max(extra) * 1e3:.0f} ms; target <= 200 ms)"
             )
             page.close()
+        yield from _replay_figures(browser, quick)
         browser.close()
+
+
+def _replay_figures(browser, quick: bool) -> Iterator[str]:
+    """Issue 14's figures: the replay page's size, build and load time for Example 1 and 12
+    robots, the MP4 export's time, and the live timeline's scrubbing latency."""
+    import tempfile
+    from pathlib import Path
+
+    from formation_sim.video import write_video
+    from server.replay import page, recording
+    from sim.log import log_arrays, summary
+    from sim.scenario import BUNDLED_SCENARIOS, load_scenario
+    from sim.simulation import Simulation
+
+    yield "Replay (a whole run as one offline page; load: opened from a file in chromium until drawn)"
+    ex1 = load_scenario(str(BUNDLED_SCENARIOS / "example1.toml"))
+    cases = (("Example 1, 80 s", ex1, ex1.duration), ("12 robots, 40 s", team_scenario(12), 20.0 if quick else 40.0))
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, scenario, duration in cases:
+            with Simulation(scenario) as sim:
+                sim.run(duration)
+                log, info = log_arrays(sim), summary(sim, 1.0)
+            start = time.perf_counter()
+            text = page(recording(log, info))
+            built = time.perf_counter() - start
+            file = Path(tmp) / "run.html"
+            file.write_text(text)
+            loads = []
+            for _ in range(2 if quick else 5):
+                tab = browser.new_page(viewport={"width": 1600, "height": 1000})
+                start = time.perf_counter()
+                tab.goto(file.as_uri())
+                tab.wait_for_selector("body[data-ready='1']", timeout=60000)
+                loads.append(time.perf_counter() - start)
+                draws = [
+                    tab.evaluate(f"(window.showTime({t}), window.lastDrawMs)") for t in np.linspace(0, duration, 20)
+                ]
+                tab.close()
+            yield (
+                f"  {label}: {len(text.encode()) / 1e6:.2f} MB (target < 5 MB for Example 1), built in {built:.2f} s, "
+                f"loads in {np.median(loads):.2f} s (median), a scrub redraws in {np.median(draws):.1f} ms"
+            )
+            if label.startswith("Example 1"):
+                start = time.perf_counter()
+                frames = write_video(recording(log, info), Path(tmp) / "run.mp4", "mp4")
+                yield f"  MP4 of Example 1: {frames} frames (4x, 20 fps) in {time.perf_counter() - start:.1f} s"
+    with _served(None) as (app, url):
+        tab = _open(browser, url, app)
+        loop, scene = app.state.loop, app.state.scene
+        loop.call(lambda: loop.set_running(False))
+        for _ in range(80):
+            loop.call(loop.step_once)
+        waits = []
+        for t in np.linspace(1.0, 39.0, 6 if quick else 20):
+            scene.timeline.show(float(t))
+            asked = scene.timeline.asked_at
+            while scene.timeline_drawn_at < asked:
+                time.sleep(0.002)
+            waits.append(scene.timeline_drawn_at - asked)
+        yield (
+            f"  live timeline (40 s of Example 1): a move of the slider is drawn in the scene after median "
+            f"{np.median(waits) * 1e3:.0f} ms, max {np.max(waits) * 1e3:.0f} ms (the recording rebuilt each time)"
+        )
+        tab.close()
 
 
 def rss_mb() -> float:
