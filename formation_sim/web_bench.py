@@ -71,7 +71,7 @@ def run_web_bench(quick: bool = False) -> Iterator[str]:
         with _served(None) as (app, url):
             page = _open(browser, url, app)
             loop, scene = app.state.loop, app.state.scene
-            latencies, replans = [], []
+            adopted, shown, replans = [], [], []
             for n in range(2 if quick else 5):
                 time.sleep(1.5)
                 # Let go on the reference the team follows, 8 s ahead (reference_path spans -10..30 s).
@@ -82,16 +82,20 @@ def run_web_bench(quick: bool = False) -> Iterator[str]:
                 made = loop.snapshot.plans_made
                 let_go = time.monotonic()
                 oid = loop.submit(lambda box=box: loop.add_obstacle(box)).result(timeout=30)
-                while scene.plan_shown_at < let_go or loop.snapshot.plans_made == made:
-                    time.sleep(0.005)
-                latencies.append(scene.plan_shown_at - let_go)
+                while loop.snapshot.plans_made == made:
+                    time.sleep(0.002)
+                adopted_at = time.monotonic()
+                while scene.plan_shown_at < adopted_at:
+                    time.sleep(0.002)
+                adopted.append(adopted_at - let_go)
+                shown.append(scene.plan_shown_at - adopted_at)
                 replans.append(loop.snapshot.events[-1].solve_time)
                 loop.submit(lambda oid=oid: loop.remove_obstacle(oid)).result(timeout=30)
-            extra = np.array(latencies) - np.array(replans)
             yield (
-                f"  obstacle let go in the way -> new plan shown: median {np.median(latencies) * 1e3:.0f} ms "
-                f"(replan median {np.median(replans) * 1e3:.0f} ms, display after the replan median "
-                f"{np.median(extra) * 1e3:.0f} ms, max {np.max(extra) * 1e3:.0f} ms; target <= 200 ms)"
+                f"  obstacle let go in the way -> plan adopted after median {np.median(adopted) * 1e3:.0f} ms (its "
+                f"solve median {np.median(replans) * 1e3:.0f} ms; it is planned from where the team will be a few "
+                f"periods on, and adopted then); adopted -> shown in the scene median {np.median(shown) * 1e3:.0f} ms, "
+                f"max {np.max(shown) * 1e3:.0f} ms (target <= 200 ms)"
             )
             page.close()
         yield from _replay_figures(browser, quick)

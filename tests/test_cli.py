@@ -173,3 +173,16 @@ def test_run_refuses_an_unreachable_scheduler(tmp_path):
         timeout=60,
     )
     assert proc.returncode == 2 and "cannot reach a Dask scheduler" in proc.stderr, proc.stderr
+
+
+def test_run_imports_nothing_it_does_not_use(tmp_path):
+    # Process start counts in a run's time: the web app, plots and clusters stay unloaded.
+    code = (
+        "import sys; from formation_sim.cli import main; "
+        f"main(['run', 'example1', '--out', {str(tmp_path)!r}, '--duration', '1']); "
+        "print([m for m in ('viser', 'fastapi', 'uvicorn', 'matplotlib', 'dask', 'distributed', 'pydantic') "
+        "if m in sys.modules])"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "[]"

@@ -60,6 +60,11 @@ def test_run_a_bundled_scenario_from_another_directory(installed, tmp_path, name
     )
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "out" / "log.npz").stat().st_size > 1000
+    # The replay page's template and libraries are in the wheel too.
+    export = [str(installed / "bin" / "formation-sim"), "export", "out", "--html", "run.html"]
+    done = subprocess.run(export, cwd=tmp_path, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "OrbitControls" in (tmp_path / "run.html").read_text()
 
 
 def test_serve_the_page_from_another_directory(installed, tmp_path):
