@@ -245,9 +245,11 @@ def _recording(source: str) -> dict:
 
     try:
         log, info = load_run(Path(source))
+        return recording(log, info)
     except RecordingError as exc:
         raise UsageError(str(exc)) from None
-    return recording(log, info)
+    except (KeyError, ValueError, TypeError, IndexError) as exc:  # arrays of the wrong shape or kind
+        raise UsageError(f"{source}: this log cannot be replayed ({type(exc).__name__}: {exc})") from None
 
 
 def cmd_export(args: argparse.Namespace) -> int:

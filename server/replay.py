@@ -31,6 +31,9 @@ TRAIL_STEP = 0.1
 the eye needs."""
 DIGITS = 3
 """Decimals kept of positions (mm) and of every plotted value."""
+MAX_EVENTS = 500
+"""Markers kept on a timeline (the earliest): a run flickering in and out of the fallback
+for hours would otherwise bury the page in them."""
 
 
 class RecordingError(ValueError):
@@ -99,7 +102,7 @@ def _events(log: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
             events.append({"t": float(t[k]), "kind": "weights", "label": ", ".join(changed)})
     for ts in log.get("obstacle_t", [])[1:]:
         events.append({"t": float(ts), "kind": "obstacles", "label": "obstacles changed"})
-    return sorted(events, key=lambda e: e["t"])
+    return sorted(events, key=lambda e: e["t"])[:MAX_EVENTS]
 
 
 def _obstacle_sets(log: Mapping[str, np.ndarray], summary: Mapping[str, Any]) -> list[dict[str, Any]]:

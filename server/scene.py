@@ -26,7 +26,7 @@ from server.plots import PlotPanel
 from server.rules import RuleError, check_speed, check_weights, scenario_file, scenario_names
 from server.settings import Settings
 from server.status import status_text
-from server.timeline import Timeline, obstacles_at, plan_at, sample_index
+from server.timeline import Recorded, Timeline, obstacles_at, plan_at, sample_index
 from sim.obstacles import Obstacle
 from sim.scenario import ScenarioError, load_scenario
 from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES
@@ -109,6 +109,7 @@ class SceneView:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5.0)
+        self.timeline.close()
         self.server.stop()
 
     # -- GUI -----------------------------------------------------------------------------
@@ -454,10 +455,9 @@ class SceneView:
         a = (t - snap.drawing.step_t[k]) / (snap.drawing.step_t[k + 1] - snap.drawing.step_t[k])
         return (1 - a) * snap.drawing.step_state[k] + a * snap.drawing.step_state[k + 1], t
 
-    def _draw_recorded(self, t: float) -> None:
+    def _draw_recorded(self, tl: Recorded, t: float) -> None:
         """The run as it was at time t (the timeline), from its recording: robots, trails,
         places, the plan then in use, the obstacles then (the live ones' gizmos hidden)."""
-        tl = self.timeline
         d, k = sample_index(tl.dense_t, t), sample_index(tl.sample_t, t)
         for i, robot in enumerate(self._robots[: tl.pose.shape[1]]):
             x, y, phi = tl.pose[d, i]
@@ -465,14 +465,14 @@ class SceneView:
             robot.wxyz = heading_wxyz(float(phi))
             self._trail_nodes[i].points = polyline(tl.pose[: d + 1, i, :2])
             self._places[i].position = (float(tl.place[k, i, 0]), float(tl.place[k, i, 1]), 0.12)
-        self._plan.points = polyline(plan_at(tl.recording, t), 0.05)
+        self._plan.points = polyline(plan_at(tl.rec, t), 0.05)
         self._follow(tl.pose[d])  # the camera goes with the team shown
         for control, _ in self._obstacle_nodes.values():
             control.visible = False
         for handle in self._recorded_obstacles:
             handle.remove()
         self._recorded_obstacles = []
-        for n, poly in enumerate(obstacles_at(tl.recording, t)):
+        for n, poly in enumerate(obstacles_at(tl.rec, t)):
             verts, faces = extrude(poly, 0.6)
             node = self.server.scene.add_mesh_simple(
                 f"/timeline/obstacle-{n}", verts, faces, color=(90, 90, 100), opacity=0.8
@@ -500,11 +500,11 @@ class SceneView:
                 trail = self._trails[i]
                 if not trail or np.hypot(*(trail[-1] - state[i, :2])) > 0.05:
                     trail.append(state[i, :2].copy())
-            shown = self.timeline.shown
-            if shown is not None and self.timeline.recording is not None:
+            shown, recorded = self.timeline.shown, self.timeline.recorded
+            if shown is not None and recorded is not None:
                 if shown != self._drawn_time:
                     self._drawn_time = shown
-                    self._draw_recorded(shown)
+                    self._draw_recorded(recorded, shown)
                     self.timeline_drawn_at = time.monotonic()
                     self.plots.update(snap, marker=shown)
                     self._last_status = 0.0

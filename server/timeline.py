@@ -2,17 +2,22 @@
 event, "Live" to come back to now, and the events in a dropdown to jump to.
 
 While it shows a past time the scene draws the run's recording at that time (the same
-`server.replay.recording` the replay page is made of) and the plots mark it; the
-simulation goes on, or stays paused, meanwhile. Times are simulated seconds.
+`server.replay.recording` the replay page is made of) and the plots end there; the
+simulation goes on, or stays paused, meanwhile. Times are simulated seconds. While live,
+the marks are refreshed from a recording built on a thread of the timeline's own, so that
+a long run's log (seconds of it at the record cap) never stalls the scene.
 """
 
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import viser
+from viser._messages import GuiSliderMark  # the type of a slider's marks (see refresh)
 
 from server.loop import SimulationLoop, Snapshot
 from server.replay import recording
@@ -45,6 +50,33 @@ def obstacles_at(rec: dict[str, Any], t: float) -> list[np.ndarray]:
     return [np.asarray(ob["poly"], float) + dt * np.asarray(ob["v"], float) for ob in current["items"]]
 
 
+@dataclass(frozen=True)
+class Recorded:
+    """A recording with the arrays the scene draws from, replaced whole (callbacks build it
+    on viser's threads while the scene's thread draws)."""
+
+    rec: dict[str, Any]
+    dense_t: np.ndarray
+    pose: np.ndarray
+    """(D, Na, 3) x, y, heading at dense_t."""
+    sample_t: np.ndarray
+    place: np.ndarray
+    """(K, Na, 2) the places at sample_t."""
+    version: int
+    """The run (the loop's scenario version) it is of."""
+
+    @staticmethod
+    def of(rec: dict[str, Any], version: int) -> Recorded:
+        return Recorded(
+            rec,
+            np.asarray(rec["dense_t"]),
+            np.asarray(rec["pose"], float),
+            np.asarray(rec["t"]),
+            np.asarray(rec["place"], float),
+            version,
+        )
+
+
 class Timeline:
     """The controls and what they show. `shown` is None while live, else the time shown."""
 
@@ -53,24 +85,21 @@ class Timeline:
         self.shown: float | None = None
         self.asked_at = 0.0
         """time.monotonic() of the last move of the timeline (the benchmark's scrub latency)."""
-        self.recording: dict[str, Any] | None = None
+        self.recorded: Recorded | None = None
         self._marks: tuple = ()
         self._refreshed = 0.0
+        self._builder = ThreadPoolExecutor(1, thread_name_prefix="timeline")
+        self._building: Future | None = None
+        self._building_for = -1
+        """The run (scenario version) the recording being built is of."""
         self._run_version = -1
         with gui.add_folder("Timeline") as self.folder:
-            self.slider = self._add_slider(1e-3, (), order=None)
+            self.slider = gui.add_slider("Time (s)", min=0.0, max=1e-3, step=STEP, initial_value=1e-3)
             self.live = gui.add_button("Live", disabled=True, hint="back to now (the run goes on meanwhile)")
             self.jump = gui.add_dropdown("Jump to", [NO_EVENT], initial_value=NO_EVENT)
+        self.slider.on_update(lambda event: self._slid(event, float(self.slider.value)))
         self.live.on_click(lambda _: self.go_live())
         self.jump.on_update(self._jumped)
-
-    def _add_slider(self, end: float, marks: tuple, order: float | None) -> viser.GuiSliderHandle:
-        value = min(self.shown if self.shown is not None else end, end)
-        slider = self.gui.add_slider(
-            "Time (s)", min=0.0, max=end, step=STEP, initial_value=value, marks=marks or None, order=order
-        )
-        slider.on_update(lambda event: self._slid(event, float(slider.value)))
-        return slider
 
     # -- what the user does (viser calls back on assignments too, with no client) ----------
     def _slid(self, event: viser.GuiEvent, value: float) -> None:
@@ -83,11 +112,16 @@ class Timeline:
             self.show(float(choice.split(" s:")[0]))
 
     def show(self, t: float) -> None:
-        """Show the run at time t (clipped to what has been run)."""
-        rec = self._rebuild()
-        if rec is None:
-            return
-        self.shown = float(np.clip(t, rec["dense_t"][0], rec["dense_t"][-1]))
+        """Show the run at time t (clipped to what has been run). The recording is rebuilt
+        only when t is past its end or it is of another run: a drag sends many moves."""
+        held = self.recorded
+        version = self.loop.snapshot.scenario_version
+        if held is None or held.version != version or t > held.dense_t[-1] + 1e-9:
+            rec = self._build()
+            if rec is None:
+                return
+            held = self.recorded = Recorded.of(rec, version)
+        self.shown = float(np.clip(t, held.dense_t[0], held.dense_t[-1]))
         self.asked_at = time.monotonic()
         self.live.disabled = False
         if abs(self.slider.value - self.shown) > 1e-9:
@@ -99,15 +133,15 @@ class Timeline:
         self.jump.value = NO_EVENT
 
     # -- kept up to date from the scene's frames -----------------------------------------
-    def _rebuild(self) -> dict[str, Any] | None:
+    def _build(self) -> dict[str, Any] | None:
         """The recording of the run so far (None before its first step)."""
         view, wall = self.loop.call(self.loop.log_view)
         if not view.records:
             return None
-        self.recording = rec = recording(log_arrays(view), summary(view, wall), name=view.scenario.name)
-        self.dense_t, self.pose = np.asarray(rec["dense_t"]), np.asarray(rec["pose"], float)
-        self.sample_t, self.place = np.asarray(rec["t"]), np.asarray(rec["place"], float)
-        return rec
+        return recording(log_arrays(view), summary(view, wall), name=view.scenario.name)
+
+    def close(self) -> None:
+        self._builder.shutdown(wait=True, cancel_futures=True)
 
     def refresh(self, snap: Snapshot) -> None:
         """Follow the run: the slider's end (and its value while live), the marks and the
@@ -115,24 +149,28 @@ class Timeline:
         if snap.scenario_version != self._run_version or (self.shown is not None and snap.t == 0.0):
             self._run_version = snap.scenario_version
             self.go_live()
-            self.recording, self._refreshed = None, 0.0
+            self.recorded, self._refreshed = None, 0.0
         end = max(snap.t, 1e-3)
         now = time.monotonic()
-        if now - self._refreshed >= REFRESH and snap.t > 0.0:
-            self._refreshed = now
-            rec = self._rebuild() if self.shown is None else self.recording
+        if self._building is None and now - self._refreshed >= REFRESH and snap.t > 0.0 and self.shown is None:
+            self._building = self._builder.submit(self._build)
+            self._building_for = snap.scenario_version
+        if self._building is not None and self._building.done():
+            building, self._building = self._building, None
+            self._refreshed = time.monotonic()
+            fresh = building.exception() is None and self._building_for == snap.scenario_version
+            rec = building.result() if fresh else None
             events = rec["events"] if rec is not None else []
             options = [NO_EVENT, *(f"{e['t']:.1f} s: {e['kind']}: {e['label']}" for e in events)]
             if tuple(self.jump.options) != tuple(options):
                 self.jump.options = options
-            marks = tuple((round(e["t"], 2), "") for e in events)
+            marks = tuple(GuiSliderMark(value=round(e["t"], 2), label=None) for e in events)
             if marks != self._marks:
-                # viser takes a slider's marks when it is made: a new one in the old one's place.
+                # viser 1.1 sets a slider's marks when it is made and has no public setter;
+                # its props are synced on assignment like any other (a slider made anew in
+                # the old one's place left the page updating a component it did not have).
                 self._marks = marks
-                old = self.slider
-                with self.folder:
-                    self.slider = self._add_slider(end, marks, order=old.order)
-                old.remove()
+                self.slider._marks = marks or None
         if abs(self.slider.max - end) > 1e-9:
             self.slider.max = end
         if self.shown is None and abs(self.slider.value - snap.t) > 1e-9:

@@ -367,6 +367,13 @@ def test_timeline_scrubs_the_live_run(browser):
         sliders = page.locator("[role=slider]")
         ends = sliders.evaluate_all("ss => ss.map(s => s.getAttribute('aria-valuemax'))")
         time_slider = sliders.nth(ends.index("41"))
+        # The replan is a mark on the slider, at 36.5 s of 41.
+        marks_js = """() => [...document.querySelectorAll('[role=slider]')]
+            .find(s => s.getAttribute('aria-valuemax') === '41').closest('.mantine-Slider-root')
+            .querySelectorAll('.mantine-Slider-markWrapper').length"""
+        page.wait_for_function(f"({marks_js})() === 1", timeout=10000)
+        offset = page.evaluate(marks_js.replace(".length", "[0].style.getPropertyValue('--mark-offset')"))
+        assert float(offset.rstrip("%")) == pytest.approx(100 * 36.5 / 41, abs=0.1)
         loop.call(lambda: loop.set_running(True))  # the run goes on meanwhile
         time_slider.focus()
         page.keyboard.press("Home")

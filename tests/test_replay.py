@@ -153,3 +153,12 @@ def test_the_page_opens_offline_from_a_file(run_dir, tmp_path):
             tab.screenshot(path=str(tmp_path / "replay.png"))
         finally:
             browser.close()
+
+
+def test_a_tampered_log_is_refused_in_words(run_dir, tmp_path):
+    log = dict(np.load(run_dir / "log.npz"))
+    log["obstacle_sets"] = np.array(["not json"])
+    np.savez(tmp_path / "log.npz", **log)
+    cmd = [*RUN, "export", str(tmp_path), "--html", str(tmp_path / "a.html")]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 2 and "cannot be replayed" in proc.stderr and "Traceback" not in proc.stderr

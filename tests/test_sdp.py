@@ -36,6 +36,28 @@ def random_case(rng, curved: bool):
     )
 
 
+def certificate_eigs(res, data: SdpInput, weights: Weights) -> dict[str, float]:
+    """tests/lmi.py's check of one solution."""
+    return lmi_min_eigs(
+        Z=res.z,
+        Y=res.y,
+        alpha1=res.alpha1,
+        alpha2=res.alpha2,
+        u=res.u,
+        Ae=data.ae,
+        vertices=data.vertices,
+        Hbar=data.hbar,
+        lo=data.lo,
+        hi=data.hi,
+        B1=B1,
+        B2=B2,
+        Q=Q_I,
+        q3=weights.q3,
+        gamma=weights.gamma,
+        r=weights.r,
+    )
+
+
 @pytest.mark.parametrize("curved", [False, True])
 def test_solutions_satisfy_every_lmi(curved):
     rng = np.random.default_rng(11 if curved else 12)
@@ -46,24 +68,7 @@ def test_solutions_satisfy_every_lmi(curved):
         sdp = sdps.setdefault(len(data.vertices), RobotSdp(B1, B2, len(data.vertices)))
         res = sdp.solve(data, weights, Q_I)
         assert res.ok, res.status
-        eigs = lmi_min_eigs(
-            Z=res.z,
-            Y=res.y,
-            alpha1=res.alpha1,
-            alpha2=res.alpha2,
-            u=res.u,
-            Ae=data.ae,
-            vertices=data.vertices,
-            Hbar=data.hbar,
-            lo=data.lo,
-            hi=data.hi,
-            B1=B1,
-            B2=B2,
-            Q=Q_I,
-            q3=weights.q3,
-            gamma=weights.gamma,
-            r=weights.r,
-        )
+        eigs = certificate_eigs(res, data, weights)
         assert min(eigs.values()) > -LMI_TOLERANCE and eigs["27c"] > 0, eigs
         # P = alpha2 Z^-1 makes (29)'s inverse exist: r I - gamma^-2 B1^T P B1 > 0.
         m = weights.r * np.eye(2) - weights.gamma**-2 * B1.T @ res.p @ B1
@@ -212,24 +217,7 @@ def test_the_benchmarks_certificate_check_agrees_with_the_tests():
     weights = Weights(q2=2.0, gamma=1.4)
     res = RobotSdp(B1, B2, len(data.vertices)).solve(data, weights, Q_I)
     ours = lmi_margins(res, data, B1, B2, weights, Q_I)
-    theirs = lmi_min_eigs(
-        Z=res.z,
-        Y=res.y,
-        alpha1=res.alpha1,
-        alpha2=res.alpha2,
-        u=res.u,
-        Ae=data.ae,
-        vertices=data.vertices,
-        Hbar=data.hbar,
-        lo=data.lo,
-        hi=data.hi,
-        B1=B1,
-        B2=B2,
-        Q=Q_I,
-        q3=weights.q3,
-        gamma=weights.gamma,
-        r=weights.r,
-    )
+    theirs = certificate_eigs(res, data, weights)
     assert ours.keys() == theirs.keys()
     assert all(ours[k] == pytest.approx(theirs[k], abs=1e-9) for k in ours)
     # A certificate made wrong (Z shrunk) fails both.
