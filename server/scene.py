@@ -90,8 +90,9 @@ class SceneView:
         self.plan_shown_at = 0.0
         self._recorded_obstacles: list = []
         self._drawn_time: float | None = None
-        self.timeline_drawn_at = 0.0
         """The time the timeline last drew (None: live)."""
+        self.timeline_drawn_at = 0.0
+        """time.monotonic() when it did (the benchmark's scrub latency)."""
         self.server.scene.add_grid(
             "/grid", width=400, height=120, cell_size=1.0, section_size=5.0, position=(0.0, 0.0, -0.01)
         )
