@@ -3,7 +3,7 @@
 Reports medians and p95s (machines are noisy; no timing is asserted anywhere):
 - the per-robot SDP (Example 1's, one at a time): median and p95 per vertex count, and
   how many certificates pass the eigenvalue check of (27a)-(27e) (targets: <= 5 ms, <= 10 ms);
-- the closed loop for 3, 6 and 12 robots on 1 and 2 threads: real-time factors, the
+- the closed loop for 3, 6 and 12 robots on 1 and 2 cores (workers): real-time factors, the
   speed-up (target >= 1.8x for 6+ robots) and whether the inputs are identical;
 - `formation-sim run` as a new process: Example 1 (target >= 20x real time), 12 robots
   (>= 10x), the 50 robots of team50.toml (>= 1x), and the process start alone;
@@ -125,7 +125,7 @@ def run_team_bench(quick: bool = False) -> Iterator[str]:
         same = all(np.array_equal(a.u, b.u) for a, b in zip(serial.records, threaded.records, strict=True))
         per = np.median([res.solve_time for r in threaded.records for res in r.decision.results]) * 1e3
         yield (
-            f"  {n:2d} robots: 1 thread {rtf1:5.1f}x, 2 threads {rtf2:5.1f}x real time: speed-up {rtf2 / rtf1:.2f} "
+            f"  {n:2d} robots: 1 worker {rtf1:5.1f}x, 2 workers {rtf2:5.1f}x real time: speed-up {rtf2 / rtf1:.2f} "
             f"(target >= 1.8 for 6+), inputs identical: {same}; SDP median {per:.1f} ms"
         )
 
@@ -175,7 +175,7 @@ def run_cluster_bench(quick: bool = False) -> Iterator[str]:
     from distributed import Client, LocalCluster
 
     duration = 3.0 if quick else 10.0
-    yield f"Robots' SDPs on a Dask LocalCluster (2 worker processes) vs 2 threads, {duration:.0f} s simulated"
+    yield f"Robots' SDPs on a Dask LocalCluster (2 worker processes) vs 2 local workers, {duration:.0f} s simulated"
     with (
         LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
         Client(cluster) as client,

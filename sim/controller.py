@@ -46,7 +46,8 @@ class ControllerSettings:
     e3_margin: float = 0.1
     """rad: Omega_i(k) covers e3 from min(e3, e3 + T e5, 0) - margin to max(...) + margin."""
     workers: int = 2
-    """Threads solving the robots' SDPs concurrently (1: one after another); with an
+    """Cores solving the robots' SDPs concurrently (1: one after another; up to twice as
+    many robots get a thread each, see TeamController); with an
     executor of the caller's (a cluster), the number of tasks each sample's SDPs are
     split into."""
     safety_filter: bool = True
@@ -98,8 +99,13 @@ class TeamController:
         self.b1 = b1_matrix(period, params.dbeta_max)
         self.b2 = b2_matrix(period, params.beta_nominal)
         self._executor = executor
-        workers = min(settings.workers, formation.n_robots)
-        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="sdp") if workers > 1 else None
+        n = formation.n_robots
+        # One thread per robot when there are at most twice as many robots as workers: the
+        # solves release the GIL and share the cores, so 3 robots on 2 cores take 1.5 solve
+        # times, not 2 rounds of them (Example 1's run: 6.75 -> 5.9 s). Beyond that, rounds
+        # of `workers` waste little and more threads only switch more.
+        threads = n if settings.workers > 1 and n <= 2 * settings.workers else min(settings.workers, n)
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="sdp") if threads > 1 else None
 
     def close(self) -> None:
         if self._pool is not None:
