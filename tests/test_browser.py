@@ -182,6 +182,14 @@ def newest_client(scene, known: set):
         "the new page's scene client",
     )
     wait_for(lambda: client.camera.update_timestamp > 0, 10, "the client to report its camera")
+    # The page puts its camera at the server's initial camera in a React effect once that
+    # arrives, which on a loaded machine can come after its first camera report: a pose
+    # set in between is overwritten (the view "turned" by the initial camera's 52.7 degrees).
+    wait_for(
+        lambda: np.allclose(client.camera.position, scene.server.initial_camera.position, atol=0.5),
+        20,
+        "the page's camera at the initial camera",
+    )
     return client
 
 
