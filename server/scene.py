@@ -88,7 +88,9 @@ class SceneView:
         self._team_handles: list = []
         self._plans_shown = 0
         self.plan_shown_at = 0.0
-        self._recorded_obstacles: list = []
+        self._recorded_obstacles: list[viser.MeshHandle] = []
+        self._recorded_set = -1
+        """Which of the recording's obstacle sets those meshes are."""
         self._drawn_time: float | None = None
         """The time the timeline last drew (None: live)."""
         self.timeline_drawn_at = 0.0
@@ -467,24 +469,33 @@ class SceneView:
             self._trail_nodes[i].points = polyline(tl.pose[: d + 1, i, :2])
             self._places[i].position = (float(tl.place[k, i, 0]), float(tl.place[k, i, 1]), 0.12)
         self._plan.points = polyline(plan_at(tl.rec, t), 0.05)
+        # The black line is the reference followed now, live: hidden while the past is shown
+        # (the plan then in use is the orange one, the original the grey one).
+        self._reference.points = polyline(np.zeros((0, 2)))
         self._follow(tl.pose[d])  # the camera goes with the team shown
         for control, _ in self._obstacle_nodes.values():
             control.visible = False
-        for handle in self._recorded_obstacles:
-            handle.remove()
-        self._recorded_obstacles = []
-        for n, poly in enumerate(obstacles_at(tl.rec, t)):
-            verts, faces = extrude(poly, 0.6)
-            node = self.server.scene.add_mesh_simple(
-                f"/timeline/obstacle-{n}", verts, faces, color=(90, 90, 100), opacity=0.8
-            )
-            self._recorded_obstacles.append(node)
+        index, polygons, moved = obstacles_at(tl.rec, t)
+        if index != self._recorded_set:  # a new set: its meshes; within a set they only move
+            self._recorded_set = index
+            for handle in self._recorded_obstacles:
+                handle.remove()
+            self._recorded_obstacles = []
+            for n, poly in enumerate(polygons):
+                verts, faces = extrude(poly, 0.6)
+                self._recorded_obstacles.append(
+                    self.server.scene.add_mesh_simple(
+                        f"/timeline/obstacle-{n}", verts, faces, color=(90, 90, 100), opacity=0.8
+                    )
+                )
+        for handle, shift in zip(self._recorded_obstacles, moved, strict=True):
+            handle.position = (float(shift[0]), float(shift[1]), 0.0)
 
     def _end_recorded(self) -> None:
         """Back to live: the live obstacles again, the recorded ones gone."""
         for handle in self._recorded_obstacles:
             handle.remove()
-        self._recorded_obstacles = []
+        self._recorded_obstacles, self._recorded_set = [], -1
         for control, _ in self._obstacle_nodes.values():
             control.visible = True
         self._drawn_time = None

@@ -21,7 +21,7 @@ from viser._messages import GuiSliderMark  # the type of a slider's marks (see r
 
 from server.loop import SimulationLoop, Snapshot
 from server.replay import recording
-from sim.log import log_arrays, summary
+from sim.log import log_arrays
 
 REFRESH = 2.0
 """s between refreshes of the marks while live (the recording is rebuilt from the log)."""
@@ -41,13 +41,15 @@ def plan_at(rec: dict[str, Any], t: float) -> np.ndarray:
     return np.asarray(plans[-1]["xy"], float) if plans else np.zeros((0, 2))
 
 
-def obstacles_at(rec: dict[str, Any], t: float) -> list[np.ndarray]:
-    """The obstacles at t as polygons, each (V, 2): the set then in force, moved on."""
+def obstacles_at(rec: dict[str, Any], t: float) -> tuple[int, list[np.ndarray], list[np.ndarray]]:
+    """The set of obstacles in force at t: its index (-1 before any), each obstacle's
+    polygon (V, 2) when the set began, and how far each has moved since, (2,)."""
     if not rec["obstacles"]:
-        return []
-    current = rec["obstacles"][sample_index([s["t"] for s in rec["obstacles"]], t)]
-    dt = t - current["t"]
-    return [np.asarray(ob["poly"], float) + dt * np.asarray(ob["v"], float) for ob in current["items"]]
+        return -1, [], []
+    index = sample_index([s["t"] for s in rec["obstacles"]], t)
+    current = rec["obstacles"][index]
+    polygons = [np.asarray(ob["poly"], float) for ob in current["items"]]
+    return index, polygons, [(t - current["t"]) * np.asarray(ob["v"], float) for ob in current["items"]]
 
 
 @dataclass(frozen=True)
@@ -93,7 +95,7 @@ class Timeline:
         self._building_for = -1
         """The run (scenario version) the recording being built is of."""
         self._run_version = -1
-        with gui.add_folder("Timeline") as self.folder:
+        with gui.add_folder("Timeline"):
             self.slider = gui.add_slider("Time (s)", min=0.0, max=1e-3, step=STEP, initial_value=1e-3)
             self.live = gui.add_button("Live", disabled=True, hint="back to now (the run goes on meanwhile)")
             self.jump = gui.add_dropdown("Jump to", [NO_EVENT], initial_value=NO_EVENT)
@@ -135,10 +137,12 @@ class Timeline:
     # -- kept up to date from the scene's frames -----------------------------------------
     def _build(self) -> dict[str, Any] | None:
         """The recording of the run so far (None before its first step)."""
-        view, wall = self.loop.call(self.loop.log_view)
+        view, _ = self.loop.call(self.loop.log_view)
         if not view.records:
             return None
-        return recording(log_arrays(view), summary(view, wall), name=view.scenario.name)
+        # No summary: its metrics (a collision check over every substep) are what the replay
+        # page's status shows for the whole run, not what the timeline draws.
+        return recording(log_arrays(view), {}, name=view.scenario.name)
 
     def close(self) -> None:
         self._builder.shutdown(wait=True, cancel_futures=True)

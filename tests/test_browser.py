@@ -403,6 +403,7 @@ def test_timeline_scrubs_the_live_run(browser):
         shown = np.array([robot.position[:2] for robot in scene._robots])
         assert np.allclose(shown, log["dense_state"][k, :, :2], atol=2e-3)
         assert np.ptp(scene._plan.points[..., 0]) > 10 and len(scene._recorded_obstacles) == 1
+        time.sleep(1.5)  # what the page shows, once software WebGL has drawn it
         page.screenshot(path=str(ARTIFACTS / "browser-timeline.png"))
 
         # Live: the robots where the run is now.

@@ -3,6 +3,7 @@ a file URL with the network blocked; `replay`, `export` (HTML, MP4, GIF) and the
 download; the obstacles' history that the page draws."""
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -20,6 +21,7 @@ from sim.log import log_arrays, summary
 from sim.simulation import Simulation
 
 RUN = [sys.executable, "-m", "formation_sim"]
+ARTIFACTS = Path(os.environ.get("ARTIFACTS", Path(__file__).resolve().parent.parent / "test-artifacts"))
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +152,8 @@ def test_the_page_opens_offline_from_a_file(run_dir, tmp_path):
             tab.locator("#markers button.replan").click()
             assert tab.evaluate("window.shownTime") == pytest.approx(36.5)
             assert "36.5 s" in tab.locator("#status").inner_text()
-            tab.screenshot(path=str(tmp_path / "replay.png"))
+            ARTIFACTS.mkdir(parents=True, exist_ok=True)
+            tab.screenshot(path=str(ARTIFACTS / "replay-page.png"))
         finally:
             browser.close()
 
