@@ -66,17 +66,19 @@ def predicted_clearance(
     u_max, nominal = params.u_max_array, params.beta_nominal
     slowest = nominal - params.dbeta_max
     steps = 1 + int(np.ceil(np.max(np.abs(state[:, 3:5]) / (slowest * u_max), initial=0.0) / period))
-    worst = np.full(len(state), np.inf)
-    for beta in (nominal, slowest, nominal + params.dbeta_max):
-        x, points = state, [state[:, :2]]
-        for k in range(steps):
-            u = u_first if (k == 0 and u_first is not None) else braking_torques(x, nominal, period, u_max)
-            dense = rk4_integrate(x, u, np.broadcast_to(beta, u.shape), period, SUBSTEPS)
-            points += list(dense[..., :2])
-            x = dense[-1]
-        times = t + period / SUBSTEPS * np.arange(len(points))
-        worst = np.minimum(worst, clearance(obstacles, np.stack(points), times, radii).min(axis=0))
-    return worst
+    # The three betas as one batch (3 B robots): one integration instead of three.
+    betas = np.repeat(np.stack([nominal, slowest, nominal + params.dbeta_max]), len(state), axis=0)
+    x = np.tile(state, (3, 1))
+    u_held = None if u_first is None else np.tile(u_first, (3, 1))
+    points = [x[:, :2]]
+    for k in range(steps):
+        u = u_held if (k == 0 and u_held is not None) else braking_torques(x, nominal, period, u_max)
+        dense = rk4_integrate(x, u, betas, period, SUBSTEPS)
+        points += list(dense[..., :2])
+        x = dense[-1]
+    times = t + period / SUBSTEPS * np.arange(len(points))
+    least = clearance(obstacles, np.stack(points), times, np.tile(radii, 3)).min(axis=0)
+    return least.reshape(3, len(state)).min(axis=0)
 
 
 def filter_inputs(

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import clarabel
 import cvxpy as cp
 import numpy as np
+from cvxpy.lin_ops.lin_op import CONSTANT_ID
 from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
 from cvxpy.reductions.solvers.conic_solvers.conic_solver import ConicSolver
 from scipy import sparse
@@ -224,31 +225,31 @@ class _ConeProgram:
 
 
 def _compile(problem: cp.Problem, theta: cp.Parameter) -> _ConeProgram:
-    """Clarabel's (q, A, b) of `problem` as affine maps of theta, probed once through cvxpy.
+    """Clarabel's (q, A, b) of `problem` as affine maps of theta, read from cvxpy once.
 
-    A DPP problem's canonical data are affine in its parameters, so the data at theta = 0
-    and at each unit vector give the whole map. A solve is then one small matrix product
-    and Clarabel's own call: cvxpy's per-solve work (parameters in, solution out, about
-    2.5 ms here, holding the GIL) is gone, and two threads solve two SDPs truly at once."""
-    probes = np.vstack([np.zeros(theta.size), np.eye(theta.size)])
-    a_dense, b_dense, q = [], [], None
-    for value in probes:
-        theta.value = value
-        data = problem.get_problem_data(cp.CLARABEL)[0]
-        a_dense.append(data[cp.settings.A].toarray())
-        b_dense.append(np.asarray(data[cp.settings.B], dtype=float))
-        q = data[cp.settings.C] if q is None else q
-        if not np.array_equal(q, data[cp.settings.C]):
-            raise ValueError("the objective must not depend on the parameters")
+    A DPP problem's canonical data are affine in its parameters, and cvxpy keeps that map
+    as a tensor (the data's values = tensor @ [theta, 1], in a fixed sparsity pattern): it
+    is taken as it is, in one call (probing it at theta = 0 and each unit vector, as
+    before, took 0.08 s for 3 vertices and 0.47 s for 12). A solve is then one small matrix
+    product and Clarabel's own call: cvxpy's per-solve work (parameters in, solution out,
+    about 2.5 ms here, holding the GIL) is gone, and two threads solve two SDPs at once."""
+    theta.value = np.zeros(theta.size)
+    data = problem.get_problem_data(cp.CLARABEL)[0]
+    param_prog = data[cp.settings.PARAM_PROB]
+    if param_prog.param_id_to_col != {theta.id: 0, CONSTANT_ID: theta.size}:
+        raise ValueError("theta must be the problem's only parameter")
+    tensor = param_prog.reduced_A
+    tensor.cache()
+    indices, indptr, (rows, cols) = tensor.problem_data_index
+    values = tensor.reduced_mat.toarray()  # (entries, theta.size + 1), column-major entries
+    n_var = cols - 1  # the last column is the offset b
+    in_a = indptr[n_var]
+    b_values = np.zeros((rows, theta.size + 1))
+    b_values[indices[in_a:]] = values[in_a:]
+    q_map = param_prog.q.toarray()
+    if np.any(q_map[:, :-1]):
+        raise ValueError("the objective must not depend on the parameters")
     dims = data[ConicSolver.DIMS]
-    a0, b0 = a_dense[0], b_dense[0]
-    a_slopes = np.stack([a - a0 for a in a_dense[1:]], axis=-1)  # (rows, cols, p)
-    b_slopes = np.stack([b - b0 for b in b_dense[1:]], axis=-1)
-    pattern = (a0 != 0) | np.any(a_slopes != 0, axis=-1)
-    # Column-major order of the pattern's entries gives the CSC structure.
-    cols, rows = np.nonzero(pattern.T)
-    a_values = np.column_stack([a_slopes[rows, cols], a0[rows, cols]])
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=a0.shape[1]))])
     cones = [clarabel.ZeroConeT(dims.zero)] if dims.zero else []
     cones += [clarabel.NonnegativeConeT(dims.nonneg)] if dims.nonneg else []
     cones += [clarabel.SecondOrderConeT(k) for k in dims.soc]
@@ -256,12 +257,13 @@ def _compile(problem: cp.Problem, theta: cp.Parameter) -> _ConeProgram:
     if dims.exp or dims.p3d or getattr(dims, "pnd", None):
         raise ValueError("unexpected cones in the SDP")
     return _ConeProgram(
-        q=np.asarray(q, dtype=float),
-        a_values=a_values,
-        a_indices=rows.astype(np.int64),
-        a_indptr=indptr.astype(np.int64),
-        a_shape=a0.shape,
-        b_values=np.column_stack([b_slopes, b0]),
+        # Clarabel's form is A x + s = b: cvxpy's tensor holds -A (ConicSolver.apply).
+        q=q_map[:n_var, -1].copy(),
+        a_values=-values[:in_a],
+        a_indices=indices[:in_a].astype(np.int64),
+        a_indptr=indptr[: n_var + 1].astype(np.int64),
+        a_shape=(rows, n_var),
+        b_values=b_values,
         cones=cones,
     )
 
