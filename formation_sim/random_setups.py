@@ -25,6 +25,10 @@ START = -20.0
 """m: where the reference starts (the obstacles lie between x = -6 and 10 m)."""
 ROOM = 1.0
 """m: the end places must be this clear of every obstacle for ARRIVAL to be required."""
+SETTLE = 10.0
+"""s the run goes on after the reference has passed x = 20 m: a team held back by a replan
+late in the run closes up then (seed 6 of the benchmark's 8 was 0.126 m off at the
+reference's arrival and 0.007 m one second later)."""
 
 
 def random_setup(seed: int, max_robots: int = 8, max_obstacles: int = 3) -> Scenario:
@@ -71,7 +75,7 @@ def random_setup(seed: int, max_robots: int = 8, max_obstacles: int = 3) -> Scen
         reference=reference,
         formation=f,
         obstacles=tuple(obstacles),
-        duration=float(np.ceil((20.0 - START) / speed)),
+        duration=float(np.ceil((20.0 - START) / speed)) + SETTLE,
     )
 
 

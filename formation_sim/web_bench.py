@@ -84,11 +84,10 @@ def run_web_bench(quick: bool = False) -> Iterator[str]:
                 oid = loop.submit(lambda box=box: loop.add_obstacle(box)).result(timeout=30)
                 while loop.snapshot.plans_made == made:
                     time.sleep(0.002)
-                adopted_at = time.monotonic()
-                while scene.plan_shown_at < adopted_at:
+                adopted.append(loop.snapshot.plan_adopted_at - let_go)
+                while scene._plans_shown == made:  # the scene's own clock of its drawing
                     time.sleep(0.002)
-                adopted.append(adopted_at - let_go)
-                shown.append(scene.plan_shown_at - adopted_at)
+                shown.append(scene.plan_latency)
                 replans.append(loop.snapshot.events[-1].solve_time)
                 loop.submit(lambda oid=oid: loop.remove_obstacle(oid)).result(timeout=30)
             yield (

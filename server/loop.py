@@ -127,6 +127,8 @@ class Snapshot:
     drawing: Drawing = field(repr=False)
     """What the scene and the plots draw (not the simulation's state)."""
     error: str | None = None
+    plan_adopted_at: float = 0.0
+    """time.monotonic() when plans_made last changed (the scene's drawing latency)."""
 
 
 class SimulationLoop:
@@ -312,6 +314,7 @@ class SimulationLoop:
         self._paces.clear()
         self._collision_steps: list[StepRecord] = []
         self.error = None
+        self._plans_seen, self._plan_adopted_at = 0, 0.0
 
     def _apply_obstacles(self) -> None:
         self.sim.set_obstacles(list(self.obstacles.values()))
@@ -418,6 +421,8 @@ class SimulationLoop:
         replans, failures = replan_counts(all_events)
         events = all_events[-10:]
         h = self._history
+        if sim.plans_made != self._plans_seen:
+            self._plans_seen, self._plan_adopted_at = sim.plans_made, time.monotonic()
         self._snapshot = Snapshot(
             version=next(self._versions),
             scenario_version=self.scenario_version,
@@ -462,6 +467,7 @@ class SimulationLoop:
                 },
             ),
             error=self.error,
+            plan_adopted_at=self._plan_adopted_at,
         )
         return self._snapshot
 

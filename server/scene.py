@@ -87,7 +87,8 @@ class SceneView:
         self._trails: list[deque] = []
         self._team_handles: list = []
         self._plans_shown = 0
-        self.plan_shown_at = 0.0
+        self.plan_latency = float("nan")
+        """s from a plan's adoption in the loop to its drawing here (for the benchmark)."""
         self._recorded_obstacles: list[viser.MeshHandle] = []
         self._recorded_set = -1
         """Which of the recording's obstacle sets those meshes are."""
@@ -543,7 +544,7 @@ class SceneView:
                 self._reference.points = polyline(snap.drawing.reference_path)
                 self._original.points = polyline(snap.drawing.original_path)
                 if snap.plans_made != self._plans_shown:
-                    self.plan_shown_at = time.monotonic()  # for the benchmark's latency
+                    self.plan_latency = time.monotonic() - snap.plan_adopted_at
                 self._plans_shown = snap.plans_made
                 self._plan.points = polyline(snap.drawing.plan_path, 0.05)
                 self.plots.update(snap)

@@ -80,11 +80,13 @@ def dynamics(state: np.ndarray, u: np.ndarray, beta: np.ndarray) -> np.ndarray:
     return out
 
 
-def rk4_integrate(state: np.ndarray, u: np.ndarray, beta: np.ndarray, period: float, substeps: int) -> np.ndarray:
+def rk4_integrate(
+    state: np.ndarray, u: np.ndarray, beta: np.ndarray, period: float | np.ndarray, substeps: int
+) -> np.ndarray:
     """Integrate (1) over one sampling period with u held (zero-order hold).
 
     Returns the states at every substep end, shape (substeps, ..., 5); the last is
-    the state at t + period.
+    the state at t + period. period may be an array (..., 1): each state its own span.
     """
     h = period / substeps
     out = np.empty((substeps, *state.shape))

@@ -168,9 +168,11 @@ class PlannedReference:
         t = np.atleast_1d(np.asarray(t, float))
         out = np.array(self.base.state(t), dtype=float)
         inside, k, frac = self._split(t)
-        p = self.plan
-        for n, kk, ff in zip(np.flatnonzero(inside), k, frac, strict=True):
-            out[n] = rk4_integrate(p.states[kk], p.inputs[kk], p.beta, ff, 4)[-1] if ff > 0 else p.states[kk]
+        if inside.any():  # every time at once, each from its sample over its own fraction
+            p = self.plan
+            x0, u = p.states[k], p.inputs[k]
+            moved = rk4_integrate(x0, u, np.broadcast_to(p.beta, u.shape), frac[:, None], 4)[-1]
+            out[inside] = np.where(frac[:, None] > 0, moved, x0)
         return out
 
     def rates(self, t: np.ndarray) -> np.ndarray:
