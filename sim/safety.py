@@ -39,7 +39,8 @@ class FilterResult:
     u: np.ndarray
     intervened: np.ndarray
     predicted_clearance: np.ndarray
-    """Least clearance of what is applied, followed by braking (inf with no obstacle)."""
+    """Least clearance of what is applied, followed by braking (inf with no obstacle; a
+    lower bound of it for a robot far from every obstacle, `_surely_clear`)."""
 
 
 def braking_torques(state: np.ndarray, beta: np.ndarray, period: float, u_max: np.ndarray) -> np.ndarray:
@@ -51,6 +52,36 @@ GRID = np.array([[a, b] for a in (-1.0, -0.5, 0.0, 0.5, 1.0) for b in (-1.0, -0.
 """Torques tried (as fractions of the limits) when the controller's input fails, (25, 2)."""
 
 
+def _horizon_steps(state: np.ndarray, params: RobotParams, period: float) -> int:
+    """Periods the prediction spans: one under the candidate, then braking to rest at the
+    slowest beta."""
+    slowest = params.beta_nominal - params.dbeta_max
+    return 1 + int(np.ceil(np.max(np.abs(state[:, 3:5]) / (slowest * params.u_max_array), initial=0.0) / period))
+
+
+def _surely_clear(
+    state: np.ndarray,
+    u: np.ndarray,
+    obstacles: list[Obstacle],
+    t: float,
+    params: RobotParams,
+    radii: np.ndarray,
+    period: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Robots (Na,) that no motion of the prediction can bring within CLEARANCE of an
+    obstacle, and a lower bound of their clearance: the clearance now less the farthest the
+    robot and the obstacles can travel over the prediction's horizon (braking never
+    raises |v|; the first period's torque at most max(|u|, u_max) at the largest beta).
+    The dense prediction of such a robot would pass; it is skipped, most robots most of
+    the time."""
+    horizon = _horizon_steps(state, params, period) * period
+    accel = (params.beta_nominal[0] + params.dbeta_max[0]) * np.maximum(np.abs(u[:, 0]), params.u_max_array[0])
+    travel = (np.abs(state[:, 3]) + accel * period) * horizon
+    drift = max((float(np.linalg.norm(o.velocity)) for o in obstacles), default=0.0) * horizon
+    bound = clearance(obstacles, state[None, :, :2], np.array([t]), radii)[0] - travel - drift
+    return bound > CLEARANCE + 1e-9, bound
+
+
 def predicted_clearance(
     state: np.ndarray,
     u_first: np.ndarray | None,
@@ -59,15 +90,15 @@ def predicted_clearance(
     params: RobotParams,
     radii: np.ndarray,
     period: float,
+    steps: int | None = None,
 ) -> np.ndarray:
     """Least clearance (B,) of each of B robot states (B, 5) under u_first (B, 2) over one
     period (None: braking from the start), then braking to rest, for the nominal betas and
-    both bounds."""
+    both bounds; over `steps` periods (default: until the fastest of them rests)."""
     u_max, nominal = params.u_max_array, params.beta_nominal
-    slowest = nominal - params.dbeta_max
-    steps = 1 + int(np.ceil(np.max(np.abs(state[:, 3:5]) / (slowest * u_max), initial=0.0) / period))
+    steps = _horizon_steps(state, params, period) if steps is None else steps
     # The three betas as one batch (3 B robots): one integration instead of three.
-    betas = np.repeat(np.stack([nominal, slowest, nominal + params.dbeta_max]), len(state), axis=0)
+    betas = np.repeat(np.stack([nominal, nominal - params.dbeta_max, nominal + params.dbeta_max]), len(state), axis=0)
     x = np.tile(state, (3, 1))
     u_held = None if u_first is None else np.tile(u_first, (3, 1))
     points = [x[:, :2]]
@@ -94,7 +125,12 @@ def filter_inputs(
     (or the clearest). state (Na, 5) at time t."""
     if not obstacles:
         return FilterResult(u, np.zeros(len(u), bool), np.full(len(u), np.inf))
-    candidate = predicted_clearance(state, u, obstacles, t, params, radii, period)
+    clear_anyway, bound = _surely_clear(state, u, obstacles, t, params, radii, period)
+    candidate = bound.copy()
+    near = ~clear_anyway
+    if near.any():
+        steps = _horizon_steps(state, params, period)  # the whole team's, as for every robot
+        candidate[near] = predicted_clearance(state[near], u[near], obstacles, t, params, radii[near], period, steps)
     unsafe = candidate < CLEARANCE
     out, clear = u.copy(), candidate.copy()
     u_max = params.u_max_array
