@@ -37,6 +37,7 @@ status, and the caller decides the fallback.
 from __future__ import annotations
 
 import functools
+import threading
 import time
 from dataclasses import dataclass
 
@@ -60,13 +61,19 @@ SOLVER_OPTS: dict = {
     "tol_feas": 1e-7,
     "chordal_decomposition_enable": False,
     "iterative_refinement_enable": False,
+    "equilibrate_enable": False,
+    "presolve_enable": False,
 }
 """Clarabel's settings on the normalised problem: feasibility 1e-7 on its own scaled form,
-the optimality gap 1e-6 (about 10% fewer iterations at no visible cost in u). Measured on
-Example 1's 240 SDPs of 40 s: chordal decomposition (it splits the LMIs with identity
-blocks) and iterative refinement cost 13.2 ms a solve, without them 10.0 ms, every
-certificate still within LMI_TOLERANCE (worst -3.8e-6). Equilibration off saves 0.8 ms
-more but is kept: the weights span six decades."""
+the optimality gap 1e-6 (about 10% fewer iterations at no visible cost in u; looser gaps
+move u by 50% and more: the optimum is flat in u). Measured on Example 1's 240 SDPs of
+40 s: chordal decomposition (it splits the LMIs with identity blocks) and iterative
+refinement cost 13.2 ms a solve, without them 10.0 ms. Equilibration off saves 0.8 ms
+more, and with it (and presolve) off a solver's data can be replaced in place
+(`RobotSdp.solve`) with a result equal to the bit to a new solver's (checked over 888
+solves, extreme weights and failures among them), which saves its set-up; every
+certificate of Example 1 still holds (worst -5.1e-6), and over a grid of extreme weights
+(each 1e-3, 1, 1e3) more SDPs solve without it than with it (483 against 351 of 1080)."""
 LMI_TOLERANCE = 1e-5
 """What the certificates are checked against: each LMI's least eigenvalue at unit error
 scale (tests/lmi.py) is at least -LMI_TOLERANCE. Measured: -2.1e-7 over Example 1,
@@ -270,8 +277,9 @@ def _compile(problem: cp.Problem, theta: cp.Parameter) -> _ConeProgram:
 
 class RobotSdp:
     """The SDP (27a)-(27e) for a fixed vertex count: modelled once in cvxpy, solved by
-    Clarabel directly (`_compile`). `solve` changes nothing in the object, so one instance
-    serves every robot, from any thread."""
+    Clarabel directly (`_compile`). A solve's result depends on its input alone (each
+    thread keeps a Clarabel solver whose data it replaces, equal to the bit to a new one),
+    so one instance serves every robot, from any thread."""
 
     def __init__(self, b1: np.ndarray, b2: np.ndarray, n_vertices: int) -> None:
         self.b1, self.b2, self.n_vertices = b1, b2, n_vertices
@@ -335,6 +343,8 @@ class RobotSdp:
         self._settings.verbose = False
         for key, value in SOLVER_OPTS.items():
             setattr(self._settings, key, value)
+        self._solvers = threading.local()
+        """Each thread's Clarabel solver of this problem, its data replaced at every solve."""
 
     def parameters(self, data: SdpInput, weights: Weights, q_i: float) -> tuple[np.ndarray, float]:
         """theta for `data` at unit error scale, and the scale s (see the module's Numerics)."""
@@ -366,14 +376,21 @@ class RobotSdp:
         theta, scale = self.parameters(data, weights, q_i)
         prog = self._program
         ones = np.append(theta, 1.0)
-        a = sparse.csc_matrix((prog.a_values @ ones, prog.a_indices, prog.a_indptr), shape=prog.a_shape)
         start = time.perf_counter()
         try:
-            b = prog.b_values @ ones
-            solution = clarabel.DefaultSolver(self._no_quadratic, prog.q, a, b, prog.cones, self._settings).solve()
+            a_values, b = prog.a_values @ ones, prog.b_values @ ones
+            solver = getattr(self._solvers, "solver", None)
+            if solver is None:
+                a = sparse.csc_matrix((a_values, prog.a_indices, prog.a_indptr), shape=prog.a_shape)
+                solver = clarabel.DefaultSolver(self._no_quadratic, prog.q, a, b, prog.cones, self._settings)
+                self._solvers.solver = solver
+            else:  # same pattern, new values: the same as a new solver (SOLVER_OPTS), without its set-up
+                solver.update(A=a_values, b=b)
+            solution = solver.solve()
             status = CLARABEL.STATUS_MAP.get(str(solution.status), cp.SOLVER_ERROR)
             solver_time = float(solution.solve_time)
         except (RuntimeError, ValueError) as exc:  # Clarabel's own errors
+            self._solvers.solver = None  # the next solve starts from a new solver
             status, solver_time = f"solver_error: {exc}", np.nan
         elapsed = time.perf_counter() - start
         if status not in OK_STATUSES:

@@ -223,3 +223,20 @@ def test_the_benchmarks_certificate_check_agrees_with_the_tests():
     # A certificate made wrong (Z shrunk) fails both.
     bad = replace(res, z=0.5 * res.z)
     assert min(lmi_margins(bad, data, B1, B2, weights, Q_I).values()) < -LMI_TOLERANCE
+
+
+def test_a_solve_depends_on_its_input_alone():
+    # Each thread's Clarabel solver is reused, its data replaced (RobotSdp.solve): after any
+    # other solves, infeasible ones among them, a result must be the one a new solver gives.
+    rng = np.random.default_rng(8)
+    cases = [
+        (random_case(rng, curved=False), Weights(q1=3.0, q3=w, r=2.0, gamma=g))
+        for w, g in [(0.5, 1.5), (1e3, 1e-3), (1.0, 1.2), (1e-3, 1e3), (2.0, 0.9)]
+    ]
+    used = RobotSdp(B1, B2, 3)
+    again = [used.solve(data, weights, Q_I) for data, weights in cases]
+    assert sum(r.ok for r in again) >= 3 and not all(r.ok for r in again)
+    for (data, weights), res in zip(cases, again, strict=True):
+        fresh = RobotSdp(B1, B2, 3).solve(data, weights, Q_I)
+        assert res.status == fresh.status
+        assert np.array_equal(res.u, fresh.u, equal_nan=True) and np.array_equal(res.z, fresh.z, equal_nan=True)
