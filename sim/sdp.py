@@ -15,9 +15,10 @@ with P = alpha2 Z^-1, K = Y Z^-1 and the worst disturbance (29)
 w* = g^-2 (r I - g^-2 B1^T P B1)^-1 B1^T P (A e + B2 u).
 
 Each problem is modelled once per vertex count in cvxpy, with the data, the weights and
-the vertices as one parameter vector (DPP), and its Clarabel data probed once as an
-affine map of that vector (`_compile`); a solve is a matrix product and one call of
-Clarabel, which releases the GIL. Retuning needs no rebuild.
+the vertices as one parameter vector (DPP), and its Clarabel data read once as an
+affine map of that vector (`_compile`); a solve is a matrix product, the data replaced in
+the thread's Clarabel solver, and one call of Clarabel, which releases the GIL.
+Retuning needs no rebuild.
 
 Numerics (docs/method.md 2): as the error vanishes alpha2 and Z go to zero and the SDP degenerates.
 The SDP is homogeneous in the error: replacing e by e/s and the bounds by lo/s, hi/s

@@ -177,7 +177,7 @@ def test_the_polytope_holds_this_sample_and_the_next(example1):
 
 
 def test_direct_clarabel_call_solves_the_modelled_problem():
-    # The solve skips cvxpy: its data are an affine map probed once (sdp._compile). The
+    # The solve skips cvxpy: its data are an affine map read once (sdp._compile). The
     # same parameters through cvxpy's own Clarabel path give the same solution.
     rng = np.random.default_rng(21)
     for curved in (False, True):
