@@ -120,18 +120,33 @@ def run_team_bench(quick: bool = False) -> Iterator[str]:
     duration = 10.0 if quick else 20.0
     yield f"Closed loop by team size, {duration:.0f} s simulated (real-time factor: simulated s per wall s)"
     for n in (3, 6, 12):
-        rtf1, serial = _loop(team_scenario(n, workers=1), duration)
-        rtf2, threaded = _loop(team_scenario(n, workers=2), duration)
+        # 1 and 2 workers in turn, REPEATS times: the speed-up is the median of the pairs'
+        # ratios, which a machine whose speed drifts moves far less than one pair.
+        pairs = [
+            (_loop(team_scenario(n, workers=1), duration), _loop(team_scenario(n, workers=2), duration))
+            for _ in range(REPEATS)
+        ]
+        (_, serial), (_, threaded) = pairs[-1]
         same = all(np.array_equal(a.u, b.u) for a, b in zip(serial.records, threaded.records, strict=True))
         per = np.median([res.solve_time for r in threaded.records for res in r.decision.results]) * 1e3
+        ones, twos = (np.median([pair[k][0] for pair in pairs]) for k in (0, 1))
+        ratio = np.median([two[0] / one[0] for one, two in pairs])
         yield (
-            f"  {n:2d} robots: 1 worker {rtf1:5.1f}x, 2 workers {rtf2:5.1f}x real time: speed-up {rtf2 / rtf1:.2f} "
-            f"(target >= 1.8 for 6+), inputs identical: {same}; SDP median {per:.1f} ms"
+            f"  {n:2d} robots: 1 worker {ones:5.1f}x, 2 workers {twos:5.1f}x real time: speed-up {ratio:.2f} "
+            f"(target >= 1.8 for 6+; median of {REPEATS} pairs), inputs identical: {same}; SDP median {per:.1f} ms"
         )
 
 
+REPEATS = 3
+"""Runs behind each timed figure of the closed loop and the shell (their median)."""
+
+
 def _shell_run(scenario: str, duration: float | None = None) -> float:
-    """Wall seconds of `formation-sim run` as a new process, from the shell."""
+    """Median wall seconds of `formation-sim run` as a new process, from the shell."""
+    return float(np.median([_one_shell_run(scenario, duration) for _ in range(REPEATS)]))
+
+
+def _one_shell_run(scenario: str, duration: float | None = None) -> float:
     import subprocess
     import sys
     import tempfile
@@ -152,9 +167,12 @@ def run_shell_bench(quick: bool = False) -> Iterator[str]:
     from sim.scenario import scenario_toml
 
     yield "`formation-sim run` from the shell (process start, SDPs built, run, log written)"
-    start = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import formation_sim.cli, sim.simulation"], check=True)
-    yield f"  process start and imports: {time.perf_counter() - start:.2f} s"
+    starts = []
+    for _ in range(REPEATS):
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "import formation_sim.cli, sim.simulation"], check=True)
+        starts.append(time.perf_counter() - start)
+    yield f"  process start and imports: {np.median(starts):.2f} s (medians of {REPEATS} runs)"
     ex1 = load_scenario(str(SCENARIOS / "example1.toml"))
     wall = _shell_run("example1")
     yield f"  Example 1 ({ex1.duration:.0f} s): {wall:.1f} s, {ex1.duration / wall:.1f}x real time (target >= 20x)"

@@ -61,8 +61,11 @@ class AvoidanceSettings:
     min_steps: int = 12
     along_reference: bool = False
     """Plans keep the reference's heading and only change speed (`PlanRequest.along_reference`)."""
-    max_nodes: int = 5000
-    """Branch-and-bound nodes of one regeneration's MILP: the planner's work limit."""
+    max_nodes: int = 1000
+    """Branch-and-bound nodes of one regeneration's MILP: the planner's work limit. Over 12
+    random set-ups the MILPs that led to a plan took at most 841 nodes; those that reached
+    5000 (the old limit: 500-850 binaries, 7 ms a node) led to none and held a headless
+    run for 35 s each (seed 6 of the benchmark: 190 s in all, 87 s at 1000, same outcome)."""
     time_limit: float = 5.0
     """s of wall clock for one regeneration, applied only in live runs (the server):
     headless runs are bounded by work alone, so that they are the same under any load."""

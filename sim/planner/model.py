@@ -43,7 +43,7 @@ class PlanRequest:
     """[reading] Hold the plan's heading and turn rate to the reference's, as (11a) does
     when its cos/sin are taken at the reference's heading: the team can then only slow,
     stop, back up and catch up along its path (the paper's Figure 4), never swerve."""
-    max_nodes: int = 5000
+    max_nodes: int = 1000
     """Branch-and-bound nodes of the MILP: the planner's work limit, the same on any
     machine under any load (headless runs are deterministic)."""
     time_limit: float | None = None
