@@ -97,6 +97,8 @@ class Timeline:
         self._run_version = -1
         with gui.add_folder("Timeline"):
             self.slider = gui.add_slider("Time (s)", min=0.0, max=1e-3, step=STEP, initial_value=1e-3)
+            self._pushed_stamp = self.slider.update_timestamp
+            """The slider's stamp after this side's last move of it (`refresh`)."""
             self.live = gui.add_button("Live", disabled=True, hint="back to now (the run goes on meanwhile)")
             self.jump = gui.add_dropdown("Jump to", [NO_EVENT], initial_value=NO_EVENT)
         self.slider.on_update(lambda event: self._slid(event, float(self.slider.value)))
@@ -133,6 +135,7 @@ class Timeline:
         self.shown = None
         self.live.disabled = True
         self.jump.value = NO_EVENT
+        self._pushed_stamp = self.slider.update_timestamp  # the slider follows the run again
 
     # -- kept up to date from the scene's frames -----------------------------------------
     def _build(self) -> dict[str, Any] | None:
@@ -177,5 +180,11 @@ class Timeline:
                 self.slider._marks = marks or None
         if abs(self.slider.max - end) > 1e-9:
             self.slider.max = end
-        if self.shown is None and abs(self.slider.value - snap.t) > 1e-9:
+        # While live the slider follows the run, but never over a move of the user's that
+        # its callback has not taken yet: viser sets the value, then calls back, and a
+        # follow in between was what the callback read (a press of Home lost under load).
+        # A client's move stamps the slider anew; this side pushes only over its own stamp.
+        followed = self.slider.update_timestamp == self._pushed_stamp
+        if self.shown is None and followed and abs(self.slider.value - snap.t) > 1e-9:
             self.slider.value = min(snap.t, end)
+            self._pushed_stamp = self.slider.update_timestamp

@@ -448,3 +448,38 @@ def test_the_run_pauses_at_the_scenarios_end_and_can_go_on(client):
     client.post("/api/play")  # carries on past the end
     assert wait_for(lambda: client.get("/api/state").json()["t"] > 4.0, 10.0)
     assert client.get("/api/state").json()["running"]
+
+
+def test_a_move_of_the_timeline_is_not_lost_to_the_live_follow():
+    """viser sets a slider's value from the client and then calls back; the scene's frame,
+    following the run, once set the value in between, and the callback read the run's time:
+    a press of Home on the live timeline was lost under load (the browser test flaked)."""
+    import viser
+    from viser import GuiEvent
+
+    from server.loop import SimulationLoop
+    from server.timeline import Timeline
+    from sim.scenario import find_scenario, load_scenario
+
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    loop = SimulationLoop(load_scenario(find_scenario("example1")), autoplay=False)
+    timeline = Timeline(server.gui, loop)
+    try:
+        for _ in range(4):
+            loop.step_once()
+        timeline.refresh(loop.snapshot)
+        assert timeline.slider.value == pytest.approx(2.0)  # live: the slider follows the run
+        time.sleep(0.01)
+        slider = timeline.slider._impl  # what viser does with a client's move, before calling back
+        slider.value, slider.update_timestamp = 0.0, time.time()
+        loop.step_once()
+        timeline.refresh(loop.snapshot)  # a frame in between
+        for callback in slider.update_cb:
+            callback(GuiEvent(client_id=1, client=object(), target=timeline.slider))
+        assert timeline.shown == 0.0
+        timeline.go_live()
+        timeline.refresh(loop.snapshot)
+        assert timeline.shown is None and timeline.slider.value == pytest.approx(2.5)
+    finally:
+        timeline.close()
+        server.stop()
