@@ -26,10 +26,11 @@ from server.plots import PlotPanel
 from server.rules import RuleError, check_speed, check_weights, scenario_file, scenario_names
 from server.settings import Settings
 from server.status import status_text
-from server.timeline import Recorded, Timeline, obstacles_at, plan_at, sample_index
+from server.timeline import Recorded, Timeline, obstacles_at, plan_at
 from sim.obstacles import Obstacle
 from sim.scenario import ScenarioError, load_scenario
 from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES
+from sim.simulation import sample_index
 
 TRAIL = 600
 NOTICE_SECONDS = 8.0

@@ -22,17 +22,13 @@ from viser._messages import GuiSliderMark  # the type of a slider's marks (see r
 from server.loop import SimulationLoop, Snapshot
 from server.replay import recording
 from sim.log import log_arrays
+from sim.simulation import sample_index
 
 REFRESH = 2.0
 """s between refreshes of the marks while live (the recording is rebuilt from the log)."""
 NO_EVENT = "-"
 STEP = 0.05
 """s: the slider's resolution (the substep of the examples)."""
-
-
-def sample_index(times: list[float] | np.ndarray, t: float) -> int:
-    """The last sample at or before t (the first when t is before them all)."""
-    return max(int(np.searchsorted(np.asarray(times), t + 1e-9, side="right")) - 1, 0)
 
 
 def plan_at(rec: dict[str, Any], t: float) -> np.ndarray:

@@ -143,9 +143,11 @@ class TeamController:
 
     def _solve_all(self, inputs: list[SdpInput], weights: Weights, q_i: float) -> list[SdpResult]:
         if self._executor is None:
-            for data in inputs:  # built here, once, not by two threads at a time
-                compiled_sdp(self.b1, self.b2, data.vertices.shape[0])
-            return self._map(lambda i: self._solve(inputs[i], weights, q_i), range(len(inputs)))
+            # Built here, once, not by two threads at a time.
+            sdps = {n: compiled_sdp(self.b1, self.b2, n) for n in {d.vertices.shape[0] for d in inputs}}
+            return self._map(
+                lambda i: sdps[inputs[i].vertices.shape[0]].solve(inputs[i], weights, q_i), range(len(inputs))
+            )
         batches = [list(b) for b in np.array_split(np.arange(len(inputs)), min(self.settings.workers, len(inputs)))]
         k = len(batches)
         work = [[inputs[i] for i in b] for b in batches]

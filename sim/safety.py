@@ -40,7 +40,7 @@ class FilterResult:
     intervened: np.ndarray
     predicted_clearance: np.ndarray
     """Least clearance of what is applied, followed by braking (inf with no obstacle; a
-    lower bound of it for a robot far from every obstacle, `_surely_clear`)."""
+    lower bound of it for a robot far from every obstacle, see `filter_inputs`)."""
 
 
 def braking_torques(state: np.ndarray, beta: np.ndarray, period: float, u_max: np.ndarray) -> np.ndarray:
@@ -57,29 +57,6 @@ def _horizon_steps(state: np.ndarray, params: RobotParams, period: float) -> int
     slowest beta."""
     slowest = params.beta_nominal - params.dbeta_max
     return 1 + int(np.ceil(np.max(np.abs(state[:, 3:5]) / (slowest * params.u_max_array), initial=0.0) / period))
-
-
-def _surely_clear(
-    state: np.ndarray,
-    u: np.ndarray,
-    obstacles: list[Obstacle],
-    t: float,
-    params: RobotParams,
-    radii: np.ndarray,
-    period: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Robots (Na,) that no motion of the prediction can bring within CLEARANCE of an
-    obstacle, and a lower bound of their clearance: the clearance now less the farthest the
-    robot and the obstacles can travel over the prediction's horizon (braking never
-    raises |v|; the first period's torque at most max(|u|, u_max) at the largest beta).
-    The dense prediction of such a robot would pass; it is skipped, most robots most of
-    the time."""
-    horizon = _horizon_steps(state, params, period) * period
-    accel = (params.beta_nominal[0] + params.dbeta_max[0]) * np.maximum(np.abs(u[:, 0]), params.u_max_array[0])
-    travel = (np.abs(state[:, 3]) + accel * period) * horizon
-    drift = max((float(np.linalg.norm(o.velocity)) for o in obstacles), default=0.0) * horizon
-    bound = clearance(obstacles, state[None, :, :2], np.array([t]), radii)[0] - travel - drift
-    return bound > CLEARANCE + 1e-9, bound
 
 
 def predicted_clearance(
@@ -125,11 +102,19 @@ def filter_inputs(
     (or the clearest). state (Na, 5) at time t."""
     if not obstacles:
         return FilterResult(u, np.zeros(len(u), bool), np.full(len(u), np.inf))
-    clear_anyway, bound = _surely_clear(state, u, obstacles, t, params, radii, period)
-    candidate = bound.copy()
-    near = ~clear_anyway
+    steps = _horizon_steps(state, params, period)  # the whole team's, as for every robot
+    # First a lower bound of each robot's clearance: the clearance now less the farthest
+    # the robot and the obstacles can travel over the prediction's horizon (braking never
+    # raises |v|; the first period's torque is at most max(|u|, u_max) at the largest beta).
+    # A robot it keeps CLEARANCE away would pass the dense prediction, which is skipped:
+    # most robots, most of the time.
+    horizon = steps * period
+    accel = (params.beta_nominal[0] + params.dbeta_max[0]) * np.maximum(np.abs(u[:, 0]), params.u_max_array[0])
+    travel = (np.abs(state[:, 3]) + accel * period) * horizon
+    drift = max(float(np.linalg.norm(o.velocity)) for o in obstacles) * horizon
+    candidate = clearance(obstacles, state[None, :, :2], np.array([t]), radii)[0] - travel - drift
+    near = candidate <= CLEARANCE + 1e-9
     if near.any():
-        steps = _horizon_steps(state, params, period)  # the whole team's, as for every robot
         candidate[near] = predicted_clearance(state[near], u[near], obstacles, t, params, radii[near], period, steps)
     unsafe = candidate < CLEARANCE
     out, clear = u.copy(), candidate.copy()

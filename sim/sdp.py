@@ -161,6 +161,18 @@ class SdpResult:
         return self.y @ np.linalg.inv(self.z)
 
 
+def error_scale(data: SdpInput) -> float:
+    """s of the module's Numerics: the problem is solved at unit error scale."""
+    return max(float(np.linalg.norm(data.ae)), np.sqrt(max(data.hbar, 0.0)), SCALE_FLOOR)
+
+
+def unit_bounds(data: SdpInput, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """(27e)'s bounds at unit error scale. Far-away bounds are capped: a normalised |u| of
+    BOUND_CAP means a gain |K| of that order, orders of magnitude above any solution seen,
+    and huge bounds hurt accuracy."""
+    return np.maximum(data.lo / scale, -BOUND_CAP), np.minimum(data.hi / scale, BOUND_CAP)
+
+
 def lmi_margins(
     res: SdpResult, data: SdpInput, b1: np.ndarray, b2: np.ndarray, weights: Weights, q_i: float
 ) -> dict[str, float]:
@@ -168,7 +180,7 @@ def lmi_margins(
     every vertex, and the least slack of (27e), at unit error scale (see Numerics): a
     certificate holds when all are >= -LMI_TOLERANCE and (27c) > 0. For the benchmark;
     tests/lmi.py is the tests' own, independent check."""
-    s = max(float(np.linalg.norm(data.ae)), np.sqrt(max(data.hbar, 0.0)), SCALE_FLOOR)
+    s = error_scale(data)
     z, y, a1, a2 = res.z / s**2, res.y / s**2, res.alpha1 / s**2, res.alpha2 / s**2
     u, ae = res.u / s, data.ae / s
     n, m = b2.shape
@@ -191,7 +203,7 @@ def lmi_margins(
             ]
         )
     out = {name: float(np.linalg.eigvalsh(mat).min()) for name, mat in mats.items()}
-    lo, hi = np.maximum(data.lo / s, -BOUND_CAP), np.minimum(data.hi / s, BOUND_CAP)
+    lo, hi = unit_bounds(data, s)
     out["27e"] = float(min(np.min(u - lo), np.min(hi - u)))
     return out
 
@@ -351,15 +363,12 @@ class RobotSdp:
         """theta for `data` at unit error scale, and the scale s (see the module's Numerics)."""
         if data.vertices.shape[0] != self.n_vertices:
             raise ValueError(f"built for {self.n_vertices} vertices, got {data.vertices.shape[0]}")
-        scale = max(float(np.linalg.norm(data.ae)), np.sqrt(max(data.hbar, 0.0)), SCALE_FLOOR)
-        # Far-away bounds are capped: a normalised |u| of BOUND_CAP means a gain |K| of that
-        # order, orders of magnitude above any solution seen, and huge bounds hurt accuracy.
+        scale = error_scale(data)
         theta = np.concatenate(
             [
                 data.ae / scale,
                 data.vertices.ravel(),
-                np.maximum(data.lo / scale, -BOUND_CAP),
-                np.minimum(data.hi / scale, BOUND_CAP),
+                *unit_bounds(data, scale),
                 [
                     max(float(data.hbar), 0.0) / scale**2,
                     np.sqrt(weights.q3),
@@ -429,7 +438,7 @@ class RobotSdp:
 def compiled_sdp(b1: np.ndarray, b2: np.ndarray, n_vertices: int) -> RobotSdp:
     """The SDP for these B1, B2 and vertex count, built once per process and kept: every
     robot, thread and task of the process solves the same instance (building one takes
-    about 0.25 s; a cluster worker keeps its own)."""
+    0.05-0.12 s; a cluster worker keeps its own)."""
     return _compiled(b1.tobytes(), b1.shape, b2.tobytes(), b2.shape, n_vertices)
 
 

@@ -28,6 +28,11 @@ from sim.scenario import Scenario
 from sim.sdp import Weights
 
 
+def sample_index(times: list[float] | np.ndarray, t: float) -> int:
+    """The last sample at or before t (the first when t is before them all)."""
+    return max(int(np.searchsorted(np.asarray(times), t + 1e-9, side="right")) - 1, 0)
+
+
 @dataclass(frozen=True)
 class StepRecord:
     """What happened over one period [t, t + T). Shapes: Na robots, S substeps."""
@@ -159,6 +164,9 @@ class Simulation:
         if self.max_records is not None and len(self.records) > self.max_records:
             del self.records[: len(self.records) - self.max_records]
             self.avoidance.trim(self.max_records)
+            # The obstacle sets go with them, but for the one in force at the first kept record.
+            kept = sample_index([t for t, _ in self.obstacle_history], self.records[0].t)
+            del self.obstacle_history[:kept]
         self.state = dense[-1]
         self.k += 1
         return record

@@ -49,6 +49,19 @@ def test_obstacle_history_is_logged_and_replayed(example1):
     assert np.allclose(after.min(axis=0) - before.min(axis=0), [0.0, 3.0], atol=1e-3)
 
 
+def test_obstacle_history_is_kept_with_the_records(example1):
+    """A long-running server keeps the latest records only; the obstacle sets went on
+    growing with every edit (a drag while running is one a step)."""
+    with Simulation(replace(example1, duration=100.0), max_records=5) as sim:
+        for k in range(20):
+            sim.set_obstacles([ob.translated(np.array([0.0, 0.01 * k])) for ob in sim.obstacles])
+            sim.step(plan=False)
+        first = sim.records[0].t
+        assert len(sim.obstacle_history) <= 6
+        assert sim.obstacle_history[0][0] <= first < sim.obstacle_history[1][0]  # the set then in force
+        assert sim.obstacle_history[-1][1] == tuple(sim.obstacles)
+
+
 def test_recording_of_a_run(run_dir):
     log, info = load_run(run_dir)
     rec = recording(log, info)
