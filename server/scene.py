@@ -55,6 +55,10 @@ def scenario_titles(directory: Path) -> dict[str, str]:
     return titles
 
 
+FROM_FILE = "file: "
+"""The dropdown's prefix for a running scenario that is not a bundled one."""
+
+
 class SceneView:
     def __init__(self, loop: SimulationLoop, settings: Settings) -> None:
         self.loop, self.settings = loop, settings
@@ -203,6 +207,9 @@ class SceneView:
         @load.on_click
         def _(_: object) -> None:
             name = self.scenario.value
+            if name.startswith(FROM_FILE):
+                self._refuse("that scenario came from a file, not the bundled list: Reset starts it again")
+                return
             try:
                 scenario = load_scenario(str(scenario_file(name, self.settings.scenarios_dir)))
             except (RuleError, ScenarioError) as exc:
@@ -316,9 +323,14 @@ class SceneView:
         self._followed = None
         self.plots.forget_team()
         self._last_plot_version = -1  # the old run's plot lines go at once
+        # The dropdown says what runs; a scenario from a file (serve --scenario FILE) gets an
+        # entry of its own rather than the dropdown showing a bundled one it is not.
         shown = next((stem for stem, name in self._scenario_titles.items() if name == snap.scenario_name), None)
-        if shown is not None:
-            self.scenario.value = shown  # the dropdown says what runs
+        shown = shown or f"{FROM_FILE}{snap.scenario_name}"
+        options = [*self._scenario_titles, *([shown] if shown not in self._scenario_titles else [])]
+        if tuple(self.scenario.options) != tuple(options):
+            self.scenario.options = options
+        self.scenario.value = shown
         centre = snap.state[:, :2].mean(axis=0)
         self._aim_initial_camera(centre)
         # Reset and Load scenario: every open view goes to the new team.

@@ -483,3 +483,25 @@ def test_a_move_of_the_timeline_is_not_lost_to_the_live_follow():
     finally:
         timeline.close()
         server.stop()
+
+
+def test_a_scenario_from_a_file_is_named_in_the_dropdown(tmp_path):
+    """`serve --scenario FILE` left the dropdown on the first bundled scenario ('circle')
+    while the status named the file's: a newcomer read the wrong one."""
+    from viser._messages import GuiUpdateMessage
+
+    from sim.scenario import BUNDLED_SCENARIOS
+
+    path = tmp_path / "mine.toml"
+    text = (BUNDLED_SCENARIOS / "example1.toml").read_text()
+    path.write_text(text.replace('name = "Example 1: static obstacle"', 'name = "my own"'))
+    app = make_app(viser=True, scenario=str(path))
+    with local_client(app):
+        scene, loop = app.state.scene, app.state.loop
+        assert wait_for(lambda: scene._scenario_version == loop.snapshot.scenario_version, 15)
+        assert scene.scenario.value == "file: my own" and "example1" in scene.scenario.options
+        scene.server.gui._resolve_client = lambda client_id: object()  # a client, as if connected
+        message = GuiUpdateMessage(scene._load_button._impl.uuid, {"value": None})
+        asyncio.run(scene.server.gui._handle_gui_updates("test-client", message))
+        assert wait_for(lambda: any("came from a file" in m for m in scene.refusals), 15), list(scene.refusals)
+        assert loop.snapshot.scenario_name == "my own"
