@@ -129,12 +129,42 @@ class Obstacle:
         pts = np.asarray(points, float)
         poly = self.polygon(t)
         inside_depth = np.max(pts @ self.normals.T - self.offsets_at(t), axis=-1)
-        a, b = poly, np.roll(poly, -1, axis=0)
-        ab = b - a
-        rel = pts[..., None, :] - a
-        s = np.clip(np.sum(rel * ab, -1) / np.sum(ab * ab, -1), 0.0, 1.0)
-        dist = np.min(np.linalg.norm(rel - s[..., None] * ab, axis=-1), axis=-1)
+        dist = np.min(_point_segment_distance(pts[..., None, :], poly, np.roll(poly, -1, axis=0)), axis=-1)
         return np.where(inside_depth > 0, dist, inside_depth)
+
+    def swept_signed_distance(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+        """The least signed distance to O(0) along the segments q0 -> q1 (..., 2), exact.
+
+        Along a segment q(s) = q0 + s (q1 - q0) the depth max_p (a_p . q(s) - r_p) is the
+        maximum of lines in s: its least value on [0, 1] is at an end or where two lines
+        cross. When it stays positive the segment misses the polygon, and the distance
+        between the two convex sets is from an end of the segment to the polygon or from a
+        corner of the polygon to the segment."""
+        q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
+        c = q0 @ self.normals.T - self.offsets  # (..., R): the depth's lines c + s m
+        m = (q1 - q0) @ self.normals.T
+        depth = np.minimum(np.max(c, axis=-1), np.max(c + m, axis=-1))
+        for p in range(len(self.offsets)):  # one face at a time: (..., R, R) at most
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = (c - c[..., p : p + 1]) / (m[..., p : p + 1] - m)
+            s = np.where((s > 0.0) & (s < 1.0), s, 0.0)  # NaN and inf fail both tests
+            depth = np.minimum(depth, np.max(c[..., None, :] + s[..., :, None] * m[..., None, :], axis=-1).min(-1))
+        poly = self.polygon(0.0)
+        corners, ends = np.roll(poly, -1, axis=0), poly
+        dist = np.minimum(
+            np.min(_point_segment_distance(q0[..., None, :], ends, corners), axis=-1),
+            np.min(_point_segment_distance(q1[..., None, :], ends, corners), axis=-1),
+        )
+        dist = np.minimum(dist, np.min(_point_segment_distance(poly, q0[..., None, :], q1[..., None, :]), axis=-1))
+        return np.where(depth > 0, dist, depth)
+
+
+def _point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from points to the segments a -> b, broadcast over their leading axes."""
+    ab = b - a
+    rel = points - a
+    s = np.clip(np.sum(rel * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
+    return np.linalg.norm(rel - s[..., None] * ab, axis=-1)
 
 
 def clip_polygon(poly: np.ndarray, a: np.ndarray, r: float) -> np.ndarray:
@@ -167,3 +197,28 @@ def clearance(obstacles: list[Obstacle], positions: np.ndarray, times: np.ndarra
         out = np.minimum(out, d)
     assert out.shape == positions.shape[:2] == (len(times), len(radii)), (out.shape, positions.shape)
     return out - radii[None, :]
+
+
+def swept_clearance(
+    obstacles: list[Obstacle], positions: np.ndarray, times: np.ndarray, radii: np.ndarray
+) -> np.ndarray:
+    """The least distance from each robot's disc to any obstacle over a whole motion, in
+    continuous time: positions (K, Na, 2) at times (K,), each robot moving straight
+    between them -> (Na,); +inf with no obstacles; negative means an overlap, that deep.
+
+    The positions alone miss what happens between them: an obstacle at 40 m/s crosses a
+    0.3 m disc within one 0.05 s substep. Seen from an obstacle, which translates at a
+    constant velocity, a robot moving straight between two samples moves straight too, so
+    each interval is one segment against the obstacle's polygon at t = 0
+    (`Obstacle.swept_signed_distance`). A robot's path between its dense samples is taken
+    as the chord: off the arc by at most |v| |omega| dt^2 / 8 (1 mm at 2 m/s, 2 rad/s and
+    0.05 s)."""
+    out = np.full(positions.shape[1], np.inf)
+    for obstacle in obstacles:
+        q = positions - np.asarray(times, float)[:, None, None] * obstacle.velocity
+        if len(q) == 1:
+            d = obstacle.signed_distance(q[0], 0.0)
+        else:
+            d = obstacle.swept_signed_distance(q[:-1], q[1:]).min(axis=0)
+        out = np.minimum(out, d)
+    return out - radii

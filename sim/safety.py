@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.obstacles import Obstacle, clearance
+from sim.obstacles import Obstacle, clearance, swept_clearance
 from sim.robot import RobotParams, rk4_integrate
 
 CLEARANCE = 0.05
@@ -85,7 +85,7 @@ def predicted_clearance(
         points += list(dense[..., :2])
         x = dense[-1]
     times = t + period / SUBSTEPS * np.arange(len(points))
-    least = clearance(obstacles, np.stack(points), times, np.tile(radii, 3)).min(axis=0)
+    least = swept_clearance(obstacles, np.stack(points), times, np.tile(radii, 3))
     return least.reshape(3, len(state)).min(axis=0)
 
 

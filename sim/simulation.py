@@ -19,7 +19,7 @@ import numpy as np
 
 from sim.avoidance import Avoidance, Need, ReplanEvent
 from sim.controller import ControlDecision, TeamController, shifted_error
-from sim.obstacles import Obstacle, clearance
+from sim.obstacles import Obstacle, swept_clearance
 from sim.planner import Plan
 from sim.reference import Reference, place_states
 from sim.robot import Team, rk4_integrate
@@ -145,7 +145,7 @@ class Simulation:
         dense_t = t + sc.period * np.arange(1, sc.substeps + 1) / sc.substeps
         positions = np.concatenate([self.state[None, :, :2], dense[:, :, :2]])
         times = np.concatenate([[t], dense_t])
-        clear = clearance(self.obstacles, positions, times, sc.radii).min(axis=0)
+        clear = swept_clearance(self.obstacles, positions, times, sc.radii)
         record = StepRecord(
             t=t,
             state=self.state.copy(),

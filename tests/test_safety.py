@@ -256,3 +256,46 @@ def test_a_robot_stopped_against_an_obstacle_turns_away(example1):
     assert_safe(sc, log)
     assert m.safety_interventions > 0
     assert m.tracking_error < 0.1
+
+
+def test_swept_clearance_is_the_least_over_the_whole_motion():
+    """`swept_clearance` against a brute-force one: the straight pieces between samples cut
+    into 4000, on random convex polygons, static and moving up to about 15 m/s, the
+    segments crossing them or not. Exact means never above the brute force (which only
+    samples) and below it by no more than its resolution."""
+    from sim.obstacles import swept_clearance
+
+    rng = np.random.default_rng(0)
+    radii = np.array([0.2, 0.0])
+    gaps = []
+    for _ in range(150):
+        angles = np.sort(rng.uniform(0, 2 * np.pi, rng.integers(3, 7)))
+        corners = np.c_[np.cos(angles), np.sin(angles)] * rng.uniform(0.3, 2.0) + rng.normal(0, 1, 2)
+        try:
+            obstacle = Obstacle.from_vertices(corners, rng.normal(0, 5, 2) * rng.integers(0, 2))
+        except ValueError:  # corners too close to a straight line
+            continue
+        positions, times = rng.normal(0, 3, (4, 2, 2)), np.sort(rng.uniform(0, 1, 4))
+        s = np.linspace(0.0, 1.0, 4001)[:, None, None]
+        fine_p = np.concatenate([positions[j] + s * (positions[j + 1] - positions[j]) for j in range(3)])
+        fine_t = np.concatenate([times[j] + s[:, 0, 0] * (times[j + 1] - times[j]) for j in range(3)])
+        # O(t) is O(0) moved by v t: each fine sample against O(0), from the obstacle's view.
+        seen = fine_p - fine_t[:, None, None] * obstacle.velocity
+        brute = np.min(obstacle.signed_distance(seen, 0.0), axis=0) - radii
+        gaps.append(brute - swept_clearance([obstacle], positions, times, radii))
+    gaps = np.concatenate(gaps)
+    assert len(gaps) > 200 and np.any(gaps > 1e-6)  # enough cases, some between the brute force's samples
+    assert np.all(gaps >= -1e-8) and np.all(gaps < 2e-3)
+
+
+def test_an_obstacle_crossing_a_robot_between_substeps_is_a_collision(example1):
+    """A box at 1000 m/s crosses the leader's disc within the first substep (0.05 s). Its
+    clearance was only taken at the substeps, where the box is 10 m away on either side:
+    the run reported a least clearance of 9.7 m and no collision. It is now a collision,
+    as the tests' own check (which follows the relative motion in 1 cm pieces) says."""
+    bullet = Obstacle.from_vertices(np.array([[10.0, -0.5], [11.0, -0.5], [11.0, 0.5]]), [-1000.0, 0.0])
+    sc = replace(example1, obstacles=(bullet,))
+    _, m, log = run(sc, 2.0)
+    assert not disc_outside(bullet, log["dense_state"][..., :2], log["dense_t"], sc.radii)
+    assert m.collided and m.min_clearance < -0.25  # the leader's centre (radius 0.3) goes through it
+    assert log["clearance"][0, 0] < -0.25 and np.all(log["clearance"][0, 1:] > 0)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from sim.obstacles import clearance
+from sim.obstacles import swept_clearance
 from sim.planner.model import PlanRequest, jacobians, place_points, place_torques
 from sim.reference import rotation
 
@@ -21,7 +21,7 @@ def plan_clearance(req: PlanRequest, dense_t: np.ndarray, dense: np.ndarray) -> 
     if not req.obstacles:
         return np.inf
     pts = place_points(dense, req.places, req.rotate)
-    return float(np.min(clearance(list(req.obstacles), pts, dense_t, req.radii)))
+    return float(np.min(swept_clearance(list(req.obstacles), pts, dense_t, req.radii)))
 
 
 def face_slacks(req: PlanRequest, states: np.ndarray) -> list[np.ndarray]:
