@@ -7,6 +7,7 @@ offsets r_p at t = 0, translating at a constant velocity v. An obstacle may be u
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,13 +99,19 @@ class Obstacle:
         return Obstacle(self.normals, self.offsets + self.normals @ np.asarray(delta, float), self.velocity)
 
     def polygon(self, t: float) -> np.ndarray:
-        """Counter-clockwise vertices of O(t) clipped to the box |x|, |y| <= FAR, (P, 2)."""
-        box = FAR * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
-        poly = box + self.velocity * t
-        for a, r in zip(self.normals, self.offsets_at(t), strict=True):
+        """Counter-clockwise vertices of O(t) clipped to the box |x|, |y| <= FAR around
+        its motion, (P, 2)."""
+        return self._polygon_at_zero + self.velocity * t
+
+    @functools.cached_property
+    def _polygon_at_zero(self) -> np.ndarray:
+        # Computed once: clipping by each half-plane in turn costs a Python loop per face.
+        poly = FAR * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+        for a, r in zip(self.normals, self.offsets, strict=True):
             poly = clip_polygon(poly, a, r)
             if len(poly) == 0:
                 break
+        poly.flags.writeable = False
         return poly
 
     def finite_polygon(self, t: float, half_width: float = 30.0) -> np.ndarray:
@@ -135,28 +142,44 @@ class Obstacle:
     def swept_signed_distance(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
         """The least signed distance to O(0) along the segments q0 -> q1 (..., 2), exact.
 
-        Along a segment q(s) = q0 + s (q1 - q0) the depth max_p (a_p . q(s) - r_p) is the
-        maximum of lines in s: its least value on [0, 1] is at an end or where two lines
-        cross. When it stays positive the segment misses the polygon, and the distance
-        between the two convex sets is from an end of the segment to the polygon or from a
-        corner of the polygon to the segment."""
+        Along a segment q(s) = q0 + s (q1 - q0) each face's depth a_p . q(s) - r_p is a line
+        c_p + s m_p. Where the segment misses the polygon (some face's line positive all
+        along: clipping the segment by the faces leaves nothing), the distance between the
+        two convex sets is from an end of the segment to the polygon or from a corner of the
+        polygon to the segment. Where it meets the polygon, the depth max_p (c_p + s m_p) is
+        convex in s and its least value on [0, 1] is the largest over pairs of faces of
+        their own (Helly's theorem on the line: pairwise-meeting intervals share a point)."""
         q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
-        c = q0 @ self.normals.T - self.offsets  # (..., R): the depth's lines c + s m
+        shape = np.broadcast_shapes(q0.shape, q1.shape)[:-1]
+        q0, q1 = np.broadcast_to(q0, (*shape, 2)).reshape(-1, 2), np.broadcast_to(q1, (*shape, 2)).reshape(-1, 2)
+        c = q0 @ self.normals.T - self.offsets  # (S, R)
         m = (q1 - q0) @ self.normals.T
-        depth = np.minimum(np.max(c, axis=-1), np.max(c + m, axis=-1))
-        for p in range(len(self.offsets)):  # one face at a time: (..., R, R) at most
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = (c - c[..., p : p + 1]) / (m[..., p : p + 1] - m)
-            s = np.where((s > 0.0) & (s < 1.0), s, 0.0)  # NaN and inf fail both tests
-            depth = np.minimum(depth, np.max(c[..., None, :] + s[..., :, None] * m[..., None, :], axis=-1).min(-1))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cut = -c / m  # where each face's line crosses zero
+        s_lo = np.max(np.where(m < 0, cut, 0.0), axis=1, initial=0.0)
+        s_hi = np.min(np.where(m > 0, cut, 1.0), axis=1, initial=1.0)
+        meets = (s_lo <= s_hi) & np.all((m != 0) | (c <= 0), axis=1)
+        out = np.empty(len(c))
         poly = self.polygon(0.0)
-        corners, ends = np.roll(poly, -1, axis=0), poly
-        dist = np.minimum(
-            np.min(_point_segment_distance(q0[..., None, :], ends, corners), axis=-1),
-            np.min(_point_segment_distance(q1[..., None, :], ends, corners), axis=-1),
+        corners, ends = poly, np.roll(poly, -1, axis=0)
+        a, b = q0[~meets, None], q1[~meets, None]
+        out[~meets] = np.minimum.reduce(
+            [
+                np.min(_point_segment_distance(a, corners, ends), axis=1),
+                np.min(_point_segment_distance(b, corners, ends), axis=1),
+                np.min(_point_segment_distance(poly, a, b), axis=1),
+            ]
         )
-        dist = np.minimum(dist, np.min(_point_segment_distance(poly, q0[..., None, :], q1[..., None, :]), axis=-1))
-        return np.where(depth > 0, dist, depth)
+        if meets.any():
+            cp, mp = c[meets][:, :, None], m[meets][:, :, None]  # face p against face q: (H, R, R)
+            cq, mq = c[meets][:, None, :], m[meets][:, None, :]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = np.clip(np.nan_to_num((cq - cp) / (mp - mq), nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
+            pair = np.minimum.reduce(
+                [np.maximum(cp, cq), np.maximum(cp + mp, cq + mq), np.maximum(cp + s * mp, cq + s * mq)]
+            )
+            out[meets] = np.minimum(pair.max(axis=(1, 2)), 0.0)
+        return out.reshape(shape)
 
 
 def _point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
