@@ -224,6 +224,11 @@ def run_property_bench(quick: bool = False) -> Iterator[str]:
         f"not at their places with room {sum(not o.arrived for o in outcomes)}; "
         f"worst clearance {min(o.min_clearance for o in outcomes):.3f} m"
     )
+    overlapping = [o for o in outcomes if o.min_separation < 0.0]
+    yield (
+        f"  robots overlapping each other (not kept apart by the paper's method; reported as collisions): "
+        f"{len(overlapping)}/{len(outcomes)} set-ups, worst {min(o.min_separation for o in outcomes):.3f} m"
+    )
     yield (
         f"  fallback robot-steps {sum(o.fallbacks for o in outcomes)}, safety interventions "
         f"{sum(o.interventions for o in outcomes)}, replans {sum(o.replans for o in outcomes)}, "

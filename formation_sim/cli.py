@@ -61,7 +61,7 @@ def _cluster(scenario: Scenario, address: str, stack: contextlib.ExitStack) -> t
 
 def cmd_run(args: argparse.Namespace) -> int:
     from formation_sim.files import save_npz_atomic, write_atomic
-    from sim.log import certificate_arrays, log_arrays, summary
+    from sim.log import certificate_arrays, describe_collision, log_arrays, summary
     from sim.scenario import find_scenario, load_scenario
     from sim.simulation import Simulation
 
@@ -116,11 +116,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     for path in written:
         print(f"  wrote {path}")
     for c in m["collisions"]:
-        print(
-            f"formation-sim: COLLISION: robot {c['robot']} overlapped an obstacle from t = {c['t_start']:.2f} "
-            f"to {c['t_end']:.2f} s, {c['depth']:.3f} m deep",
-            file=sys.stderr,
-        )
+        print(f"formation-sim: COLLISION: {describe_collision(c)}", file=sys.stderr)
     if m["collisions"] and not args.allow_collision:
         return EXIT_COLLISION
     return 0

@@ -92,6 +92,9 @@ class SetupOutcome:
     rotate: bool
     n_obstacles: int
     min_clearance: float
+    min_separation: float
+    """Least distance between two robots' discs (m): the paper's method does not keep robots
+    apart beyond their offsets, so it is reported, not part of `safe`."""
     max_input_ratio: float
     end_error: float
     """max over robots of |p_i - place_i| at the end (m)."""
@@ -132,6 +135,7 @@ def check_setup(seed: int, max_robots: int = 8, max_obstacles: int = 3) -> Setup
         rotate=sc.formation.rotate_with_heading,
         n_obstacles=len(sc.obstacles),
         min_clearance=np.inf if clear is None else clear,
+        min_separation=np.inf if m.min_separation is None else m.min_separation,
         max_input_ratio=m.max_input_ratio,
         end_error=end,
         room=room,

@@ -392,7 +392,7 @@ class SimulationLoop:
         self._interventions += int(rec.safety_intervention.sum())
         self._min_clearance = np.minimum(self._min_clearance, rec.clearance)
         self._paces.append((time.monotonic(), self.sim.t))
-        if np.any(rec.clearance < 0.0):
+        if np.any(rec.clearance < 0.0) or np.any(rec.separation < 0.0):
             self._collision_steps.append(rec)
             del self._collision_steps[:-HISTORY]
         self._step_t = np.concatenate([[rec.t], rec.dense_t])

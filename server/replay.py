@@ -177,7 +177,15 @@ def recording(log: Mapping[str, np.ndarray], summary: Mapping[str, Any], name: s
         "sdp_status": np.asarray(log.get("sdp_status", np.full((len(t), n), ""))).tolist(),
         "summary": {
             key: metrics.get(key)
-            for key in ("min_clearance", "max_input_ratio", "formation_error", "tracking_error", "replans", "collided")
+            for key in (
+                "min_clearance",
+                "min_separation",
+                "max_input_ratio",
+                "formation_error",
+                "tracking_error",
+                "replans",
+                "collided",
+            )
         },
     }
 

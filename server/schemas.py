@@ -182,7 +182,9 @@ class StatePublic(BaseModel):
     fallback_reasons: list[str] = Field(description="per robot, why its SDP gave no input ('' when it did)")
     safety_interventions: int
     finished: bool = Field(description="the scenario's duration has been reached (the run paused there once)")
-    collisions: list[dict] = Field(description="{robot, t_start, t_end, depth} for every overlap so far")
+    collisions: list[dict] = Field(
+        description="{robot, other_robot (null: an obstacle), t_start, t_end, depth} for every overlap so far"
+    )
     real_time_factor: float | None = Field(description="simulated s per wall s spent stepping (how fast it could go)")
     achieved_speed: float | None = Field(description="simulated s per wall s of the last steps, while running")
     min_clearance: list[float | None] = Field(description="per robot, the least clearance so far (m; null: none)")

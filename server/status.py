@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from server.loop import Snapshot
+from sim.log import describe_collision
 
 
 def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str = "") -> str:
@@ -31,10 +32,7 @@ def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str
     lines.append(f"scene {rate or 0:.0f} updates/s  ")
     if snap.collisions:
         c = snap.collisions[-1]
-        lines.append(
-            f"**COLLISION** ({len(snap.collisions)}): robot {c['robot']} overlapped an obstacle at "
-            f"t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep  "
-        )
+        lines.append(f"**COLLISION** ({len(snap.collisions)}): {describe_collision(c)}  ")
     h = snap.drawing.history
     if len(h["t"]):
         formation, track = h["formation"][-1], h["track"][-1].max()

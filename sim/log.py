@@ -62,6 +62,7 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "sdp_time": np.array([[res.solve_time for res in r.decision.results] for r in recs]),
         "solver_time": np.array([[res.solver_time for res in r.decision.results] for r in recs]),
         "clearance": np.stack([r.clearance for r in recs]),
+        "separation": np.stack([r.separation for r in recs]),
         "weights": np.array([[r.weights.q1, r.weights.q2, r.weights.q3, r.weights.r, r.weights.gamma] for r in recs]),
         "step_wall_time": np.array([r.wall_time for r in recs]),
         "original_reference": np.stack([r.original for r in recs]),
@@ -165,24 +166,41 @@ def certificate_arrays(sim: Simulation) -> dict[str, np.ndarray]:
 
 
 def collisions(records: list) -> list[dict[str, Any]]:
-    """Every time a robot's disc overlapped an obstacle: one episode per robot and run of
-    consecutive periods with negative clearance, as {robot (from 1), t_start, t_end (s),
-    depth (m, the deepest overlap)}, in order of time."""
+    """Every time a robot's disc overlapped an obstacle or another robot's: one episode per
+    robot (or pair of robots) and run of consecutive periods with a negative clearance (or
+    separation), as {robot (from 1), other_robot (from 1; None for an obstacle), t_start,
+    t_end (s), depth (m, the deepest overlap)}, in order of time."""
     out: list[dict[str, Any]] = []
-    open_: dict[int, dict[str, Any]] = {}
+    open_: dict[tuple[int, int], dict[str, Any]] = {}
     for rec in records:
-        for i in range(len(rec.clearance)):
-            c = float(rec.clearance[i])
-            if c < 0.0:
-                ep = open_.get(i)
-                if ep is None or rec.t > ep["t_end"] + 1e-9:  # a new episode (records may have gaps)
-                    ep = open_[i] = {"robot": i + 1, "t_start": rec.t, "t_end": rec.t, "depth": 0.0}
-                    out.append(ep)
-                ep["t_end"] = float(rec.dense_t[-1])
-                ep["depth"] = max(ep["depth"], -c)
-            else:
-                open_.pop(i, None)
+        overlaps = {(i, -1): -float(c) for i, c in enumerate(rec.clearance) if c < 0.0}
+        for i, (c, j) in enumerate(zip(rec.separation, rec.nearest_robot, strict=True)):
+            if c < 0.0 and i < j:
+                overlaps[(i, int(j))] = -float(c)
+        for key, depth in overlaps.items():
+            ep = open_.get(key)
+            if ep is None or rec.t > ep["t_end"] + 1e-9:  # a new episode (records may have gaps)
+                other = None if key[1] < 0 else key[1] + 1
+                ep = open_[key] = {
+                    "robot": key[0] + 1,
+                    "other_robot": other,
+                    "t_start": rec.t,
+                    "t_end": rec.t,
+                    "depth": 0.0,
+                }
+                out.append(ep)
+            ep["t_end"] = float(rec.dense_t[-1])
+            ep["depth"] = max(ep["depth"], depth)
+        for key in set(open_) - set(overlaps):
+            del open_[key]
     return out
+
+
+def describe_collision(c: dict[str, Any]) -> str:
+    """An episode of `collisions` in words: what touched what, when and how deep."""
+    what = "an obstacle" if c["other_robot"] is None else f"robot {c['other_robot']}"
+    when = f"from t = {c['t_start']:.2f} to {c['t_end']:.2f} s"
+    return f"robot {c['robot']} overlapped {what} {when}, {c['depth']:.3f} m deep"
 
 
 def formation_error(positions: np.ndarray, places: np.ndarray, edges: tuple[tuple[int, int], ...]) -> float:
@@ -198,9 +216,11 @@ class Metrics:
     steps: int
     min_clearance: float | None
     """Least disc-to-obstacle distance (m); None with no obstacles."""
+    min_separation: float | None
+    """Least disc-to-disc distance between two robots (m); None for one robot."""
     collided: bool
     collisions: list[dict]
-    """Each overlap episode: {robot, t_start, t_end, depth}."""
+    """Each overlap episode: {robot, other_robot (None: an obstacle), t_start, t_end, depth}."""
     max_input_ratio: float
     u2_variation: list[float]
     """The chatter of u2 (see the README): its total variation and sign changes, per robot."""
@@ -234,13 +254,15 @@ def metrics(sim: Simulation, wall_time: float) -> Metrics:
         raise ValueError("no metrics before the first step")
     u_max = sim.scenario.params.u_max_array
     clear = float(np.min(log["clearance"]))
+    apart = float(np.min(log["separation"]))
     last_state, last_place = sim.state, sim.places_ahead(sim.t, 0)[0][0]
     times = log["sdp_time"].ravel() * 1e3
     solver = log["solver_time"].ravel() * 1e3
     return Metrics(
         steps=len(log["t"]),
         min_clearance=clear if np.isfinite(clear) else None,
-        collided=bool(np.isfinite(clear) and clear < 0.0),
+        min_separation=apart if np.isfinite(apart) else None,
+        collided=bool(clear < 0.0 or apart < 0.0),
         collisions=collisions(sim.records),
         max_input_ratio=float(np.max(np.abs(log["input"]) / u_max)),
         u2_variation=np.sum(np.abs(np.diff(log["input"][:, :, 1], axis=0)), axis=0).tolist(),

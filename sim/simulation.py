@@ -57,7 +57,38 @@ class StepRecord:
     """(S, Na, 5)."""
     clearance: np.ndarray
     """(Na,): the least disc-to-obstacle distance over [t, t + T] (inf with no obstacle)."""
+    separation: np.ndarray
+    """(Na,): the least distance between the robot's disc and another robot's over
+    [t, t + T] (inf alone); negative where they overlap."""
+    nearest_robot: np.ndarray
+    """(Na,): the other robot (index) that least distance is to, -1 alone."""
     wall_time: float
+
+
+def robot_separation(positions: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each robot's least disc-to-disc distance to another robot over a motion, in
+    continuous time, and which robot that is: positions (K, Na, 2), each robot moving
+    straight between samples -> (Na,), (Na,) (inf and -1 alone).
+
+    **[gap]** The paper keeps robots apart only through the formation's offsets; a team
+    that starts away from its places, or swaps sides, can drive one robot through another.
+    That is reported as a collision, never silently. Between two samples the offset of
+    robot j from robot i moves straight, so the least centre distance is that of the
+    origin from a segment."""
+    n = positions.shape[1]
+    if n < 2:
+        return np.full(n, np.inf), np.full(n, -1)
+    i, j = np.triu_indices(n, 1)
+    d = positions[:, i] - positions[:, j]  # (K, P, 2)
+    d0, step = d[:-1], np.diff(d, axis=0)
+    s = np.clip(-np.sum(d0 * step, -1) / np.maximum(np.sum(step * step, -1), 1e-300), 0.0, 1.0)
+    centre = (
+        np.linalg.norm(d0 + s[..., None] * step, axis=-1).min(axis=0) if len(d) > 1 else np.linalg.norm(d[0], axis=-1)
+    )
+    gap = np.full((n, n), np.inf)
+    gap[i, j] = gap[j, i] = centre - radii[i] - radii[j]
+    nearest = np.argmin(gap, axis=1)
+    return gap[np.arange(n), nearest], nearest
 
 
 @dataclass
@@ -146,6 +177,7 @@ class Simulation:
         positions = np.concatenate([self.state[None, :, :2], dense[:, :, :2]])
         times = np.concatenate([[t], dense_t])
         clear = swept_clearance(self.obstacles, positions, times, sc.radii)
+        separation, nearest = robot_separation(positions, sc.radii)
         record = StepRecord(
             t=t,
             state=self.state.copy(),
@@ -158,6 +190,8 @@ class Simulation:
             dense_t=dense_t,
             dense_state=dense,
             clearance=clear,
+            separation=separation,
+            nearest_robot=nearest,
             wall_time=time.perf_counter() - start,
         )
         self.records.append(record)

@@ -246,7 +246,9 @@ def run_outcome(scenario_text: str, run: int, seed: int, duration: float | None 
             m = metrics(sim, time.perf_counter() - start)
             row.collided, row.safety_interventions = m.collided, m.safety_interventions
             row.collision = "; ".join(
-                f"robot {c['robot']} at t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep" for c in m.collisions
+                f"robot {c['robot']}{'' if c['other_robot'] is None else ' with robot ' + str(c['other_robot'])} "
+                f"at t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep"
+                for c in m.collisions
             )
             row.min_clearance, row.max_input_ratio = m.min_clearance, m.max_input_ratio
             row.formation_error, row.tracking_error = m.formation_error, m.tracking_error

@@ -299,3 +299,51 @@ def test_an_obstacle_crossing_a_robot_between_substeps_is_a_collision(example1):
     assert not disc_outside(bullet, log["dense_state"][..., :2], log["dense_t"], sc.radii)
     assert m.collided and m.min_clearance < -0.25  # the leader's centre (radius 0.3) goes through it
     assert log["clearance"][0, 0] < -0.25 and np.all(log["clearance"][0, 1:] > 0)
+
+
+def test_robots_driving_through_each_other_is_a_collision(example1):
+    """Robots 2 and 3 start on each other's side of Example 1's team and cross to their
+    places: they drove through each other (centres 7 cm apart, radii 0.3 m) and the run
+    said nothing. It is now a collision of the two, as deep as the dense states say
+    (checked here on the states cut into 100 pieces a substep)."""
+    from sim.log import describe_collision
+
+    start = example1.initial_states.copy()
+    start[[1, 2]] = start[[2, 1]]
+    sc = replace(example1, initial_states=start, obstacles=())
+    _, m, log = run(sc, 10.0)
+    p = log["dense_state"][:, 1, :2] - log["dense_state"][:, 2, :2]
+    s = np.linspace(0.0, 1.0, 100, endpoint=False)[:, None, None]
+    fine = (p[:-1] + s * np.diff(p, axis=0)).reshape(-1, 2)
+    depth = sc.radii[1] + sc.radii[2] - np.min(np.linalg.norm(fine, axis=1))
+    assert depth > 0.3
+    assert m.collided and m.min_separation < 0.0
+    (c,) = m.collisions
+    assert (c["robot"], c["other_robot"]) == (2, 3) and c["t_start"] < c["t_end"] < 10.0
+    assert abs(c["depth"] - depth) < 1e-3 and np.isclose(-m.min_separation, c["depth"])
+    assert describe_collision(c).startswith("robot 2 overlapped robot 3 from t = ")
+    assert np.all(log["separation"][:, 0] > 0.0)  # the leader is never touched
+
+
+def test_robot_separation_is_the_least_over_the_whole_motion():
+    """`robot_separation` against the motion cut into 1000 pieces an interval, on random
+    teams, two robots crossing between two samples among them."""
+    from sim.simulation import robot_separation
+
+    rng = np.random.default_rng(1)
+    for n in (2, 3, 5):
+        positions = rng.normal(0.0, 2.0, (4, n, 2))
+        radii = rng.uniform(0.1, 0.4, n)
+        gap, nearest = robot_separation(positions, radii)
+        s = np.linspace(0.0, 1.0, 1001)[:, None, None]
+        fine = np.concatenate([positions[k] + s * (positions[k + 1] - positions[k]) for k in range(3)])
+        centre = np.linalg.norm(fine[:, :, None] - fine[:, None, :], axis=-1).min(axis=0)
+        brute = centre - radii[:, None] - radii[None, :]
+        np.fill_diagonal(brute, np.inf)
+        assert np.all(gap <= brute.min(axis=1) + 1e-12) and np.all(gap > brute.min(axis=1) - 1e-2)
+        assert np.all(nearest == brute.argmin(axis=1))
+    crossing = np.array([[[0.0, 0.0], [2.0, 0.1]], [[2.0, 0.0], [0.0, 0.1]]])  # they pass at t = 0.5
+    gap, nearest = robot_separation(crossing, np.array([0.3, 0.3]))
+    assert np.allclose(gap, 0.1 - 0.6) and list(nearest) == [1, 0]
+    for k in (0, 1):  # 2 m apart at either sample
+        assert np.all(robot_separation(crossing[k : k + 1], np.array([0.3, 0.3]))[0] > 1.0)
