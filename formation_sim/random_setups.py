@@ -22,6 +22,7 @@ SCENARIOS = BUNDLED_SCENARIOS
 ARRIVAL = 0.1
 """m: how near its place each robot must be at the end."""
 START = -20.0
+RADIUS = 0.3
 """m: where the reference starts (the obstacles lie between x = -6 and 10 m)."""
 ROOM = 1.0
 """m: the end places must be this clear of every obstacle for ARRIVAL to be required."""
@@ -52,7 +53,14 @@ def random_setup(seed: int, max_robots: int = 8, max_obstacles: int = 3) -> Scen
     speed = float(rng.uniform(0.5, 1.0))
     reference = StraightLine((START, 0.0), 0.0, speed)
     initial = np.zeros((n, 5))
-    initial[:, :2] = np.array([START, 0.0]) + places + rng.uniform(-0.7, 0.7, (n, 2))
+    jitter = rng.uniform(-0.7, 0.7, (n, 2))
+    starts = places + jitter
+    apart = np.linalg.norm(starts[:, None] - starts[None], axis=-1) + np.diag(np.full(n, np.inf))
+    if np.min(apart) < 2 * RADIUS + 0.1:
+        # No robot starts on another: a fifth of the jitter leaves 1.2 - 2 (0.14 sqrt 2) =
+        # 0.8 m between starts. Made without another draw, so the other set-ups stay as they were.
+        starts = places + 0.2 * jitter
+    initial[:, :2] = np.array([START, 0.0]) + starts
     initial[:, 2] = rng.uniform(-np.pi, np.pi, n)
     obstacles = []
     for _ in range(int(rng.integers(1, max_obstacles + 1))):
@@ -71,7 +79,7 @@ def random_setup(seed: int, max_robots: int = 8, max_obstacles: int = 3) -> Scen
         name=f"random set-up {seed}",
         initial_states=initial,
         param_error=rng.uniform(-1.0, 1.0, (n, 2)),
-        radii=np.full(n, 0.3),
+        radii=np.full(n, RADIUS),
         reference=reference,
         formation=f,
         obstacles=tuple(obstacles),
