@@ -136,7 +136,7 @@ class Obstacle:
         pts = np.asarray(points, float)
         poly = self.polygon(t)
         inside_depth = np.max(pts @ self.normals.T - self.offsets_at(t), axis=-1)
-        dist = np.min(_point_segment_distance(pts[..., None, :], poly, np.roll(poly, -1, axis=0)), axis=-1)
+        dist = np.min(point_segment_distance(pts[..., None, :], poly, np.roll(poly, -1, axis=0)), axis=-1)
         return np.where(inside_depth > 0, dist, inside_depth)
 
     def swept_signed_distance(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
@@ -161,13 +161,13 @@ class Obstacle:
         meets = (s_lo <= s_hi) & np.all((m != 0) | (c <= 0), axis=1)
         out = np.empty(len(c))
         poly = self.polygon(0.0)
-        corners, ends = poly, np.roll(poly, -1, axis=0)
+        edge_to = np.roll(poly, -1, axis=0)  # the polygon's edges poly -> edge_to
         a, b = q0[~meets, None], q1[~meets, None]
         out[~meets] = np.minimum.reduce(
             [
-                np.min(_point_segment_distance(a, corners, ends), axis=1),
-                np.min(_point_segment_distance(b, corners, ends), axis=1),
-                np.min(_point_segment_distance(poly, a, b), axis=1),
+                np.min(point_segment_distance(a, poly, edge_to), axis=1),
+                np.min(point_segment_distance(b, poly, edge_to), axis=1),
+                np.min(point_segment_distance(poly, a, b), axis=1),  # its corners to the segment
             ]
         )
         if meets.any():
@@ -182,7 +182,7 @@ class Obstacle:
         return out.reshape(shape)
 
 
-def _point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distance from points to the segments a -> b, broadcast over their leading axes."""
     ab = b - a
     rel = points - a

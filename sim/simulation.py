@@ -19,7 +19,7 @@ import numpy as np
 
 from sim.avoidance import Avoidance, Need, ReplanEvent
 from sim.controller import ControlDecision, TeamController, shifted_error
-from sim.obstacles import Obstacle, swept_clearance
+from sim.obstacles import Obstacle, point_segment_distance, swept_clearance
 from sim.planner import Plan
 from sim.reference import Reference, place_states
 from sim.robot import Team, rk4_integrate
@@ -73,18 +73,17 @@ def robot_separation(positions: np.ndarray, radii: np.ndarray) -> tuple[np.ndarr
     **[gap]** The paper keeps robots apart only through the formation's offsets; a team
     that starts away from its places, or swaps sides, can drive one robot through another.
     That is reported as a collision, never silently. Between two samples the offset of
-    robot j from robot i moves straight, so the least centre distance is that of the
-    origin from a segment."""
+    robot j from robot i moves straight: the least centre distance is the origin's from a
+    segment."""
     n = positions.shape[1]
     if n < 2:
         return np.full(n, np.inf), np.full(n, -1)
     i, j = np.triu_indices(n, 1)
     d = positions[:, i] - positions[:, j]  # (K, P, 2)
-    d0, step = d[:-1], np.diff(d, axis=0)
-    s = np.clip(-np.sum(d0 * step, -1) / np.maximum(np.sum(step * step, -1), 1e-300), 0.0, 1.0)
-    centre = (
-        np.linalg.norm(d0 + s[..., None] * step, axis=-1).min(axis=0) if len(d) > 1 else np.linalg.norm(d[0], axis=-1)
-    )
+    if len(d) == 1:
+        centre = np.linalg.norm(d[0], axis=-1)
+    else:
+        centre = point_segment_distance(np.zeros(2), d[:-1], d[1:]).min(axis=0)
     gap = np.full((n, n), np.inf)
     gap[i, j] = gap[j, i] = centre - radii[i] - radii[j]
     nearest = np.argmin(gap, axis=1)
