@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, create_model,
 
 from server.rules import check_speed
 from sim.obstacles import Obstacle
+from sim.scenario import COORDINATE_LIMIT
 from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES, Weights
 
 Number = Annotated[float, Field(strict=True)]
@@ -76,8 +77,8 @@ class ObstacleCreate(BaseModel):
             raise ValueError("give one offset per normal")
         values = [*(self.vertices or []), *(self.normals or []), self.velocity]
         flat = [c for p in values for c in p] + list(self.offsets or [])
-        if not all(math.isfinite(c) and abs(c) <= 1e5 for c in flat):
-            raise ValueError("coordinates must be finite and within 1e5 m")
+        if not all(math.isfinite(c) and abs(c) <= COORDINATE_LIMIT for c in flat):
+            raise ValueError(f"coordinates must be finite and within {COORDINATE_LIMIT:g} m")
         return self
 
     def to_obstacle(self, now: float) -> Obstacle:
@@ -99,8 +100,8 @@ class ObstacleMove(BaseModel):
             raise ValueError("give either position or delta")
         p = self.position or self.delta
         assert p is not None
-        if not all(math.isfinite(c) and abs(c) <= 1e5 for c in p):
-            raise ValueError("coordinates must be finite and within 1e5 m")
+        if not all(math.isfinite(c) and abs(c) <= COORDINATE_LIMIT for c in p):
+            raise ValueError(f"coordinates must be finite and within {COORDINATE_LIMIT:g} m")
         return self
 
 

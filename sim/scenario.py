@@ -33,6 +33,8 @@ class ScenarioError(ValueError):
 
 
 MAX_OBSTACLES = 50
+COORDINATE_LIMIT = 1e5
+"""Largest |coordinate| (m) or speed (m/s) of an obstacle, wherever it comes from (a file, the API)."""
 MAX_CORNERS = 64
 """Half-planes (or vertices) of one obstacle."""
 MAX_STEP_WORK = 200_000
@@ -229,6 +231,15 @@ class _Parser:
             raise ScenarioError(f"{where}: numbers must be finite")
         return arr
 
+    @staticmethod
+    def within(arr: np.ndarray, where: str, unit: str) -> np.ndarray:
+        """arr, unless a number is beyond COORDINATE_LIMIT: the same bound as the API's (far
+        beyond it, the geometry's rounding says an obstacle is empty or not convex)."""
+        if np.any(np.abs(arr) > COORDINATE_LIMIT):
+            worst = float(np.max(np.abs(arr)))
+            raise ScenarioError(f"{where}: numbers must be within {COORDINATE_LIMIT:g} {unit}, got {worst:g}")
+        return arr
+
     def boolean(self, tbl: dict[str, Any], key: str, path: str, default: bool) -> bool:
         value = tbl.get(key, default)
         if not isinstance(value, bool):
@@ -392,16 +403,17 @@ class _Parser:
         for n, tbl in enumerate(items):
             path = f"obstacles[{n + 1}]"
             self.keys(tbl, path, {"normals", "offsets", "vertices", "velocity", "at_time"})
-            velocity = self.vector(tbl, "velocity", path, 2, [0.0, 0.0])
+            velocity = self.within(self.vector(tbl, "velocity", path, 2, [0.0, 0.0]), f"{path}.velocity", "m/s")
             at_time = self.number(tbl, "at_time", path, 0.0, lo=-1e5, hi=1e5)
             try:
                 if "vertices" in tbl:
                     if "normals" in tbl or "offsets" in tbl:
                         raise ScenarioError(f"{path}: give vertices or normals and offsets, not both")
-                    obs = Obstacle.described(self.matrix(tbl, "vertices", path, 2), velocity=velocity, at_time=at_time)
+                    vertices = self.within(self.matrix(tbl, "vertices", path, 2), f"{path}.vertices", "m")
+                    obs = Obstacle.described(vertices, velocity=velocity, at_time=at_time)
                 else:
                     normals = self.matrix(tbl, "normals", path, 2)
-                    offsets = self.vector(tbl, "offsets", path, len(normals))
+                    offsets = self.within(self.vector(tbl, "offsets", path, len(normals)), f"{path}.offsets", "m")
                     obs = Obstacle.described(normals=normals, offsets=offsets, velocity=velocity, at_time=at_time)
                 if len(obs.normals) > MAX_CORNERS:
                     raise ScenarioError(f"{path}: at most {MAX_CORNERS} corners or half-planes")

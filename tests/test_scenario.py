@@ -80,6 +80,16 @@ BAD = [
     (GOOD + "[[obstacles]]\nnormals = [[1, 0], [-1, 0]]\noffsets = [1, -2]\n", r"obstacles\[1\]: .*empty"),
     (GOOD + "[[obstacles]]\nnormals = [[1, 0]]\noffsets = [1, 2]\n", r"obstacles\[1\]\.offsets: expected 1 numbers"),
     (GOOD + "[[obstacles]]\nvertices = [[0, 0], [1, 0], [0, 1]]\nnormals = [[1, 0]]\n", "not both"),
+    # A triangle 1e12 m out was refused as "empty" (the clipping's rounding), not for where it is.
+    (
+        GOOD + "[[obstacles]]\nvertices = [[1e12, -0.5], [1e12, 0.5], [1.1e12, 0.5]]\n",
+        r"obstacles\[1\]\.vertices: numbers must be within 100000 m, got 1\.1e\+12",
+    ),
+    (GOOD + "[[obstacles]]\nnormals = [[1, 0]]\noffsets = [1e6]\n", r"obstacles\[1\]\.offsets: .*within 100000 m"),
+    (
+        GOOD + "[[obstacles]]\nvertices = [[0, 0], [1, 0], [0, 1]]\nvelocity = [1e9, 0]\n",
+        r"obstacles\[1\]\.velocity: .*within 100000 m/s",
+    ),
     (GOOD + "[controller]\nworkers = 0\n", r"controller\.workers: must be between 1 and 64"),
     (GOOD + "[planner]\nmax_steps = 1.5\n", r"planner\.max_steps: expected a whole number"),
 ]
