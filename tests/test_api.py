@@ -76,7 +76,7 @@ def test_infeasible_gamma_shows_the_fallback(client):
             "either vertices or normals",
         ),
         ("post", "/api/obstacles", {"normals": [[1, 0], [-1, 0]], "offsets": [1, -2]}, 422, "empty"),
-        ("post", "/api/obstacles", {"vertices": [[0, 0], [1e9, 0], [0, 1]]}, 422, "within 1e5"),
+        ("post", "/api/obstacles", {"vertices": [[0, 0], [1e9, 0], [0, 1]]}, 422, "within 100000 m"),
         ("put", "/api/obstacles/nope", {"delta": [1, 0]}, 404, "no obstacle"),
         ("put", "/api/obstacles/obstacle-1", {"delta": [1, 0], "position": [0, 0]}, 422, "either position or delta"),
         ("delete", "/api/obstacles/nope", None, 404, "no obstacle"),
