@@ -22,8 +22,9 @@ SCENARIOS = BUNDLED_SCENARIOS
 ARRIVAL = 0.1
 """m: how near its place each robot must be at the end."""
 START = -20.0
-RADIUS = 0.3
 """m: where the reference starts (the obstacles lie between x = -6 and 10 m)."""
+RADIUS = 0.3
+"""m: every robot's."""
 ROOM = 1.0
 """m: the end places must be this clear of every obstacle for ARRIVAL to be required."""
 SETTLE = 10.0

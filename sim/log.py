@@ -174,9 +174,7 @@ def collisions(records: list) -> list[dict[str, Any]]:
     open_: dict[tuple[int, int], dict[str, Any]] = {}
     for rec in records:
         overlaps = {(i, -1): -float(c) for i, c in enumerate(rec.clearance) if c < 0.0}
-        for i, (c, j) in enumerate(zip(rec.separation, rec.nearest_robot, strict=True)):
-            if c < 0.0 and i < j:
-                overlaps[(i, int(j))] = -float(c)
+        overlaps.update({(i, j): depth for i, j, depth in rec.robot_overlaps})
         for key, depth in overlaps.items():
             ep = open_.get(key)
             if ep is None or rec.t > ep["t_end"] + 1e-9:  # a new episode (records may have gaps)

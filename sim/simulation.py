@@ -60,15 +60,15 @@ class StepRecord:
     separation: np.ndarray
     """(Na,): the least distance between the robot's disc and another robot's over
     [t, t + T] (inf alone); negative where they overlap."""
-    nearest_robot: np.ndarray
-    """(Na,): the other robot (index) that least distance is to, -1 alone."""
+    robot_overlaps: tuple[tuple[int, int, float], ...]
+    """(i, j, depth) for every pair of robots i < j whose discs overlapped over [t, t + T]."""
     wall_time: float
 
 
-def robot_separation(positions: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def robot_separation(positions: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, tuple[tuple[int, int, float], ...]]:
     """Each robot's least disc-to-disc distance to another robot over a motion, in
-    continuous time, and which robot that is: positions (K, Na, 2), each robot moving
-    straight between samples -> (Na,), (Na,) (inf and -1 alone).
+    continuous time (positions (K, Na, 2), each robot moving straight between samples ->
+    (Na,), inf alone), and every pair (i, j, depth), i < j, whose discs overlapped.
 
     **[gap]** The paper keeps robots apart only through the formation's offsets; a team
     that starts away from its places, or swaps sides, can drive one robot through another.
@@ -76,18 +76,14 @@ def robot_separation(positions: np.ndarray, radii: np.ndarray) -> tuple[np.ndarr
     robot j from robot i moves straight: the least centre distance is the origin's from a
     segment."""
     n = positions.shape[1]
-    if n < 2:
-        return np.full(n, np.inf), np.full(n, -1)
     i, j = np.triu_indices(n, 1)
     d = positions[:, i] - positions[:, j]  # (K, P, 2)
-    if len(d) == 1:
-        centre = np.linalg.norm(d[0], axis=-1)
-    else:
-        centre = point_segment_distance(np.zeros(2), d[:-1], d[1:]).min(axis=0)
+    ends = (d[:-1], d[1:]) if len(d) > 1 else (d, d)
+    pair_gap = point_segment_distance(np.zeros(2), *ends).min(axis=0) - radii[i] - radii[j]
     gap = np.full((n, n), np.inf)
-    gap[i, j] = gap[j, i] = centre - radii[i] - radii[j]
-    nearest = np.argmin(gap, axis=1)
-    return gap[np.arange(n), nearest], nearest
+    gap[i, j] = gap[j, i] = pair_gap
+    overlaps = tuple((int(a), int(b), float(-g)) for a, b, g in zip(i, j, pair_gap, strict=True) if g < 0.0)
+    return gap.min(axis=1, initial=np.inf), overlaps
 
 
 @dataclass
@@ -176,7 +172,7 @@ class Simulation:
         positions = np.concatenate([self.state[None, :, :2], dense[:, :, :2]])
         times = np.concatenate([[t], dense_t])
         clear = swept_clearance(self.obstacles, positions, times, sc.radii)
-        separation, nearest = robot_separation(positions, sc.radii)
+        separation, overlaps = robot_separation(positions, sc.radii)
         record = StepRecord(
             t=t,
             state=self.state.copy(),
@@ -190,7 +186,7 @@ class Simulation:
             dense_state=dense,
             clearance=clear,
             separation=separation,
-            nearest_robot=nearest,
+            robot_overlaps=overlaps,
             wall_time=time.perf_counter() - start,
         )
         self.records.append(record)

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from sim.formation import stack_eta_sigma
-from sim.log import metrics
+from sim.log import describe_collision, metrics
 from sim.scenario import Scenario, ScenarioError, parse_scenario
 from sim.sdp import WEIGHT_RANGES
 from sim.simulation import Simulation
@@ -245,11 +245,7 @@ def run_outcome(scenario_text: str, run: int, seed: int, duration: float | None 
             sim.run(duration)
             m = metrics(sim, time.perf_counter() - start)
             row.collided, row.safety_interventions = m.collided, m.safety_interventions
-            row.collision = "; ".join(
-                f"robot {c['robot']}{'' if c['other_robot'] is None else ' with robot ' + str(c['other_robot'])} "
-                f"at t = {c['t_start']:.1f} s, {c['depth']:.3f} m deep"
-                for c in m.collisions
-            )
+            row.collision = "; ".join(describe_collision(c) for c in m.collisions)
             row.min_clearance, row.max_input_ratio = m.min_clearance, m.max_input_ratio
             row.formation_error, row.tracking_error = m.formation_error, m.tracking_error
             row.replans, row.replan_failures, row.sdp_fallbacks = m.replans, m.replan_failures, m.sdp_fallbacks

@@ -334,16 +334,29 @@ def test_robot_separation_is_the_least_over_the_whole_motion():
     for n in (2, 3, 5):
         positions = rng.normal(0.0, 2.0, (4, n, 2))
         radii = rng.uniform(0.1, 0.4, n)
-        gap, nearest = robot_separation(positions, radii)
+        gap, overlaps = robot_separation(positions, radii)
         s = np.linspace(0.0, 1.0, 1001)[:, None, None]
         fine = np.concatenate([positions[k] + s * (positions[k + 1] - positions[k]) for k in range(3)])
         centre = np.linalg.norm(fine[:, :, None] - fine[:, None, :], axis=-1).min(axis=0)
         brute = centre - radii[:, None] - radii[None, :]
         np.fill_diagonal(brute, np.inf)
         assert np.all(gap <= brute.min(axis=1) + 1e-12) and np.all(gap > brute.min(axis=1) - 1e-2)
-        assert np.all(nearest == brute.argmin(axis=1))
+        pairs = {(i, j) for i in range(n) for j in range(i + 1, n) if brute[i, j] < 0}
+        assert {(i, j) for i, j, _ in overlaps} == pairs
+        assert all(abs(depth + brute[i, j]) < 1e-2 for i, j, depth in overlaps)
     crossing = np.array([[[0.0, 0.0], [2.0, 0.1]], [[2.0, 0.0], [0.0, 0.1]]])  # they pass at t = 0.5
-    gap, nearest = robot_separation(crossing, np.array([0.3, 0.3]))
-    assert np.allclose(gap, 0.1 - 0.6) and list(nearest) == [1, 0]
+    gap, overlaps = robot_separation(crossing, np.array([0.3, 0.3]))
+    assert np.allclose(gap, 0.1 - 0.6) and [(i, j) for i, j, _ in overlaps] == [(0, 1)]
     for k in (0, 1):  # 2 m apart at either sample
         assert np.all(robot_separation(crossing[k : k + 1], np.array([0.3, 0.3]))[0] > 1.0)
+
+
+def test_every_pair_of_overlapping_robots_is_a_collision(example1):
+    """Robot 1 overlaps robot 2 by 5 cm and robot 3 by 30 cm at the start. Each robot kept
+    only its nearest other robot, so robot 2's overlap with robot 1 (whose nearest is 3)
+    was in no episode: the run said robots 1 and 3 touched, and nothing of 1 and 2."""
+    start = example1.initial_states.copy()
+    start[:, :2] = [[0.0, 0.0], [0.55, 0.0], [-0.3, 0.0]]
+    _, m, _ = run(replace(example1, initial_states=start, obstacles=()), 1.0)
+    pairs = {(c["robot"], c["other_robot"]) for c in m.collisions}
+    assert {(1, 2), (1, 3)} <= pairs and (2, 3) not in pairs
