@@ -239,9 +239,6 @@ def swept_clearance(
     out = np.full(positions.shape[1], np.inf)
     for obstacle in obstacles:
         q = positions - np.asarray(times, float)[:, None, None] * obstacle.velocity
-        if len(q) == 1:
-            d = obstacle.signed_distance(q[0], 0.0)
-        else:
-            d = obstacle.swept_signed_distance(q[:-1], q[1:]).min(axis=0)
-        out = np.minimum(out, d)
+        ends = (q[:-1], q[1:]) if len(q) > 1 else (q, q)  # one sample: a segment of length 0
+        out = np.minimum(out, obstacle.swept_signed_distance(*ends).min(axis=0))
     return out - radii
