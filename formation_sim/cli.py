@@ -113,6 +113,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             )
     if m["safety_interventions"]:
         print(f"  safety filter braked {m['safety_interventions']} robot-periods short of an obstacle")
+    if m["apart_interventions"] or m["giving_way"]:
+        print(
+            f"  team layer: held {m['apart_interventions']} robot-periods back from another robot, "
+            f"{m['giving_way']} robot-periods passing another on the right"
+        )
     for path in written:
         print(f"  wrote {path}")
     for c in m["collisions"]:

@@ -25,10 +25,12 @@ import numpy as np
 
 from server.rules import MAX_OBSTACLES, RuleError, check_speed, check_weights
 from sim.avoidance import Need, ReplanEvent, solve_need
+from sim.formation import FormationChange, FormationError
 from sim.log import collisions, formation_error, replan_counts
 from sim.obstacles import Obstacle
 from sim.scenario import Scenario, ScenarioError, check_budget
 from sim.sdp import Weights
+from sim.separation import team_note
 from sim.simulation import Simulation, StepRecord
 
 T = TypeVar("T")
@@ -111,6 +113,14 @@ class Snapshot:
     """Per robot, its SDP's solve time at the last step (ms)."""
     safety_interventions: int
     """Robot-periods the safety filter braked, since the start."""
+    apart_interventions: int
+    """Robot-periods the team layer held a robot back from another, since the start."""
+    team_notes: tuple[str, ...]
+    """Per robot: what the team layer did with it at the last step ('' for nothing)."""
+    formation: tuple[str, float]
+    """The formation's shape and spacing (m) in force (`sim.formation.SHAPES`)."""
+    formation_places: np.ndarray
+    """(Na, 2): the places relative to the leader in force."""
     finished: bool
     """The scenario's duration has been reached (the run paused there; Play goes on)."""
     collisions: tuple[dict, ...]
@@ -213,6 +223,15 @@ class SimulationLoop:
         so two clients' partial updates both land (the API and the GUI both come here)."""
         return self.set_weights(check_weights(self.sim.weights, **changes))
 
+    def set_formation(self, shape: str, spacing: float) -> Snapshot:
+        """The team takes another shape from now on (`sim.formation.SHAPES`); Reset keeps it."""
+        try:
+            self.sim.set_formation(shape, spacing)
+        except FormationError as exc:
+            raise RuleError(str(exc)) from None
+        self.formation_choice = (shape, float(spacing))
+        return self._publish()
+
     def set_running(self, running: bool) -> Snapshot:
         if running and not self.running:
             self._next_step = time.monotonic()
@@ -240,6 +259,8 @@ class SimulationLoop:
         scenario = replace(self.scenario, obstacles=tuple(obstacles.values()), weights=self.sim.weights)
         self.sim.close()
         self._new_simulation(scenario)
+        if self.formation_choice[0] != "scenario":
+            self.sim.set_formation(*self.formation_choice)
         self.obstacles = obstacles
         self.scenario_version = next(self._scenario_versions)  # the scene starts afresh: no old trails
         return self._publish()
@@ -292,6 +313,7 @@ class SimulationLoop:
     # -- internals ---------------------------------------------------------------------
     def _load(self, scenario: Scenario) -> None:
         self.scenario = scenario
+        self.formation_choice: tuple[str, float] = ("scenario", FormationChange.spacing)
         self.scenario_version = next(self._scenario_versions)
         self._obstacle_ids = itertools.count(1)
         self._new_simulation(scenario)
@@ -310,6 +332,7 @@ class SimulationLoop:
         self._history: dict[str, list] = {"t": [], "u": [], "track": [], "formation": [], "sdp_ms": []}
         # Counted as the run goes: the records are trimmed, these never are.
         self._interventions = 0
+        self._apart_interventions = 0
         self._min_clearance = np.full(scenario.n_robots, np.inf)
         self._paces.clear()
         self._collision_steps: list[StepRecord] = []
@@ -390,6 +413,7 @@ class SimulationLoop:
             return True
         self._wall_stepping += time.perf_counter() - start
         self._interventions += int(rec.safety_intervention.sum())
+        self._apart_interventions += int(rec.apart_intervention.sum())
         self._min_clearance = np.minimum(self._min_clearance, rec.clearance)
         self._paces.append((time.monotonic(), self.sim.t))
         if np.any(rec.clearance < 0.0) or np.any(rec.separation < 0.0):
@@ -443,6 +467,17 @@ class SimulationLoop:
             fallback_reasons=last.decision.reasons if last else (),
             sdp_ms=np.array([1e3 * r.solve_time for r in last.decision.results]) if last else np.zeros(0),
             safety_interventions=self._interventions,
+            apart_interventions=self._apart_interventions,
+            formation=sim.formation_history[-1][1:] if sim.formation_history else self.formation_choice,
+            formation_places=sim.scenario.formation.places,
+            team_notes=tuple(
+                team_note(*args)
+                for args in zip(
+                    last.apart_intervention, last.apart_blocked_by, last.giving_way, last.rejoining, strict=True
+                )
+            )
+            if last
+            else (),
             finished=self.finished,
             collisions=tuple(collisions(self._collision_steps)),
             real_time_factor=t / self._wall_stepping if self._wall_stepping > 0 else float("nan"),

@@ -16,6 +16,8 @@ from server.loop import SimulationLoop, Snapshot, UnknownObstacleError
 from server.replay import page, recording
 from server.rules import RuleError, scenario_file, scenario_names
 from server.schemas import (
+    FormationPublic,
+    FormationUpdate,
     LinkOpen,
     LinkPublic,
     ObstacleCreate,
@@ -56,6 +58,9 @@ def state_of(snap: Snapshot, request: Request | None = None) -> StatePublic:
         sdp_status=list(snap.statuses),
         fallback_reasons=list(snap.fallback_reasons),
         safety_interventions=snap.safety_interventions,
+        apart_interventions=snap.apart_interventions,
+        team_notes=list(snap.team_notes),
+        formation=formation_of(snap),
         finished=snap.finished,
         collisions=list(snap.collisions),
         real_time_factor=None if math.isnan(snap.real_time_factor) else snap.real_time_factor,
@@ -140,6 +145,25 @@ async def read_weights(loop: LoopDep) -> WeightsModel:
 def update_weights(body: WeightsUpdate, loop: LoopDep) -> WeightsModel:
     snap = loop.call(lambda: loop.update_weights(**body.changes()))
     return WeightsModel.of(snap.weights)
+
+
+formation_router = APIRouter(prefix="/api/formation", tags=["formation"])
+
+
+def formation_of(snap: Snapshot) -> FormationPublic:
+    shape, spacing = snap.formation
+    return FormationPublic(shape=shape, spacing=spacing, places=snap.formation_places.tolist())
+
+
+@formation_router.get("", response_model=FormationPublic)
+async def read_formation(loop: LoopDep) -> FormationPublic:
+    return formation_of(loop.snapshot)
+
+
+@formation_router.put("", response_model=FormationPublic)
+def update_formation(body: FormationUpdate, loop: LoopDep) -> FormationPublic:
+    """The team takes this shape from where it is (the team layer keeps the robots apart)."""
+    return formation_of(loop.call(lambda: loop.set_formation(body.shape, body.spacing)))
 
 
 obstacles_router = APIRouter(prefix="/api/obstacles", tags=["obstacles"])
@@ -262,4 +286,4 @@ def set_view(preset: Literal["top", "team", "scene"], request: Request) -> Respo
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-ROUTERS = (state_router, weights_router, obstacles_router, control_router)
+ROUTERS = (state_router, weights_router, formation_router, obstacles_router, control_router)

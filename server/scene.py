@@ -27,6 +27,7 @@ from server.rules import RuleError, check_speed, check_weights, scenario_file, s
 from server.settings import Settings
 from server.status import status_text
 from server.timeline import Recorded, Timeline, obstacles_at, plan_at
+from sim.formation import SHAPES, FormationError, check_spacing
 from sim.obstacles import Obstacle
 from sim.scenario import ScenarioError, load_scenario
 from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES
@@ -152,6 +153,12 @@ class SceneView:
                 self.weight_sliders[name] = gui.add_slider(
                     f"log10 {name}", min=math.log10(lo), max=math.log10(hi), step=0.01, initial_value=log_of(value)
                 )
+        with gui.add_folder("Formation"):
+            shape, spacing = snap.formation
+            self.shape = gui.add_dropdown("Shape", list(SHAPES), initial_value=shape)
+            self.spacing = gui.add_number("Spacing (m)", spacing, step=0.1, hint="between neighbouring places")
+            apply = gui.add_button("Apply formation", hint="the team reconfigures from where it is")
+            self._formation_shown = snap.formation
         with gui.add_folder("Obstacles"):
             add = gui.add_button("Add a box ahead of the team")
             self.obstacle_choice = gui.add_dropdown("Obstacle", ["-"], initial_value="-")
@@ -221,6 +228,16 @@ class SceneView:
             box, slider = self.weight_boxes[name], self.weight_sliders[name]
             box.on_update(lambda _, name=name, box=box: self._set_weight(name, float(box.value)))
             slider.on_update(lambda _, name=name, slider=slider: self._slid(name, float(slider.value)))
+
+        @apply.on_click
+        def _(_: object) -> None:
+            shape, spacing = self.shape.value, float(self.spacing.value)
+            try:
+                check_spacing(spacing, loop.snapshot.radii)
+            except FormationError as exc:
+                self._refuse(str(exc))
+                return
+            self._submit(lambda: loop.set_formation(shape, spacing))
 
         @add.on_click
         def _(_: object) -> None:
@@ -571,6 +588,9 @@ class SceneView:
         lo, hi = self.speed.min, self.speed.max
         if abs(self.speed.value - snap.speed) > 1e-9 and lo <= snap.speed <= hi:
             self.speed.value = snap.speed
+        if snap.formation != self._formation_shown:  # set elsewhere (the API, Reset, a load)
+            self._formation_shown = snap.formation
+            self.shape.value, self.spacing.value = snap.formation
 
     def _finish_frame(self, snap: Snapshot, t_shown: float) -> None:
         """The status, twice a second (at once after a refusal or a jump on the timeline)."""

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, create_model, field_validator, model_validator
 
 from server.rules import check_speed
+from sim.formation import SHAPES, FormationChange
 from sim.obstacles import Obstacle
 from sim.scenario import COORDINATE_LIMIT
 from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES, Weights
@@ -56,6 +57,21 @@ WeightsUpdate = create_model(
 
 
 Point = tuple[Number, Number]
+
+
+class FormationUpdate(BaseModel):
+    """A formation shape for the team from now on; spacing: metres between neighbours (not
+    used by "scenario", the scenario's own formation)."""
+
+    model_config = ConfigDict(extra="forbid")
+    shape: Literal[SHAPES]  # type: ignore[valid-type]
+    spacing: Number = FormationChange.spacing
+
+
+class FormationPublic(BaseModel):
+    shape: str
+    spacing: float
+    places: list[list[float]] = Field(description="each robot's place relative to the leader, (x ahead, y left)")
 
 
 class ObstacleCreate(BaseModel):
@@ -182,6 +198,9 @@ class StatePublic(BaseModel):
     sdp_status: list[str]
     fallback_reasons: list[str] = Field(description="per robot, why its SDP gave no input ('' when it did)")
     safety_interventions: int
+    apart_interventions: int = Field(description="robot-periods the team layer held a robot back from another")
+    team_notes: list[str] = Field(description="per robot, what the team layer did at the last step ('' nothing)")
+    formation: FormationPublic
     finished: bool = Field(description="the scenario's duration has been reached (the run paused there once)")
     collisions: list[dict] = Field(
         description="{robot, other_robot (null: an obstacle), t_start, t_end, depth} for every overlap so far"

@@ -30,6 +30,8 @@ def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str
     else:
         lines.append("real-time factor: not stepped yet  ")
     lines.append(f"scene {rate or 0:.0f} updates/s  ")
+    shape, spacing = snap.formation
+    lines.append(f"formation: {shape}" + ("" if shape == "scenario" else f", {spacing:g} m apart") + "  ")
     if snap.collisions:
         c = snap.collisions[-1]
         lines.append(f"**COLLISION** ({len(snap.collisions)}): {describe_collision(c)}  ")
@@ -43,13 +45,15 @@ def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str
     lines.append(f"least clearance so far (m) {clear}  ")
     lines.append(
         f"replans {snap.replans}, failed attempts {snap.replan_failures}; "
-        f"safety filter braked {snap.safety_interventions} robot-periods  "
+        f"safety filter braked {snap.safety_interventions} robot-periods; "
+        f"team layer held {snap.apart_interventions} robot-periods back from another robot  "
     )
     for i in range(len(snap.sdp_ms)):
         fell = i < len(snap.fallback) and snap.fallback[i]
         reason = snap.fallback_reasons[i] if i < len(snap.fallback_reasons) else ""
         state = f"fallback law: {reason}" if fell else "SDP solved"
-        lines.append(f"robot {i + 1}: {state} ({snap.sdp_ms[i]:.0f} ms)  ")
+        note = snap.team_notes[i] if i < len(snap.team_notes) else ""
+        lines.append(f"robot {i + 1}: {state} ({snap.sdp_ms[i]:.0f} ms){'; ' + note if note else ''}  ")
     for e in snap.events[-3:]:
         lines.append(f"t = {e.t:.1f} s: {e.reason}: {e.status}, {e.action} ({1e3 * e.solve_time:.0f} ms)  ")
     if snap.error:

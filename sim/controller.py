@@ -52,6 +52,9 @@ class ControllerSettings:
     split into."""
     safety_filter: bool = True
     """Check every input against the obstacles before it is applied (`sim.safety`)."""
+    keep_apart: bool = True
+    """Keep every pair of robots apart, and let a robot with another in its way pass it on
+    its right (`sim.separation`)."""
 
 
 @dataclass(frozen=True)

@@ -135,3 +135,67 @@ def hbar(formation: Formation, e_tilde: np.ndarray, q1: float, q2: float) -> np.
 def stack_eta_sigma(e_tilde: np.ndarray) -> np.ndarray:
     """Reorder per-robot errors (Na, 5) into Qf's ordering (eta_1..eta_Na, sigma_1..)."""
     return np.concatenate([e_tilde[:, :2].ravel(), e_tilde[:, 2:].ravel()])
+
+
+SHAPES = ("scenario", "line abreast", "column", "V", "diamond")
+"""The formation shapes a user can switch to live: the scenario's own, then four classics."""
+SPACING_RANGE = (0.5, 20.0)
+"""m between neighbouring places; at least 2 r + 0.2 for the team's largest radius r too."""
+
+
+@dataclass(frozen=True)
+class FormationChange:
+    """A scenario file's `[[formation_change]]`: from time t on, the team takes `shape`."""
+
+    t: float
+    shape: str
+    spacing: float = 1.5
+
+
+def shape_places(shape: str, n: int, spacing: float) -> np.ndarray:
+    """Places c_i (n, 2) relative to the leader for one of SHAPES but "scenario", in the
+    reference's frame (x ahead, y to the left), neighbours `spacing` apart: line abreast
+    alternates left and right of the leader, the column trails it, the V's arms trail it at
+    45 degrees on both sides (each robot `spacing` from the one ahead of it), and the
+    diamond is the square lattice turned 45 degrees, filled row behind row (four robots:
+    the classic diamond). No two places are nearer than spacing."""
+    k = np.arange(1, n)
+    rank = (k + 1) // 2  # 1, 1, 2, 2, ...: the k-th robot's distance out, in spacings
+    side = np.where(k % 2 == 1, 1.0, -1.0)  # left, then right
+    out = np.zeros((n, 2))
+    if shape == "line abreast":
+        out[1:, 1] = side * rank * spacing
+    elif shape == "column":
+        out[1:, 0] = -k * spacing
+    elif shape == "V":
+        out[1:] = np.stack([-rank, side * rank], axis=1) * spacing / np.sqrt(2.0)
+    elif shape == "diamond":
+        m = int(np.ceil(np.sqrt(n)))
+        lattice = sorted(((a, b) for a in range(m) for b in range(m)), key=lambda ab: (ab[0] + ab[1], -ab[0]))[:n]
+        out = np.array([[-(a + b), a - b] for a, b in lattice], float) * spacing / np.sqrt(2.0)
+    else:
+        raise FormationError(f"unknown formation shape {shape!r}: one of {', '.join(SHAPES)}")
+    return out
+
+
+def check_spacing(spacing: float, radii: np.ndarray) -> None:
+    """FormationError unless spacing lies in SPACING_RANGE and leaves 0.2 m between the
+    largest two discs of the team (radii (Na,))."""
+    lo, hi = SPACING_RANGE
+    lo = max(lo, 2.0 * float(np.max(radii)) + 0.2)
+    if not (isinstance(spacing, int | float) and np.isfinite(spacing) and lo <= spacing <= hi):
+        raise FormationError(
+            f"spacing must be a number of metres from {lo:g} (two radii and 0.2 m) to {hi:g}, got {spacing!r}"
+        )
+
+
+def reshaped(own: Formation, shape: str, spacing: float, radii: np.ndarray) -> Formation:
+    """The formation of `shape` on the same graph as `own` (the scenario's formation, which
+    "scenario" gives back unchanged; spacing then unused): d_ij = c_j - c_i along each edge,
+    so Q_i, the neighbours and every edge-based figure stay as they were."""
+    check_spacing(spacing, radii)
+    if shape == "scenario":
+        return own
+    places = shape_places(shape, own.n_robots, spacing)
+    offsets = np.array([places[j] - places[i] for i, j in own.edges]).reshape(-1, 2)
+    return Formation(own.n_robots, own.edges, offsets, own.rotate_with_heading)

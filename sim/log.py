@@ -11,6 +11,8 @@ Metrics, all over the whole run:
 - formation_error (m): at the end, max over edges (i, j) of
   |(p_i - p_j) - (place_i - place_j)|.
 - tracking_error (m): at the end, max over robots of |p_i - place_i|.
+- apart_interventions, giving_way: robot-steps where the team layer changed an input to
+  keep two robots apart, and where a robot steered round another (`sim.separation`).
 - sdp_fallbacks: robot-steps that used the fallback input instead of an SDP solution;
   sdp_fallback_reasons: how many for each reason (the constraint that failed).
 - replans: plans adopted; replan_failures: attempts that found none (see the events).
@@ -52,6 +54,10 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "state": np.stack([r.state for r in recs]),
         "input": np.stack([r.u for r in recs]),
         "safety_intervention": np.stack([r.safety_intervention for r in recs]),
+        "apart_intervention": np.stack([r.apart_intervention for r in recs]),
+        "apart_blocked_by": np.stack([r.apart_blocked_by for r in recs]),
+        "giving_way": np.stack([r.giving_way for r in recs]),
+        "rejoining": np.stack([r.rejoining for r in recs]),
         "reference": np.stack([r.place for r in recs]),
         "u_tilde": np.stack([r.decision.u_tilde for r in recs]),
         "dense_t": np.concatenate([[first.t], *[r.dense_t for r in recs]]),
@@ -68,6 +74,10 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "original_reference": np.stack([r.original for r in recs]),
         **replan_arrays(sim),
         **obstacle_arrays(sim),
+        # The formation's shape changes: when, to what, how far apart.
+        "formation_t": np.array([t for t, _, _ in sim.formation_history]),
+        "formation_shape": np.array([s for _, s, _ in sim.formation_history], dtype=str),
+        "formation_spacing": np.array([d for _, _, d in sim.formation_history]),
         # What a replay needs beside the states, so that a log.npz stands on its own.
         "scenario_name": np.array(sim.scenario.name),
         "robot_radius": np.asarray(sim.scenario.radii, dtype=float),
@@ -226,6 +236,10 @@ class Metrics:
     formation_error: float
     tracking_error: float
     safety_interventions: int
+    apart_interventions: int
+    """Robot-periods where the team layer changed the input to keep two robots apart."""
+    giving_way: int
+    """Robot-periods spent steering round another robot (the right-hand rule)."""
     sdp_fallbacks: int
     sdp_fallback_reasons: dict[str, int]
     sdp_not_optimal: int
@@ -268,6 +282,8 @@ def metrics(sim: Simulation, wall_time: float) -> Metrics:
         formation_error=formation_error(last_state[:, :2], last_place[:, :2], sim.scenario.formation.edges),
         tracking_error=float(np.max(np.linalg.norm(last_state[:, :2] - last_place[:, :2], axis=1))),
         safety_interventions=int(np.sum(log["safety_intervention"])),
+        apart_interventions=int(np.sum(log["apart_intervention"])),
+        giving_way=int(np.sum(log["giving_way"] >= 0)),
         sdp_fallbacks=int(np.sum(log["fallback"])),
         sdp_fallback_reasons=dict(Counter(str(x) for x in log["sdp_reason"].ravel() if x)),
         sdp_not_optimal=int(np.sum(log["sdp_status"] != "optimal")),

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +17,7 @@ import numpy as np
 
 from sim.avoidance import AvoidanceSettings, plan_request
 from sim.controller import ControllerSettings
-from sim.formation import Formation, FormationError
+from sim.formation import SHAPES, Formation, FormationChange, FormationError, check_spacing
 from sim.obstacles import Obstacle, ObstacleError
 from sim.planner import PlanRequest
 from sim.reference import Circle, Reference, StraightLine, WaypointPath
@@ -32,6 +32,7 @@ class ScenarioError(ValueError):
     """A scenario that cannot be run; the message names the field and the problem."""
 
 
+MAX_FORMATION_CHANGES = 100
 MAX_OBSTACLES = 50
 COORDINATE_LIMIT = 1e5
 """Largest |coordinate| (m) or speed (m/s) of an obstacle, wherever it comes from (a file, the API)."""
@@ -88,6 +89,8 @@ class Scenario:
     controller: ControllerSettings = ControllerSettings()
     planner: AvoidanceSettings = AvoidanceSettings()
     description: str = ""
+    formation_changes: tuple[FormationChange, ...] = ()
+    """Timed changes of the formation's shape (`[[formation_change]]`), in time order."""
     sweep: dict[str, Any] = field(default_factory=dict)
     """The raw `[sweep]` table; `sweep.parse_spec` checks it."""
 
@@ -258,6 +261,7 @@ class _Parser:
                 "robots",
                 "reference",
                 "formation",
+                "formation_change",
                 "obstacles",
                 "weights",
                 "controller",
@@ -311,6 +315,7 @@ class _Parser:
             reference=self.reference(self.table(data, "reference")),
             formation=self.formation(self.table(data, "formation"), len(robots)),
             obstacles=self.obstacles(data.get("obstacles", [])),
+            formation_changes=self.formation_changes(data.get("formation_change", []), np.asarray(radii)),
             weights=self.weights(self.table(data, "weights")),
             period=period,
             duration=duration,
@@ -394,6 +399,27 @@ class _Parser:
         except FormationError as exc:
             raise ScenarioError(f"formation: {exc}") from None
 
+    def formation_changes(self, items: Any, radii: np.ndarray) -> tuple[FormationChange, ...]:
+        if not isinstance(items, list) or not all(isinstance(c, dict) for c in items):
+            raise ScenarioError("formation_change: expected [[formation_change]] tables")
+        if len(items) > MAX_FORMATION_CHANGES:
+            raise ScenarioError(f"formation_change: at most {MAX_FORMATION_CHANGES}, got {len(items)}")
+        out = []
+        for n, tbl in enumerate(items):
+            path = f"formation_change[{n + 1}]"
+            self.keys(tbl, path, {"t", "shape", "spacing"})
+            t = self.number(tbl, "t", path, 0.0, lo=0.0, hi=1e5)
+            shape = tbl.get("shape")
+            if shape not in SHAPES:
+                raise ScenarioError(f"{path}.shape: one of {', '.join(map(repr, SHAPES))}, got {shape!r}")
+            spacing = self.number(tbl, "spacing", path, FormationChange.spacing, lo=0.0, hi=1e3)
+            try:
+                check_spacing(spacing, radii)
+            except FormationError as exc:
+                raise ScenarioError(f"{path}.spacing: {exc}") from None
+            out.append(FormationChange(t, shape, spacing))
+        return tuple(sorted(out, key=lambda c: c.t))
+
     def obstacles(self, items: Any) -> tuple[Obstacle, ...]:
         if not isinstance(items, list) or not all(isinstance(o, dict) for o in items):
             raise ScenarioError("obstacles: expected [[obstacles]] tables")
@@ -436,6 +462,7 @@ class _Parser:
             e3_margin=self.number(tbl, "e3_margin", "controller", d.e3_margin, lo=0.0, hi=1.0),
             workers=self.integer(tbl, "workers", "controller", d.workers, 1, 64),
             safety_filter=self.boolean(tbl, "safety_filter", "controller", d.safety_filter),
+            keep_apart=self.boolean(tbl, "keep_apart", "controller", d.keep_apart),
         )
 
     def planner(self, tbl: dict[str, Any]) -> AvoidanceSettings:
@@ -521,10 +548,13 @@ def scenario_toml(sc: Scenario) -> str:
             "e3_margin": sc.controller.e3_margin,
             "workers": sc.controller.workers,
             "safety_filter": sc.controller.safety_filter,
+            "keep_apart": sc.controller.keep_apart,
         },
         # Every planner setting a scenario file has (all but the internal min_steps).
         "planner": {f.name: getattr(sc.planner, f.name) for f in fields(sc.planner) if f.name != "min_steps"},
     }
+    if sc.formation_changes:
+        data["formation_change"] = [asdict(c) for c in sc.formation_changes]
     if f.edges:
         data["formation"] = {
             "edges": [[i + 1, j + 1] for i, j in f.edges],

@@ -13,12 +13,13 @@ from __future__ import annotations
 import copy
 import time
 from concurrent.futures import Executor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from sim.avoidance import Avoidance, Need, ReplanEvent
 from sim.controller import ControlDecision, TeamController, shifted_error
+from sim.formation import reshaped
 from sim.obstacles import Obstacle, point_segment_distance, swept_clearance
 from sim.planner import Plan
 from sim.reference import Reference, place_states
@@ -26,6 +27,10 @@ from sim.robot import Team, rk4_integrate
 from sim.safety import filter_inputs
 from sim.scenario import Scenario
 from sim.sdp import Weights
+from sim.separation import Steering, keep_apart, steer
+
+TRAIL = 120
+"""Samples of the places' recent path a robot rejoining its place may follow (`steer`)."""
 
 
 def sample_index(times: list[float] | np.ndarray, t: float) -> int:
@@ -47,9 +52,17 @@ class StepRecord:
     decision: ControlDecision
     u: np.ndarray
     """(Na, 2): the torques applied over the period (the controller's, or the safety
-    filter's where it intervened)."""
+    filter's or the team layer's where they intervened)."""
     safety_intervention: np.ndarray
     """(Na,): where the safety filter replaced the controller's input."""
+    giving_way: np.ndarray
+    """(Na,): the robot each robot steered round on its right (-1: none), `sim.separation`."""
+    apart_intervention: np.ndarray
+    """(Na,): where the team layer replaced the input to keep the robot apart from others."""
+    apart_blocked_by: np.ndarray
+    """(Na,): for those, the robot it kept apart from (-1 otherwise)."""
+    rejoining: np.ndarray
+    """(Na,): robots following their place's path back to it after the layer held them."""
     weights: Weights
     dense_t: np.ndarray
     """(S,) substep end times in (t, t + T]."""
@@ -110,6 +123,8 @@ class Simulation:
     records: list[StepRecord] = field(init=False, default_factory=list)
     obstacle_history: list[tuple[float, tuple[Obstacle, ...]]] = field(init=False, default_factory=list)
     """Every set of obstacles the run has had, with the time it began: what a replay draws."""
+    formation_history: list[tuple[float, str, float]] = field(init=False, default_factory=list)
+    """Every change of the formation's shape: (t, shape, spacing)."""
 
     def __post_init__(self) -> None:
         sc = self.scenario
@@ -119,9 +134,14 @@ class Simulation:
         else:
             self.team = Team(sc.params, sc.param_error * sc.params.dbeta_max[None, :])
         self.state = np.array(sc.initial_states, dtype=float)
+        self.own_formation = sc.formation
         self.weights = sc.weights
         self.obstacles = list(sc.obstacles)
         self.obstacle_history = [(0.0, tuple(self.obstacles))]
+        # The team layer's memory (`sim.separation`): who conflicted or was held at the last
+        # sample, whom the obstacle filter braked, and who was steering for a point.
+        self._engaged = self._braked = np.zeros(sc.n_robots, bool)
+        self._steering = Steering.start(sc.n_robots)
         self.controller = TeamController(sc.params, sc.formation, sc.period, sc.controller, self.executor)
         self.avoidance = Avoidance(
             sc.planner, sc.params, sc.formation, sc.radii, sc.period, sc.reference, live=self.live
@@ -155,18 +175,45 @@ class Simulation:
     def step(self, plan: bool = True) -> StepRecord:
         """One period. plan=False leaves Step 4 to the caller (a live loop that solves
         Problem 3 on a worker and adopts plans through `avoidance`)."""
-        sc = self.scenario
         start = time.perf_counter()
         t = self.t
+        for change in self.scenario.formation_changes:
+            if t - self.scenario.period < change.t <= t + 1e-9:  # at the first sample at or after it
+                self.set_formation(change.shape, change.spacing)
+        sc = self.scenario
         if plan:
             self.avoidance.update(t, self.obstacles)  # Step 4: regenerate if an obstacle is near
         places, u_place = self.places_ahead(t, sc.controller.lookahead)
         e_tilde = shifted_error(self.state, places[0])
         decision = self.controller.decide(e_tilde, places, u_place[0], self.weights)
-        u, intervened = decision.u, np.zeros(sc.n_robots, bool)
+        n = sc.n_robots
+        u, intervened, giving_way = decision.u, np.zeros(n, bool), np.full(n, -1)
+        held, blocked_by, rejoining = np.zeros(n, bool), np.full(n, -1), np.zeros(n, bool)
+        if sc.controller.keep_apart:
+            trail = np.stack([r.place[:, :2] for r in self.records[-TRAIL:]] + [places[0][:, :2]])
+            u, self._steering = steer(
+                self.state,
+                places[0],
+                trail,
+                u,
+                sc.radii,
+                sc.params,
+                sc.period,
+                self._steering,
+                self._engaged,
+                self._braked,
+                self.obstacles,
+                t,
+            )
+            giving_way, rejoining = self._steering.giving_way, self._steering.rejoining
         if sc.controller.safety_filter:
             checked = filter_inputs(self.state, u, self.obstacles, t, sc.params, sc.radii, sc.period)
             u, intervened = checked.u, checked.intervened
+        if sc.controller.keep_apart:
+            obstacles = self.obstacles if sc.controller.safety_filter else []
+            apart = keep_apart(self.state, u, sc.params, sc.radii, sc.period, obstacles, t)
+            u, held, blocked_by = apart.u, apart.held, apart.blocked_by
+            self._engaged, self._braked = apart.conflicted | apart.held, intervened
         dense = rk4_integrate(self.state, u, self.team.beta_true, sc.period, sc.substeps)
         dense_t = t + sc.period * np.arange(1, sc.substeps + 1) / sc.substeps
         positions = np.concatenate([self.state[None, :, :2], dense[:, :, :2]])
@@ -181,6 +228,10 @@ class Simulation:
             decision=decision,
             u=u,
             safety_intervention=intervened,
+            giving_way=giving_way,
+            apart_intervention=held,
+            apart_blocked_by=blocked_by,
+            rejoining=rejoining,
             weights=self.weights,
             dense_t=dense_t,
             dense_state=dense,
@@ -206,6 +257,7 @@ class Simulation:
         view = copy.copy(self)
         view.records, view.state, view.obstacles = list(self.records), self.state.copy(), list(self.obstacles)
         view.obstacle_history = list(self.obstacle_history)
+        view.formation_history = list(self.formation_history)
         view.avoidance = copy.copy(self.avoidance)
         view.avoidance.events, view.avoidance.plans = list(self.avoidance.events), list(self.avoidance.plans)
         return view
@@ -222,6 +274,16 @@ class Simulation:
     def set_reference(self, reference: Reference) -> None:
         """Replace the original reference (a regenerated one is dropped with it)."""
         self.avoidance.set_base(reference)
+
+    def set_formation(self, shape: str, spacing: float) -> None:
+        """Take one of `sim.formation.SHAPES` from now on (FormationError for a bad one): the
+        places move, the graph stays; the team reconfigures from where it is, the team layer
+        keeping the robots apart, and the planner looks at the new footprint."""
+        formation = reshaped(self.own_formation, shape, spacing, self.scenario.radii)
+        self.scenario = replace(self.scenario, formation=formation)
+        self.controller.formation = self.avoidance.formation = formation
+        self.avoidance.obstacles_changed()
+        self.formation_history.append((self.t, shape, float(spacing)))
 
     def set_obstacles(self, obstacles: list[Obstacle]) -> None:
         self.obstacles = list(obstacles)

@@ -1,0 +1,442 @@
+"""Keeping robots apart: the team safety layer on top of the paper's law, docs/method.md 6.
+
+**[gap]** The paper keeps the team off obstacles and each robot near its formation place,
+but says nothing of robots avoiding each other: a team that starts away from its places,
+catches up at speed, swaps sides or changes its formation drives one robot through another.
+Two parts close the gap; a robot whose future conflicts with no other's keeps the paper's
+input (after the obstacle filter), bit for bit.
+
+Safety, a backup-future filter (`keep_apart`). Each robot's future under a candidate torque
+is that torque held one period, then the braking law of `sim.safety` until rest. Its path
+is integrated at the centre of each of `PIECES` slices of the beta1 box; a bound covers
+every beta of the slice and of beta2's box (3): v and omega lie in intervals propagated
+period by period (the braking law is nondecreasing in v and affine in beta, so each end of
+an interval maps to an end), the heading in the integral of omega's interval, and
+
+    |p(t) - p^(t)| <= eps(t) = int_0^t (dv + |v^| dphi) ds + chord (+ the creep after the horizon),
+
+where dv, dphi are the intervals' widths about the path's and `chord` bounds the path's
+distance from the straight line between two samples (|p^''| <= beta1 u1,max + |v||w|). Two
+futures are apart when the exact least distance between the sampled paths, less
+eps_i + eps_j, stays above r_i + r_j + delta_ij for every pair of slices, delta_ij =
+min(`DELTA`, half the gap now) (robots that start nearly touching may still part). Every
+accepted future is checked against every other robot's, so at the next sample braking, the
+tail of the accepted future, is admissible whatever the true betas: the layer never runs out
+of an input. Where the futures of a pair conflict, the robots of the conflict choose in
+turn (robot order) the candidate nearest to their input, among the obstacle filter's
+candidates, that keeps apart from the futures already chosen and from the braking futures of
+those still to choose (so braking stays open to them) and is as clear of the obstacles as
+the obstacle filter's choice; a robot whose braking is blocked by a robot that kept its
+input pulls that robot into the turn.
+
+Liveness (`steer`), for the robots the filter held back or found in conflict. The
+right-hand rule (`give_way`): when such a robot's straight way to its place passes within
+r_i + r_j + `WAY_CLEARANCE` of another robot, it steers for a point beside that robot on its
+own right, `PASS_GAP` clear of it, while that robot is in its way. Every blocked pair turns
+the same way round, so head-on meetings, swaps and the four corners of a square (all
+crossing at the centre) unwind like a roundabout instead of locking. And a robot the layer
+left more than `REJOIN_FAR` behind its place follows its place's recent path until it is
+back within `REJOIN_NEAR`. Both steer with `pursuit_torques`; then the filter above checks
+what they ask like any other input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.obstacles import Obstacle, point_segment_distance, swept_clearance
+from sim.robot import RobotParams, rk4_integrate
+from sim.safety import CLEARANCE, GRID, SUBSTEPS, braking_torques, predicted_clearance
+from sim.tracking import GAIN
+
+DELTA = 0.05
+"""m kept between two robots' discs beyond their radii (less when they are nearer now)."""
+WAY_CLEARANCE = 0.1
+"""m: a robot whose straight way to its place passes nearer another robot gives way."""
+PASS_GAP = 0.4
+"""m between the discs when a robot passes another on its right."""
+CATCH_UP = 1.0
+"""m/s faster than its place that a robot steering for a point goes at most (half a m/s per
+m from its place below that)."""
+CARROT = 3.0
+"""m ahead on its place's path: where a robot rejoining its place aims."""
+TURN_GAIN = 0.8
+"""1/s: turn rate asked per radian of heading error when steering for a point."""
+WAY_CLEAR = 2.0
+"""m: a robot rejoining its place goes straight only while that way keeps this far from every
+obstacle (a turning robot sweeps wider than its straight way; at 0.5 m one turned into an
+obstacle's corner and the obstacle filter held it there, facing it)."""
+REJOIN_FAR, REJOIN_NEAR = 2.0, 1.0
+"""m from its place where a robot the layer held back starts and stops rejoining it with
+the tracking law."""
+INTEGRATION_SLACK = 1e-4
+"""m added to every bound for the integrators' own error."""
+
+
+PIECES = 4
+"""The box of beta1 is cut into this many pieces, each with a path and a bound of its own:
+the bound grows with the box's width, and a quarter of it keeps two robots abreast at 1 m
+(Example 2) apart, where one bound over the whole box made them look too near."""
+
+
+@dataclass(frozen=True)
+class Futures:
+    """B robots' futures on K sample times (SUBSTEPS a period), one per piece of the box.
+    points (K, B, PIECES, 2): the paths at the pieces' centres; eps (K, B, PIECES): the bound
+    on the distance of any true path of that piece from its path, nondecreasing in time, the
+    last one also bounding everything after the horizon."""
+
+    points: np.ndarray
+    eps: np.ndarray
+
+
+def horizon_steps(state: np.ndarray, params: RobotParams, period: float) -> int:
+    """Periods that bring every robot of `state` (B, 5) to the linear part of the braking law
+    at the slowest beta, after any first torque, and one more."""
+    slowest = params.beta_nominal - params.dbeta_max
+    fastest = params.beta_nominal + params.dbeta_max
+    u_max = params.u_max_array
+    speed = np.abs(state[:, 3:5]) + fastest * u_max * period
+    return 2 + int(np.ceil(np.max(speed / (slowest * u_max), initial=0.0) / period))
+
+
+def _braking_step(rate: np.ndarray, beta: np.ndarray, nominal: np.ndarray, period: float, u_max: np.ndarray):
+    """[v, omega] (..., 2) one period later under the braking law (made with the nominal
+    betas, as the robots make it), at true betas beta (..., 2)."""
+    return rate + period * beta * np.clip(-rate / (period * nominal), -u_max, u_max)
+
+
+def futures(state: np.ndarray, u_first: np.ndarray, params: RobotParams, period: float, steps: int) -> Futures:
+    """The futures of B robot states (B, 5) under u_first (B, 2) for one period, then braking,
+    over `steps` periods (see the module's docstring for the bound)."""
+    nominal, u_max, n = params.beta_nominal, params.u_max_array, len(state)
+    # Each robot once per piece (B PIECES rows): the pieces' centres and half widths.
+    edges = np.linspace(-1.0, 1.0, PIECES + 1)
+    centre = np.tile(np.stack([0.5 * (edges[1:] + edges[:-1]), np.zeros(PIECES)], axis=1), (n, 1))
+    half = np.tile([[1.0 / PIECES, 1.0]], (n * PIECES, 1))
+    centre, half = nominal + centre * params.dbeta_max, half * params.dbeta_max
+    betas = (centre - half, centre + half)
+    state, u_first = np.repeat(state, PIECES, axis=0), np.repeat(u_first, PIECES, axis=0)
+    frac = (np.arange(1, SUBSTEPS + 1) / SUBSTEPS)[:, None, None]
+    x, lo, hi = state, state[:, 3:5], state[:, 3:5]
+    states, lows, highs = [state[None]], [lo[None]], [hi[None]]
+    for k in range(steps):
+        if k == 0:
+            u = u_first
+            reach = [period * b * u_first for b in betas]
+            end_lo, end_hi = lo + np.minimum(*reach), hi + np.maximum(*reach)
+        else:
+            u = braking_torques(x, nominal, period, u_max)
+            end_lo = np.minimum(*(_braking_step(lo, b, nominal, period, u_max) for b in betas))
+            end_hi = np.maximum(*(_braking_step(hi, b, nominal, period, u_max) for b in betas))
+        dense = rk4_integrate(x, u, centre, period, SUBSTEPS)
+        # Within a period each true rate moves linearly from its start to its end, and both
+        # ends are nondecreasing in the start: the bounds interpolate linearly too.
+        states.append(dense)
+        lows.append((1 - frac) * lo + frac * end_lo)
+        highs.append((1 - frac) * hi + frac * end_hi)
+        x, lo, hi = dense[-1], end_lo, end_hi
+    xs, low, high = np.concatenate(states), np.concatenate(lows), np.concatenate(highs)
+    h = period / SUBSTEPS
+    v, phi = xs[..., 3], xs[..., 2]
+    dv = np.maximum(high[..., 0] - v, v - low[..., 0])
+    # The heading's bounds: omega's bounds integrated (exact: they are linear on each piece).
+    start = np.zeros((1, len(state)))
+    phi_lo = state[:, 2] + np.concatenate([start, np.cumsum(0.5 * h * (low[1:, :, 1] + low[:-1, :, 1]), axis=0)])
+    phi_hi = state[:, 2] + np.concatenate([start, np.cumsum(0.5 * h * (high[1:, :, 1] + high[:-1, :, 1]), axis=0)])
+    dphi = np.maximum(np.maximum(phi_hi - phi, phi - phi_lo), 0.0)
+    # dv is convex on each piece and dphi nondecreasing: the larger end bounds each piece.
+    speed = np.maximum(np.abs(v[1:]), np.abs(v[:-1]))
+    eps = np.concatenate([start, np.cumsum(h * (np.maximum(dv[1:], dv[:-1]) + speed * dphi[1:]), axis=0)])
+    chord = h * h / 8.0 * (centre[:, 0] * u_max[0] + np.abs(v).max(axis=0) * np.abs(xs[..., 4]).max(axis=0))
+    # After the horizon every true speed is in the braking law's linear part, where it shrinks
+    # by the factor |1 - beta / nominal| <= rho each period: what is left to travel.
+    rho = float(np.max(params.dbeta_max / nominal))
+    tail = period * np.maximum(np.abs(low[-1, :, 0]), np.abs(high[-1, :, 0])) / (1.0 - rho)
+    eps = eps + chord + INTEGRATION_SLACK
+    eps[-1] += tail
+    k = len(xs)
+    return Futures(xs[..., :2].reshape(k, n, PIECES, 2), eps.reshape(k, n, PIECES))
+
+
+def least_gaps(a: Futures, ia: np.ndarray, b: Futures, ib: np.ndarray) -> np.ndarray:
+    """For each pair (a's future ia[p], b's future ib[p]), the least distance between the two
+    true paths over the horizon that the bound guarantees (P,), over every pair of pieces.
+    Between two samples both paths move straight, so their offset does: the origin's
+    distance from a segment."""
+    d = a.points[:, ia, :, None] - b.points[:, ib, None, :]  # (K, P, PIECES, PIECES, 2)
+    centre = point_segment_distance(np.zeros(2), d[:-1], d[1:])
+    eps = a.eps[1:, ia, :, None] + b.eps[1:, ib, None, :]
+    return np.min(centre - eps, axis=(0, 2, 3))
+
+
+def give_way(positions: np.ndarray, places: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The right-hand rule: for each robot the robot in its way (-1: none) and the point to
+    steer for (its place when the way is clear). positions, places (Na, 2)."""
+    n = len(positions)
+    way = places - positions
+    length = np.linalg.norm(way, axis=1)
+    blocker = np.full(n, -1)
+    target = places.copy()
+    for i in np.flatnonzero(length > 1e-6):
+        others = np.delete(np.arange(n), i)
+        rel = positions[others] - positions[i]
+        along = rel @ way[i] / length[i]
+        near = point_segment_distance(positions[others], positions[i], places[i]) < (
+            radii[i] + radii[others] + WAY_CLEARANCE
+        )
+        if not near.any():
+            continue
+        j = int(others[near][np.argmin(along[near])])  # the first in the way
+        direction = way[i] / length[i]
+        right = np.array([direction[1], -direction[0]])
+        blocker[i] = j
+        target[i] = positions[j] + right * (radii[i] + radii[j] + PASS_GAP)
+    return blocker, target
+
+
+@dataclass(frozen=True)
+class Steering:
+    """What the liveness part remembers from one sample to the next. Shapes (Na,)."""
+
+    giving_way: np.ndarray
+    """The robot each robot is passing on its right (-1: none)."""
+    rejoining: np.ndarray
+    """Robots steering back to their places (see `steer`)."""
+    on_trail: np.ndarray
+    """Those of them following their place's path, not going straight."""
+
+    @staticmethod
+    def start(n: int) -> Steering:
+        return Steering(np.full(n, -1), np.zeros(n, bool), np.zeros(n, bool))
+
+
+def pursuit_points(positions: np.ndarray, trail: np.ndarray, places: np.ndarray) -> np.ndarray:
+    """For robots at positions (B, 2) following their places' recent paths trail (L, B, 2)
+    (the last row: the places now), the point of each path CARROT past the path's point
+    nearest to the robot; for a robot within CARROT of its place (places (B, 5)), the point
+    CARROT ahead of the place along its heading (aimed at the place itself, a robot a metre
+    behind it weaved about its path)."""
+    heading = np.stack([np.cos(places[:, 2]), np.sin(places[:, 2])], axis=1)
+    out = places[:, :2] + CARROT * heading
+    for b, path in enumerate(np.swapaxes(trail, 0, 1)):
+        gone = np.linalg.norm(path - positions[b], axis=1)
+        ahead = np.flatnonzero((np.arange(len(path)) > np.argmin(gone)) & (gone >= CARROT))
+        if len(ahead):
+            out[b] = path[ahead[0]]
+    return out
+
+
+def pursuit_torques(
+    state: np.ndarray, target: np.ndarray, speed: np.ndarray, params: RobotParams, period: float
+) -> np.ndarray:
+    """Torques (B, 2) within the limits that turn robots (B, 5) towards points (B, 2) and
+    drive them there at `speed` (B,), slower the farther they face away (turning on the spot
+    beyond a quarter turn): omega_c = TURN_GAIN * heading error, v_c = speed max(cos, 0), each
+    reached by the velocity loop of `sim.tracking` (the turn then critically damped or
+    nearly: phi'' = (TURN_GAIN e - omega) GAIN / T). Kanayama's law aimed at such a point
+    snaked at +-1 rad and 1.2 m/s behind a place at 0.8 m/s."""
+    rel = target - state[:, :2]
+    error = (np.arctan2(rel[:, 1], rel[:, 0]) - state[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    command = np.stack([speed * np.maximum(np.cos(error), 0.0) ** 2, TURN_GAIN * error], axis=1)
+    u = GAIN * (command - state[:, 3:5]) / (period * params.beta_nominal)
+    return np.clip(u, -params.u_max_array, params.u_max_array)
+
+
+def steer(
+    state: np.ndarray,
+    places: np.ndarray,
+    trail: np.ndarray,
+    u: np.ndarray,
+    radii: np.ndarray,
+    params: RobotParams,
+    period: float,
+    last: Steering,
+    engaged: np.ndarray,
+    braked: np.ndarray,
+    obstacles: list[Obstacle],
+    t: float,
+) -> tuple[np.ndarray, Steering]:
+    """The liveness part: u (Na, 2) with some robots steering for a point instead
+    (`pursuit_torques`, at the place's speed plus CATCH_UP), and what to remember. state, places
+    (Na, 5); trail (L, Na, 2), the places' recent path ending at the places now; braked
+    (Na,): where the obstacle filter intervened at the last sample; the obstacles at time t.
+
+    Only robots `engaged` (Na,), those the layer held back or found in conflict at the last
+    sample, start to: a robot that merely has another along its way, which the paper's law
+    passes clear of (Example 1's robot 2 behind the leader at the start), keeps the paper's
+    input. An engaged robot with another in its way (`give_way`) passes it on its right,
+    while it is in the way. An engaged robot more than REJOIN_FAR from its place rejoins it
+    with the tracking law until it is within REJOIN_NEAR: far behind its place and turned
+    round by the layer, the paper's SDP and its fallback took turns with saturated torques
+    and the robot circled for good (random set-up 2: 44 m behind after 56 s)."""
+    blocker, target = give_way(state[:, :2], places[:, :2], radii)
+    blocker = np.where(engaged | (last.giving_way >= 0), blocker, -1)
+    error = np.linalg.norm(places[:, :2] - state[:, :2], axis=1)
+    rejoining = np.where(last.rejoining, error > REJOIN_NEAR, engaged & (error > REJOIN_FAR))
+    on_trail = rejoining & (last.on_trail | braked)
+    if obstacles and rejoining.any():
+        way = np.stack([state[rejoining, :2], places[rejoining, :2]])  # (2, B, 2): a segment each
+        on_trail[rejoining] |= swept_clearance(obstacles, way, np.array([t, t]), radii[rejoining]) < WAY_CLEAR
+    steering = (blocker >= 0) | rejoining
+    memory = Steering(blocker, rejoining, on_trail)
+    if not steering.any():
+        return u, memory
+    follow = on_trail & (blocker < 0)
+    target[follow] = pursuit_points(state[follow, :2], trail[:, follow], places[follow])
+    out = u.copy()
+    speed = np.abs(places[steering, 3]) + np.minimum(CATCH_UP, 0.5 * error[steering])
+    out[steering] = pursuit_torques(state[steering], target[steering], speed, params, period)
+    return out, memory
+
+
+@dataclass(frozen=True)
+class ApartResult:
+    """Shapes: u (Na, 2), held (Na,), least_gap (Na,), blocked_by (Na,), conflicted (Na,)."""
+
+    u: np.ndarray
+    held: np.ndarray
+    """Where the layer replaced the input it was given."""
+    least_gap: np.ndarray
+    """Guaranteed least distance of what is applied (then braking) to any other robot's
+    accepted future, beyond r_i + r_j (inf for a robot near no other)."""
+    blocked_by: np.ndarray
+    """For a held robot, the robot whose future it kept apart from (-1 otherwise)."""
+    conflicted: np.ndarray
+    """Robots whose futures under the inputs given conflicted with another's."""
+
+
+def _required(positions: np.ndarray, radii: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """r_i + r_j + delta_ij for pairs (i[p], j[p])."""
+    gap_now = np.linalg.norm(positions[i] - positions[j], axis=1) - radii[i] - radii[j]
+    return radii[i] + radii[j] + np.minimum(DELTA, np.maximum(gap_now, 0.0) / 2)
+
+
+def _options(state: np.ndarray, u: np.ndarray, params: RobotParams, period: float) -> np.ndarray:
+    """A robot's candidate torques (C, 2): u, braking, braking with u's turn, then the
+    obstacle filter's grid."""
+    u_max = params.u_max_array
+    brake = braking_torques(state, params.beta_nominal, period, u_max)
+    return np.vstack([u, brake, [brake[0], u[1]], GRID * u_max])
+
+
+def _broadcast(future: tuple[Futures, int], count: int) -> tuple[Futures, np.ndarray]:
+    return future[0], np.full(count, future[1])
+
+
+def keep_apart(
+    state: np.ndarray,
+    u: np.ndarray,
+    params: RobotParams,
+    radii: np.ndarray,
+    period: float,
+    obstacles: list[Obstacle],
+    t: float,
+) -> ApartResult:
+    """The inputs to apply (Na, 2): u where every pair of futures keeps apart, else the
+    nearest that do for the robots in conflict (see the module's docstring). state (Na, 5)
+    at time t; u within the limits, already checked against the obstacles."""
+    n = len(state)
+    u_max = params.u_max_array
+    out, held = u.copy(), np.zeros(n, bool)
+    least, blocked_by = np.full(n, np.inf), np.full(n, -1)
+    if n < 2:
+        return ApartResult(out, held, least, blocked_by, np.zeros(n, bool))
+    steps = horizon_steps(state, params, period)
+    # Pairs that no motion can bring together over the horizon are left out: the farthest a
+    # robot travels is at its largest speed after the first period, for the whole horizon.
+    fastest = params.beta_nominal[0] + params.dbeta_max[0]
+    reach = (np.abs(state[:, 3]) + fastest * u_max[0] * period) * steps * period / (1.0 - 0.1) + 1e-3
+    pi, pj = np.triu_indices(n, 1)
+    apart_now = np.linalg.norm(state[pi, :2] - state[pj, :2], axis=1)
+    close = apart_now - reach[pi] - reach[pj] <= radii[pi] + radii[pj] + DELTA
+    pi, pj = pi[close], pj[close]
+    if len(pi) == 0:
+        return ApartResult(out, held, least, blocked_by, np.zeros(n, bool))
+    involved = np.unique(np.concatenate([pi, pj]))
+    nominal = futures(state[involved], u[involved], params, period, steps)
+    braking = futures(
+        state[involved], braking_torques(state[involved], params.beta_nominal, period, u_max), params, period, steps
+    )
+    slot = np.full(n, -1)
+    slot[involved] = np.arange(len(involved))
+    need = _required(state[:, :2], radii, pi, pj)
+    gaps = least_gaps(nominal, slot[pi], nominal, slot[pj]) - need
+    for a, b, g in zip(pi, pj, gaps, strict=True):
+        least[a], least[b] = min(least[a], g), min(least[b], g)
+    conflicted = set(np.concatenate([pi[gaps < 0], pj[gaps < 0]]).tolist())
+    first_conflicts = set(conflicted)
+    if not conflicted:
+        return ApartResult(out, held, least, blocked_by, np.zeros(n, bool))
+    neighbours: dict[int, list[int]] = {int(k): [] for k in involved}
+    for a, b in zip(pi, pj, strict=True):
+        neighbours[int(a)].append(int(b))
+        neighbours[int(b)].append(int(a))
+    while True:
+        chosen: dict[int, tuple[Futures, int]] = {k: (nominal, slot[k]) for k in neighbours if k not in conflicted}
+        choice: dict[int, tuple[np.ndarray, float, int]] = {}
+        promote: set[int] = set()
+        for i in sorted(conflicted):
+            options = _options(state[i], u[i], params, period)
+            mine = futures(np.repeat(state[i : i + 1], len(options), 0), options, params, period, steps)
+            # Against the futures chosen so far, and the braking futures of those still to choose.
+            others = neighbours[i]
+            gaps = np.stack(
+                [
+                    least_gaps(
+                        mine, np.arange(len(options)), *_broadcast(chosen.get(j, (braking, slot[j])), len(options))
+                    )
+                    - _required(state[:, :2], radii, np.array([i]), np.array([j]))[0]
+                    for j in others
+                ]
+            )  # (neighbours, options)
+            worst = gaps.min(axis=0)
+            ok = worst >= 0.0
+            if obstacles and not ok[0] and ok.any():
+                clear = predicted_clearance(
+                    np.repeat(state[i : i + 1], len(options), 0),
+                    options,
+                    obstacles,
+                    t,
+                    params,
+                    np.full(len(options), radii[i]),
+                    period,
+                )
+                # As clear of the obstacles as the obstacle filter's own choice (the first) is.
+                ok &= clear >= min(CLEARANCE, clear[0])
+            if ok.any():
+                nearest = np.argsort(np.linalg.norm((options - u[i]) / params.u_max_array, axis=1), kind="stable")
+                best = int(nearest[np.argmax(ok[nearest])])
+            else:
+                # Braking (the second option) blocked by a robot that kept its nominal input:
+                # that robot joins the turn. Otherwise (robots that start too near each other)
+                # the option that keeps farthest apart.
+                promote |= {j for j, g in zip(others, gaps[:, 1], strict=True) if g < 0.0 and j not in conflicted}
+                best = int(np.argmax(worst))
+            choice[i] = (options[best], float(worst[best]), int(others[int(np.argmin(gaps[:, best]))]))
+            chosen[i] = (mine, best)
+        if not promote:
+            break
+        conflicted |= promote
+    for i, (ui, gap, j) in choice.items():
+        if np.any(ui != u[i]):
+            out[i], held[i], blocked_by[i] = ui, True, j
+        least[i] = gap
+    in_conflict = np.zeros(n, bool)
+    in_conflict[list(first_conflicts)] = True
+    return ApartResult(out, held, least, blocked_by, in_conflict)
+
+
+def team_note(held: bool, blocked_by: int, giving_way: int, rejoining: bool) -> str:
+    """What the layer did with one robot over a period, in words ('' for nothing); robots
+    numbered from 1 as everywhere the user reads them."""
+    notes = []
+    if held:
+        notes.append(f"held back to keep apart from robot {blocked_by + 1}")
+    if giving_way >= 0:
+        notes.append(f"passing robot {giving_way + 1} on its right")
+    elif rejoining:
+        notes.append("rejoining its place along the place's path")
+    return "; ".join(notes)
