@@ -76,6 +76,7 @@ def _loop(scenario: Scenario, duration: float) -> tuple[float, Simulation]:
 def run_bench(quick: bool = False) -> Iterator[str]:
     yield from run_sdp_bench(quick)
     yield from run_team_bench(quick)
+    yield from run_layer_bench(quick)
     yield from run_shell_bench(quick)
     yield from run_cluster_bench(quick)
     yield from run_replan_bench(quick)
@@ -134,6 +135,22 @@ def run_team_bench(quick: bool = False) -> Iterator[str]:
         yield (
             f"  {n:2d} robots: 1 worker {ones:5.1f}x, 2 workers {twos:5.1f}x real time: speed-up {ratio:.2f} "
             f"(target >= 1.8 for 6+; median of {REPEATS} pairs), inputs identical: {same}; SDP median {per:.1f} ms"
+        )
+
+
+def run_layer_bench(quick: bool = False) -> Iterator[str]:
+    """What the team layer (`sim.separation`) costs a step, by team size: teams that start
+    off formation, in rows 1.5 m apart, and close up (their robots near each other)."""
+    duration = 10.0 if quick else 20.0
+    yield f"Team layer (robots kept apart) by team size, {duration:.0f} s from off formation (target: <= 10% of a step)"
+    for n in (3, 12, 50):
+        _, sim = _loop(team_scenario(n), duration)
+        layer = np.array([r.layer_time for r in sim.records]) * 1e3
+        step = np.array([r.wall_time for r in sim.records]) * 1e3
+        acted = sum(int(r.apart_intervention.sum() + (r.giving_way >= 0).sum()) for r in sim.records)
+        yield (
+            f"  {n:2d} robots: layer median {np.median(layer):.2f} ms (p95 {np.percentile(layer, 95):.2f}) of a "
+            f"{np.median(step):.0f} ms step: {np.median(layer / step):.1%}; it acted in {acted} robot-periods"
         )
 
 
@@ -212,7 +229,7 @@ def run_cluster_bench(quick: bool = False) -> Iterator[str]:
 
 def run_property_bench(quick: bool = False) -> Iterator[str]:
     """The closed loop's safety and liveness over random set-ups (not timed)."""
-    from formation_sim.random_setups import check_setup
+    from formation_sim.random_setups import ARRIVAL, check_setup
 
     seeds = range(8 if quick else 50)
     yield f"Safety property over {len(seeds)} random set-ups (3-8 robots, any heading, 1-3 obstacles)"
@@ -224,10 +241,12 @@ def run_property_bench(quick: bool = False) -> Iterator[str]:
         f"not at their places with room {sum(not o.arrived for o in outcomes)}; "
         f"worst clearance {min(o.min_clearance for o in outcomes):.3f} m"
     )
-    overlapping = [o for o in outcomes if o.min_separation < 0.0]
+    overlapping = [o for o in outcomes if o.min_separation <= 0.0]
+    with_room = [o for o in outcomes if o.room]
     yield (
-        f"  robots overlapping each other (not kept apart by the paper's method; reported as collisions): "
-        f"{len(overlapping)}/{len(outcomes)} set-ups, worst {min(o.min_separation for o in outcomes):.3f} m"
+        f"  robots overlapping each other: {len(overlapping)}/{len(outcomes)} set-ups (least distance between "
+        f"two discs {min(o.min_separation for o in outcomes):.3f} m); robots off their places at the end "
+        f"(> {ARRIVAL:g} m, with room): {sum(o.missed for o in with_room)} of {sum(o.n_robots for o in with_room)}"
     )
     yield (
         f"  fallback robot-steps {sum(o.fallbacks for o in outcomes)}, safety interventions "

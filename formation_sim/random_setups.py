@@ -1,9 +1,9 @@
 """Random set-ups for the closed loop's safety and liveness property: random teams,
 formations, headings and obstacles, each a `Scenario` drawn from one seed.
 
-The property (`check_setup`): no robot's disc ever overlaps an obstacle (densely), no
-torque beyond its limit, and every robot within `ARRIVAL` of its place at the end whenever
-the obstacles leave room there. The benchmark runs it over many seeds, the tests over a few.
+The property (`check_setup`): no robot's disc ever overlaps an obstacle or another robot's
+(in continuous time), no torque beyond its limit, and every robot within `ARRIVAL` of its
+place at the end whenever the obstacles leave room there. The benchmark runs it over many seeds, the tests over a few.
 """
 
 from __future__ import annotations
@@ -102,11 +102,12 @@ class SetupOutcome:
     n_obstacles: int
     min_clearance: float
     min_separation: float
-    """Least distance between two robots' discs (m): the paper's method does not keep robots
-    apart beyond their offsets, so it is reported, not part of `safe`."""
+    """Least distance between two robots' discs (m), kept positive by the team layer."""
     max_input_ratio: float
     end_error: float
     """max over robots of |p_i - place_i| at the end (m)."""
+    missed: int
+    """Robots farther than ARRIVAL from their places at the end."""
     room: bool
     """Whether the end places were clear of every obstacle by ROOM."""
     fallbacks: int
@@ -116,7 +117,7 @@ class SetupOutcome:
 
     @property
     def safe(self) -> bool:
-        return self.min_clearance > 0.0 and self.max_input_ratio <= 1.0 + 1e-9
+        return self.min_clearance > 0.0 and self.min_separation > 0.0 and self.max_input_ratio <= 1.0 + 1e-9
 
     @property
     def arrived(self) -> bool:
@@ -135,7 +136,7 @@ def check_setup(seed: int, max_robots: int = 8, max_obstacles: int = 3) -> Setup
         sim.run()
         m = metrics(sim, 1.0)
         places = sim.places_ahead(sim.t, 0)[0][0]
-        end = float(np.max(np.linalg.norm(sim.state[:, :2] - places[:, :2], axis=1)))
+        off = np.linalg.norm(sim.state[:, :2] - places[:, :2], axis=1)
         room = bool(np.all([o.signed_distance(places[:, :2], sim.t) > ROOM + sc.radii for o in sim.obstacles]))
     clear = m.min_clearance
     return SetupOutcome(
@@ -146,7 +147,8 @@ def check_setup(seed: int, max_robots: int = 8, max_obstacles: int = 3) -> Setup
         min_clearance=np.inf if clear is None else clear,
         min_separation=np.inf if m.min_separation is None else m.min_separation,
         max_input_ratio=m.max_input_ratio,
-        end_error=end,
+        end_error=float(np.max(off)),
+        missed=int(np.sum(off >= ARRIVAL)),
         room=room,
         fallbacks=m.sdp_fallbacks,
         interventions=m.safety_interventions,

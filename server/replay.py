@@ -70,7 +70,8 @@ def _rounded(values: Any) -> list:
 
 def _events(log: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
     """The timeline's markers: replans and failed attempts, the first sample of each run of
-    fallbacks and of safety interventions, weight changes and obstacle moves."""
+    fallbacks, of safety interventions and of the team layer's, weight changes, obstacle moves
+    and formation changes."""
     events = []
     for t, status, action, reason in zip(
         log.get("replan_t", []),
@@ -85,6 +86,7 @@ def _events(log: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
     for key, kind, what in (
         ("fallback", "fallback", "fallback law"),
         ("safety_intervention", "safety", "safety brake"),
+        ("apart_intervention", "safety", "held back from another robot"),
     ):
         if key not in log:
             continue
@@ -102,6 +104,10 @@ def _events(log: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
             events.append({"t": float(t[k]), "kind": "weights", "label": ", ".join(changed)})
     for ts in log.get("obstacle_t", [])[1:]:
         events.append({"t": float(ts), "kind": "obstacles", "label": "obstacles changed"})
+    for ts, shape, spacing in zip(
+        log.get("formation_t", []), log.get("formation_shape", []), log.get("formation_spacing", []), strict=True
+    ):
+        events.append({"t": float(ts), "kind": "weights", "label": f"formation: {shape}, {spacing:g} m"})
     return sorted(events, key=lambda e: e["t"])[:MAX_EVENTS]
 
 

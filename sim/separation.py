@@ -307,6 +307,12 @@ class ApartResult:
     conflicted: np.ndarray
     """Robots whose futures under the inputs given conflicted with another's."""
 
+    @staticmethod
+    def untouched(u: np.ndarray) -> ApartResult:
+        """u as it was given: no robot near another (or the layer off)."""
+        n = len(u)
+        return ApartResult(u, np.zeros(n, bool), np.full(n, np.inf), np.full(n, -1), np.zeros(n, bool))
+
 
 def _required(positions: np.ndarray, radii: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """r_i + r_j + delta_ij for pairs (i[p], j[p])."""
@@ -343,7 +349,7 @@ def keep_apart(
     out, held = u.copy(), np.zeros(n, bool)
     least, blocked_by = np.full(n, np.inf), np.full(n, -1)
     if n < 2:
-        return ApartResult(out, held, least, blocked_by, np.zeros(n, bool))
+        return ApartResult.untouched(u)
     steps = horizon_steps(state, params, period)
     # Pairs that no motion can bring together over the horizon are left out: the farthest a
     # robot travels is at its largest speed after the first period, for the whole horizon.
@@ -354,7 +360,7 @@ def keep_apart(
     close = apart_now - reach[pi] - reach[pj] <= radii[pi] + radii[pj] + DELTA
     pi, pj = pi[close], pj[close]
     if len(pi) == 0:
-        return ApartResult(out, held, least, blocked_by, np.zeros(n, bool))
+        return ApartResult.untouched(u)
     involved = np.unique(np.concatenate([pi, pj]))
     nominal = futures(state[involved], u[involved], params, period, steps)
     braking = futures(

@@ -27,7 +27,7 @@ from sim.robot import Team, rk4_integrate
 from sim.safety import filter_inputs
 from sim.scenario import Scenario
 from sim.sdp import Weights
-from sim.separation import Steering, keep_apart, steer
+from sim.separation import ApartResult, Steering, keep_apart, steer
 
 TRAIL = 120
 """Samples of the places' recent path a robot rejoining its place may follow (`steer`)."""
@@ -76,6 +76,8 @@ class StepRecord:
     robot_overlaps: tuple[tuple[int, int, float], ...]
     """(i, j, depth) for every pair of robots i < j whose discs overlapped over [t, t + T]."""
     wall_time: float
+    layer_time: float = 0.0
+    """s of wall_time spent in the team layer (`sim.separation`): the bench's figure."""
 
 
 def robot_separation(positions: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, tuple[tuple[int, int, float], ...]]:
@@ -187,33 +189,26 @@ class Simulation:
         e_tilde = shifted_error(self.state, places[0])
         decision = self.controller.decide(e_tilde, places, u_place[0], self.weights)
         n = sc.n_robots
-        u, intervened, giving_way = decision.u, np.zeros(n, bool), np.full(n, -1)
-        held, blocked_by, rejoining = np.zeros(n, bool), np.full(n, -1), np.zeros(n, bool)
+        u, intervened = decision.u, np.zeros(n, bool)
+        steering, apart = Steering.start(n), ApartResult.untouched(u)
+        tick = time.perf_counter()
         if sc.controller.keep_apart:
             trail = np.stack([r.place[:, :2] for r in self.records[-TRAIL:]] + [places[0][:, :2]])
-            u, self._steering = steer(
-                self.state,
-                places[0],
-                trail,
-                u,
-                sc.radii,
-                sc.params,
-                sc.period,
-                self._steering,
-                self._engaged,
-                self._braked,
-                self.obstacles,
-                t,
+            last = (self._steering, self._engaged, self._braked)
+            u, steering = steer(
+                self.state, places[0], trail, u, sc.radii, sc.params, sc.period, *last, self.obstacles, t
             )
-            giving_way, rejoining = self._steering.giving_way, self._steering.rejoining
+        layer = time.perf_counter() - tick
         if sc.controller.safety_filter:
             checked = filter_inputs(self.state, u, self.obstacles, t, sc.params, sc.radii, sc.period)
             u, intervened = checked.u, checked.intervened
+        tick = time.perf_counter()
         if sc.controller.keep_apart:
             obstacles = self.obstacles if sc.controller.safety_filter else []
             apart = keep_apart(self.state, u, sc.params, sc.radii, sc.period, obstacles, t)
-            u, held, blocked_by = apart.u, apart.held, apart.blocked_by
-            self._engaged, self._braked = apart.conflicted | apart.held, intervened
+            u = apart.u
+            self._steering, self._engaged, self._braked = steering, apart.conflicted | apart.held, intervened
+        layer += time.perf_counter() - tick
         dense = rk4_integrate(self.state, u, self.team.beta_true, sc.period, sc.substeps)
         dense_t = t + sc.period * np.arange(1, sc.substeps + 1) / sc.substeps
         positions = np.concatenate([self.state[None, :, :2], dense[:, :, :2]])
@@ -228,10 +223,10 @@ class Simulation:
             decision=decision,
             u=u,
             safety_intervention=intervened,
-            giving_way=giving_way,
-            apart_intervention=held,
-            apart_blocked_by=blocked_by,
-            rejoining=rejoining,
+            giving_way=steering.giving_way,
+            apart_intervention=apart.held,
+            apart_blocked_by=apart.blocked_by,
+            rejoining=steering.rejoining,
             weights=self.weights,
             dense_t=dense_t,
             dense_state=dense,
@@ -239,6 +234,7 @@ class Simulation:
             separation=separation,
             robot_overlaps=overlaps,
             wall_time=time.perf_counter() - start,
+            layer_time=layer,
         )
         self.records.append(record)
         if self.max_records is not None and len(self.records) > self.max_records:

@@ -443,3 +443,46 @@ def test_copy_link_and_open_it(live, browser):
     assert "damaged" in home.locator("#link-status").inner_text()
     assert loop.snapshot.scenario_version == loaded
     context.close()
+
+
+def test_formation_changed_from_the_page_keeps_robots_apart(browser):
+    """Issue 22: the Formation folder's shape and spacing, applied with the mouse and keys as
+    a person would; the team reconfigures from where it is (robots crossing each other's
+    paths: from Example 1's wedge to a column behind the leader, then line abreast) and the
+    log the server hands out says no two discs ever touched, every robot at its place."""
+    import io
+
+    http_port, viser_port = free_port(), free_port()
+    app = create_app(Settings(port=http_port, viser_port=viser_port, autoplay=False))
+    with serving(app, http_port):
+        loop, scene = app.state.loop, app.state.scene
+        page = browser.new_page(viewport={"width": 1440, "height": 900})
+        known = set(scene.server.get_clients())
+        page.goto(f"http://127.0.0.1:{viser_port}/")
+        page.wait_for_selector("canvas", timeout=30000)
+        newest_client(scene, known)
+        for _ in range(20):
+            loop.call(loop.step_once)
+        for shape, spacing in (("column", "2"), ("line abreast", "1.8")):
+            shape_box = page.locator("xpath=//*[normalize-space(text())='Shape']/following::input[1]")
+            shape_box.scroll_into_view_if_needed()
+            shape_box.click()
+            page.get_by_role("option", name=shape, exact=True).click()
+            spacing_box = page.locator("xpath=//*[normalize-space(text())='Spacing (m)']/following::input[1]")
+            spacing_box.fill(spacing)
+            spacing_box.press("Enter")
+            page.get_by_role("button", name="Apply formation").click()
+            wanted = (shape, float(spacing))
+            wait_for(lambda w=wanted: loop.snapshot.formation == w, 20, f"the {shape} to be applied")
+            page.wait_for_function(f"document.body.innerText.includes('formation: {shape}')", timeout=10000)
+            for _ in range(60):  # 30 s to reconfigure
+                loop.call(loop.step_once)
+        time.sleep(1.0)
+        page.screenshot(path=str(ARTIFACTS / "browser-formation.png"))
+        with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/api/log.npz", timeout=60) as response:
+            log = np.load(io.BytesIO(response.read()))
+        assert list(log["formation_shape"]) == ["column", "line abreast"]
+        assert np.min(log["separation"]) > 0.0, "two robots touched"
+        off = np.linalg.norm(log["state"][-1, :, :2] - log["reference"][-1, :, :2], axis=1)
+        assert off.max() < 0.1, off
+        page.close()

@@ -305,12 +305,14 @@ def test_robots_driving_through_each_other_is_a_collision(example1):
     """Robots 2 and 3 start on each other's side of Example 1's team and cross to their
     places: they drove through each other (centres 7 cm apart, radii 0.3 m) and the run
     said nothing. It is now a collision of the two, as deep as the dense states say
-    (checked here on the states cut into 100 pieces a substep)."""
+    (checked here on the states cut into 100 pieces a substep). With the team layer off:
+    on, it keeps them apart (tests/test_separation.py)."""
     from sim.log import describe_collision
 
     start = example1.initial_states.copy()
     start[[1, 2]] = start[[2, 1]]
     sc = replace(example1, initial_states=start, obstacles=())
+    sc = replace(sc, controller=replace(sc.controller, keep_apart=False))
     _, m, log = run(sc, 10.0)
     p = log["dense_state"][:, 1, :2] - log["dense_state"][:, 2, :2]
     s = np.linspace(0.0, 1.0, 100, endpoint=False)[:, None, None]
