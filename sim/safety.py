@@ -89,6 +89,27 @@ def predicted_clearance(
     return least.reshape(3, len(state)).min(axis=0)
 
 
+def fallback_options(state: np.ndarray, u: np.ndarray, params: RobotParams, period: float) -> np.ndarray:
+    """One robot's torques (C, 2) to try when u (2,) fails at state (5,): braking, braking
+    with u's turn, and GRID."""
+    brake = braking_torques(state, params.beta_nominal, period, params.u_max_array)
+    return np.vstack([brake, [brake[0], u[1]], GRID * params.u_max_array])
+
+
+def options_clearance(
+    state: np.ndarray,
+    options: np.ndarray,
+    obstacles: list[Obstacle],
+    t: float,
+    params: RobotParams,
+    radius: float,
+    period: float,
+) -> np.ndarray:
+    """`predicted_clearance` (C,) of one robot at state (5,) under each of options (C, 2)."""
+    n = len(options)
+    return predicted_clearance(np.repeat(state[None], n, 0), options, obstacles, t, params, np.full(n, radius), period)
+
+
 def filter_inputs(
     state: np.ndarray,
     u: np.ndarray,
@@ -120,17 +141,8 @@ def filter_inputs(
     out, clear = u.copy(), candidate.copy()
     u_max = params.u_max_array
     for i in np.flatnonzero(unsafe):
-        brake = braking_torques(state[i], params.beta_nominal, period, u_max)
-        options = np.vstack([brake, [brake[0], u[i, 1]], GRID * u_max])  # (C, 2)
-        c = predicted_clearance(
-            np.repeat(state[i : i + 1], len(options), 0),
-            options,
-            obstacles,
-            t,
-            params,
-            np.full(len(options), radii[i]),
-            period,
-        )
+        options = fallback_options(state[i], u[i], params, period)
+        c = options_clearance(state[i], options, obstacles, t, params, radii[i], period)
         distance = np.linalg.norm((options - u[i]) / u_max, axis=1)
         ok = c >= CLEARANCE
         best = int(np.argmin(np.where(ok, distance, np.inf))) if ok.any() else int(np.argmax(c))

@@ -399,13 +399,17 @@ class _Parser:
         except FormationError as exc:
             raise ScenarioError(f"formation: {exc}") from None
 
-    def formation_changes(self, items: Any, radii: np.ndarray) -> tuple[FormationChange, ...]:
+    def tables(self, items: Any, key: str, limit: int) -> list[dict[str, Any]]:
+        """A [[key]] array of tables, at most `limit` of them."""
         if not isinstance(items, list) or not all(isinstance(c, dict) for c in items):
-            raise ScenarioError("formation_change: expected [[formation_change]] tables")
-        if len(items) > MAX_FORMATION_CHANGES:
-            raise ScenarioError(f"formation_change: at most {MAX_FORMATION_CHANGES}, got {len(items)}")
+            raise ScenarioError(f"{key}: expected [[{key}]] tables")
+        if len(items) > limit:
+            raise ScenarioError(f"{key}: at most {limit}, got {len(items)}")
+        return items
+
+    def formation_changes(self, items: Any, radii: np.ndarray) -> tuple[FormationChange, ...]:
         out = []
-        for n, tbl in enumerate(items):
+        for n, tbl in enumerate(self.tables(items, "formation_change", MAX_FORMATION_CHANGES)):
             path = f"formation_change[{n + 1}]"
             self.keys(tbl, path, {"t", "shape", "spacing"})
             t = self.number(tbl, "t", path, 0.0, lo=0.0, hi=1e5)
@@ -421,12 +425,8 @@ class _Parser:
         return tuple(sorted(out, key=lambda c: c.t))
 
     def obstacles(self, items: Any) -> tuple[Obstacle, ...]:
-        if not isinstance(items, list) or not all(isinstance(o, dict) for o in items):
-            raise ScenarioError("obstacles: expected [[obstacles]] tables")
-        if len(items) > MAX_OBSTACLES:
-            raise ScenarioError(f"obstacles: at most {MAX_OBSTACLES}, got {len(items)}")
         out = []
-        for n, tbl in enumerate(items):
+        for n, tbl in enumerate(self.tables(items, "obstacles", MAX_OBSTACLES)):
             path = f"obstacles[{n + 1}]"
             self.keys(tbl, path, {"normals", "offsets", "vertices", "velocity", "at_time"})
             velocity = self.within(self.vector(tbl, "velocity", path, 2, [0.0, 0.0]), f"{path}.velocity", "m/s")

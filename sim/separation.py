@@ -48,7 +48,7 @@ import numpy as np
 
 from sim.obstacles import Obstacle, point_segment_distance, swept_clearance
 from sim.robot import RobotParams, rk4_integrate
-from sim.safety import CLEARANCE, GRID, SUBSTEPS, braking_torques, predicted_clearance
+from sim.safety import CLEARANCE, SUBSTEPS, braking_torques, fallback_options, options_clearance
 from sim.tracking import GAIN
 
 DELTA = 0.05
@@ -69,8 +69,7 @@ WAY_CLEAR = 2.0
 obstacle (a turning robot sweeps wider than its straight way; at 0.5 m one turned into an
 obstacle's corner and the obstacle filter held it there, facing it)."""
 REJOIN_FAR, REJOIN_NEAR = 2.0, 1.0
-"""m from its place where a robot the layer held back starts and stops rejoining it with
-the tracking law."""
+"""m from its place where a robot the layer held back starts and stops rejoining it (`steer`)."""
 INTEGRATION_SLACK = 1e-4
 """m added to every bound for the integrators' own error."""
 
@@ -234,10 +233,10 @@ def pursuit_torques(
 ) -> np.ndarray:
     """Torques (B, 2) within the limits that turn robots (B, 5) towards points (B, 2) and
     drive them there at `speed` (B,), slower the farther they face away (turning on the spot
-    beyond a quarter turn): omega_c = TURN_GAIN * heading error, v_c = speed max(cos, 0), each
-    reached by the velocity loop of `sim.tracking` (the turn then critically damped or
-    nearly: phi'' = (TURN_GAIN e - omega) GAIN / T). Kanayama's law aimed at such a point
-    snaked at +-1 rad and 1.2 m/s behind a place at 0.8 m/s."""
+    beyond a quarter turn): omega_c = TURN_GAIN * heading error, v_c = speed max(cos, 0)^2,
+    each reached by the velocity loop of `sim.tracking` (phi'' = (TURN_GAIN e - omega) GAIN / T,
+    damped). Kanayama's law aimed at such a point snaked at +-1 rad and 1.2 m/s behind a
+    place at 0.8 m/s."""
     rel = target - state[:, :2]
     error = (np.arctan2(rel[:, 1], rel[:, 0]) - state[:, 2] + np.pi) % (2 * np.pi) - np.pi
     command = np.stack([speed * np.maximum(np.cos(error), 0.0) ** 2, TURN_GAIN * error], axis=1)
@@ -260,7 +259,7 @@ def steer(
     t: float,
 ) -> tuple[np.ndarray, Steering]:
     """The liveness part: u (Na, 2) with some robots steering for a point instead
-    (`pursuit_torques`, at the place's speed plus CATCH_UP), and what to remember. state, places
+    (`pursuit_torques`, at the place's speed plus up to CATCH_UP), and what to remember. state, places
     (Na, 5); trail (L, Na, 2), the places' recent path ending at the places now; braked
     (Na,): where the obstacle filter intervened at the last sample; the obstacles at time t.
 
@@ -269,9 +268,11 @@ def steer(
     passes clear of (Example 1's robot 2 behind the leader at the start), keeps the paper's
     input. An engaged robot with another in its way (`give_way`) passes it on its right,
     while it is in the way. An engaged robot more than REJOIN_FAR from its place rejoins it
-    with the tracking law until it is within REJOIN_NEAR: far behind its place and turned
-    round by the layer, the paper's SDP and its fallback took turns with saturated torques
-    and the robot circled for good (random set-up 2: 44 m behind after 56 s)."""
+    until it is within REJOIN_NEAR: straight for it while that way is WAY_CLEAR of the
+    obstacles and the obstacle filter has not braked it, else along the path its place took
+    (which the planner kept clear of them). Far behind its place and turned round by the
+    layer, the paper's SDP and its fallback took turns with saturated torques and the robot
+    circled for good (random set-up 2: 44 m behind after 56 s)."""
     blocker, target = give_way(state[:, :2], places[:, :2], radii)
     blocker = np.where(engaged | (last.giving_way >= 0), blocker, -1)
     error = np.linalg.norm(places[:, :2] - state[:, :2], axis=1)
@@ -318,14 +319,6 @@ def _required(positions: np.ndarray, radii: np.ndarray, i: np.ndarray, j: np.nda
     """r_i + r_j + delta_ij for pairs (i[p], j[p])."""
     gap_now = np.linalg.norm(positions[i] - positions[j], axis=1) - radii[i] - radii[j]
     return radii[i] + radii[j] + np.minimum(DELTA, np.maximum(gap_now, 0.0) / 2)
-
-
-def _options(state: np.ndarray, u: np.ndarray, params: RobotParams, period: float) -> np.ndarray:
-    """A robot's candidate torques (C, 2): u, braking, braking with u's turn, then the
-    obstacle filter's grid."""
-    u_max = params.u_max_array
-    brake = braking_torques(state, params.beta_nominal, period, u_max)
-    return np.vstack([u, brake, [brake[0], u[1]], GRID * u_max])
 
 
 def _broadcast(future: tuple[Futures, int], count: int) -> tuple[Futures, np.ndarray]:
@@ -385,7 +378,7 @@ def keep_apart(
         choice: dict[int, tuple[np.ndarray, float, int]] = {}
         promote: set[int] = set()
         for i in sorted(conflicted):
-            options = _options(state[i], u[i], params, period)
+            options = np.vstack([u[i], fallback_options(state[i], u[i], params, period)])  # braking second
             mine = futures(np.repeat(state[i : i + 1], len(options), 0), options, params, period, steps)
             # Against the futures chosen so far, and the braking futures of those still to choose.
             others = neighbours[i]
@@ -401,15 +394,7 @@ def keep_apart(
             worst = gaps.min(axis=0)
             ok = worst >= 0.0
             if obstacles and not ok[0] and ok.any():
-                clear = predicted_clearance(
-                    np.repeat(state[i : i + 1], len(options), 0),
-                    options,
-                    obstacles,
-                    t,
-                    params,
-                    np.full(len(options), radii[i]),
-                    period,
-                )
+                clear = options_clearance(state[i], options, obstacles, t, params, radii[i], period)
                 # As clear of the obstacles as the obstacle filter's own choice (the first) is.
                 ok &= clear >= min(CLEARANCE, clear[0])
             if ok.any():

@@ -13,7 +13,7 @@ from sim.formation import SHAPES, Formation, FormationError, reshaped, shape_pla
 from sim.reference import StraightLine
 from sim.robot import RobotParams, rk4_integrate
 from sim.safety import SUBSTEPS, braking_torques
-from sim.scenario import parse_scenario, scenario_toml
+from sim.scenario import find_scenario, load_scenario, parse_scenario, scenario_toml
 from sim.separation import PIECES, futures, horizon_steps, keep_apart, least_gaps
 from sim.simulation import Simulation
 from tests.conftest import run
@@ -128,6 +128,26 @@ def test_robots_started_on_each_others_side_pass_without_touching(example1):
     assert m.tracking_error < 0.1
 
 
+def test_the_live_status_says_which_robot_the_layer_held_and_why(example1):
+    from server.loop import SimulationLoop
+    from server.status import status_text
+
+    loop = SimulationLoop(swapped_example1(example1), autoplay=False)
+    try:
+        notes = []
+        for _ in range(30):
+            snap = loop.step_once()
+            notes += [n for n in snap.team_notes if n]
+            if any("held back to keep apart from robot" in n for n in snap.team_notes):
+                break
+        assert any("held back to keep apart from robot" in n for n in notes), notes
+        text = status_text(snap, snap.t, None)
+        assert "held back to keep apart from robot" in text and "team layer held" in text
+        assert snap.apart_interventions > 0
+    finally:
+        loop.stop()
+
+
 def test_the_layer_switched_off_lets_them_collide_and_says_so(example1):
     sc = swapped_example1(example1)
     _, m, _ = run(replace(sc, controller=replace(sc.controller, keep_apart=False)), 10.0)
@@ -146,7 +166,6 @@ def test_example1_is_the_papers_where_no_robot_comes_near_another(example1):
 def team(places, starts, speed=0.5, duration=40.0, headings=None):
     """A star formation (every robot's edge to the leader) on a straight reference from the
     origin, started at `starts` (at rest, facing `headings`), no obstacles."""
-    from sim.scenario import find_scenario, load_scenario
 
     base = load_scenario(find_scenario("example1"))
     places, starts = np.asarray(places, float), np.asarray(starts, float)
@@ -305,3 +324,33 @@ def client_example1():
     app = create_app(Settings(viser=False, autoplay=False, port=free_port(), viser_port=free_port()))
     with local_client(app) as c:
         yield c
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n_robots", [12, 50])
+def test_the_benchmark_teams_keep_apart_and_arrive(n_robots):
+    """The bench's teams in rows of three 1.5 m apart, started off formation (team50 is the
+    shipped scenario of 50): no two discs touch, every robot at its place at the end."""
+    from formation_sim.bench import team_scenario
+
+    sc = load_scenario(find_scenario("team50")) if n_robots == 50 else team_scenario(n_robots)
+    _, m, _ = run(replace(sc, duration=40.0))
+    assert m.min_separation > 0.0 and not m.collided, m.collisions
+    assert m.tracking_error < 0.1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seeds", [range(0, 8), range(8, 33), range(33, 58)], ids=["bench", "8-32", "33-57"])
+def test_random_setups_keep_apart_and_arrive(seeds):
+    """The bench's quick set-ups (seeds 0-7: 6 of 8 had robots overlapping, up to 0.52 m
+    deep) and 50 more: no two discs touch, nothing touches an obstacle, no torque beyond a
+    limit, every robot within 0.1 m of its place at the end where there is room."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from formation_sim.random_setups import check_setup
+
+    # Two at a time: half of each run is one Python thread's. Spawned: this process has threads.
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        failed = [o for o in pool.map(check_setup, seeds) if not o.passed]
+    assert not failed, failed
