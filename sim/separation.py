@@ -89,6 +89,16 @@ class Futures:
 
     points: np.ndarray
     eps: np.ndarray
+    lo: np.ndarray = None  # type: ignore[assignment]
+    """(B, 2), (B, 2), (B,): the corners of the box holding each robot's paths, and its
+    largest bound (for `box_gaps`)."""
+    hi: np.ndarray = None  # type: ignore[assignment]
+    eps_max: np.ndarray = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "lo", self.points.min(axis=(0, 2)))
+        object.__setattr__(self, "hi", self.points.max(axis=(0, 2)))
+        object.__setattr__(self, "eps_max", self.eps.max(axis=(0, 2)))
 
 
 def horizon_steps(state: np.ndarray, params: RobotParams, period: float) -> int:
@@ -158,6 +168,23 @@ def futures(state: np.ndarray, u_first: np.ndarray, params: RobotParams, period:
     eps[-1] += tail
     k = len(xs)
     return Futures(xs[..., :2].reshape(k, n, PIECES, 2), eps.reshape(k, n, PIECES))
+
+
+def box_gaps(a: Futures, ia: np.ndarray, b: Futures, ib: np.ndarray) -> np.ndarray:
+    """A lower bound of `least_gaps` (P,), cheap: the distance between the boxes that hold
+    the two futures, less their largest bounds."""
+    apart = np.maximum(np.maximum(b.lo[ib] - a.hi[ia], a.lo[ia] - b.hi[ib]), 0.0)
+    return np.linalg.norm(apart, axis=1) - a.eps_max[ia] - b.eps_max[ib]
+
+
+def checked_gaps(a: Futures, ia: np.ndarray, b: Futures, ib: np.ndarray, need: np.ndarray) -> np.ndarray:
+    """least_gaps - need (P,) where that can be negative; elsewhere the boxes' lower bound
+    less need, which is not (a crowd's robots have many neighbours, few of them near)."""
+    out = box_gaps(a, ia, b, ib) - need
+    near = out < 0.0
+    if near.any():
+        out[near] = least_gaps(a, ia[near], b, ib[near]) - need[near]
+    return out
 
 
 def least_gaps(a: Futures, ia: np.ndarray, b: Futures, ib: np.ndarray) -> np.ndarray:
@@ -321,10 +348,6 @@ def _required(positions: np.ndarray, radii: np.ndarray, i: np.ndarray, j: np.nda
     return radii[i] + radii[j] + np.minimum(DELTA, np.maximum(gap_now, 0.0) / 2)
 
 
-def _broadcast(future: tuple[Futures, int], count: int) -> tuple[Futures, np.ndarray]:
-    return future[0], np.full(count, future[1])
-
-
 def keep_apart(
     state: np.ndarray,
     u: np.ndarray,
@@ -361,8 +384,7 @@ def keep_apart(
     )
     slot = np.full(n, -1)
     slot[involved] = np.arange(len(involved))
-    need = _required(state[:, :2], radii, pi, pj)
-    gaps = least_gaps(nominal, slot[pi], nominal, slot[pj]) - need
+    gaps = checked_gaps(nominal, slot[pi], nominal, slot[pj], _required(state[:, :2], radii, pi, pj))
     for a, b, g in zip(pi, pj, gaps, strict=True):
         least[a], least[b] = min(least[a], g), min(least[b], g)
     conflicted = set(np.concatenate([pi[gaps < 0], pj[gaps < 0]]).tolist())
@@ -373,27 +395,47 @@ def keep_apart(
     for a, b in zip(pi, pj, strict=True):
         neighbours[int(a)].append(int(b))
         neighbours[int(b)].append(int(a))
+    candidates: dict[int, tuple[np.ndarray, Futures]] = {}
+    """Each robot's options and their futures, made once (promotions go round again)."""
+
+    def gaps_to_neighbours(i: int, mine: Futures, rows: np.ndarray, chosen: dict[int, tuple[Futures, int]]):
+        """(neighbours, len(rows)): robot i's futures `rows` of `mine` against the futures
+        chosen so far, and the braking futures of the robots still to choose, less r + delta."""
+        out = []
+        for j in neighbours[i]:
+            theirs, s = chosen.get(j, (braking, slot[j]))
+            need_ij = _required(state[:, :2], radii, np.array([i]), np.array([j]))[0]
+            far = box_gaps(mine, rows, theirs, np.array([s]))[0] - need_ij
+            # Boxes apart: every row keeps apart (a crowd's robots have many neighbours, few near).
+            gap = (
+                np.full(len(rows), far)
+                if far >= 0.0
+                else least_gaps(mine, rows, theirs, np.full(len(rows), s)) - need_ij
+            )
+            out.append(gap)
+        return np.stack(out)
+
     while True:
         chosen: dict[int, tuple[Futures, int]] = {k: (nominal, slot[k]) for k in neighbours if k not in conflicted}
         choice: dict[int, tuple[np.ndarray, float, int]] = {}
         promote: set[int] = set()
         for i in sorted(conflicted):
-            options = np.vstack([u[i], fallback_options(state[i], u[i], params, period)])  # braking second
-            mine = futures(np.repeat(state[i : i + 1], len(options), 0), options, params, period, steps)
-            # Against the futures chosen so far, and the braking futures of those still to choose.
             others = neighbours[i]
-            gaps = np.stack(
-                [
-                    least_gaps(
-                        mine, np.arange(len(options)), *_broadcast(chosen.get(j, (braking, slot[j])), len(options))
-                    )
-                    - _required(state[:, :2], radii, np.array([i]), np.array([j]))[0]
-                    for j in others
-                ]
-            )  # (neighbours, options)
+            own = gaps_to_neighbours(i, nominal, np.array([slot[i]]), chosen)[:, 0]
+            if own.min() >= 0.0:  # its own input keeps apart from what the others do now
+                choice[i], chosen[i] = (u[i], float(own.min()), -1), (nominal, slot[i])
+                continue
+            if i not in candidates:
+                options = np.vstack([u[i], fallback_options(state[i], u[i], params, period)])  # braking second
+                candidates[i] = (
+                    options,
+                    futures(np.repeat(state[i : i + 1], len(options), 0), options, params, period, steps),
+                )
+            options, mine = candidates[i]
+            gaps = gaps_to_neighbours(i, mine, np.arange(len(options)), chosen)
             worst = gaps.min(axis=0)
             ok = worst >= 0.0
-            if obstacles and not ok[0] and ok.any():
+            if obstacles and ok.any():
                 clear = options_clearance(state[i], options, obstacles, t, params, radii[i], period)
                 # As clear of the obstacles as the obstacle filter's own choice (the first) is.
                 ok &= clear >= min(CLEARANCE, clear[0])
