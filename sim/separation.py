@@ -48,7 +48,7 @@ import numpy as np
 
 from sim.obstacles import Obstacle, point_segment_distance, swept_clearance
 from sim.robot import RobotParams, rk4_integrate
-from sim.safety import CLEARANCE, SUBSTEPS, braking_torques, fallback_options, options_clearance
+from sim.safety import CLEARANCE, braking_torques, fallback_options, options_clearance
 from sim.tracking import GAIN
 
 DELTA = 0.05
@@ -70,6 +70,9 @@ obstacle (a turning robot sweeps wider than its straight way; at 0.5 m one turne
 obstacle's corner and the obstacle filter held it there, facing it)."""
 REJOIN_FAR, REJOIN_NEAR = 2.0, 1.0
 """m from its place where a robot the layer held back starts and stops rejoining it (`steer`)."""
+SUBSTEPS = 2
+"""Samples of a future a period: the chord bound covers what lies between them (at 2 m/s
+turning at 1 rad/s, 1.8 cm; 4 a period cost twice the time for 0.45 cm)."""
 INTEGRATION_SLACK = 1e-4
 """m added to every bound for the integrators' own error."""
 
@@ -379,9 +382,6 @@ def keep_apart(
         return ApartResult.untouched(u)
     involved = np.unique(np.concatenate([pi, pj]))
     nominal = futures(state[involved], u[involved], params, period, steps)
-    braking = futures(
-        state[involved], braking_torques(state[involved], params.beta_nominal, period, u_max), params, period, steps
-    )
     slot = np.full(n, -1)
     slot[involved] = np.arange(len(involved))
     gaps = checked_gaps(nominal, slot[pi], nominal, slot[pj], _required(state[:, :2], radii, pi, pj))
@@ -391,6 +391,10 @@ def keep_apart(
     first_conflicts = set(conflicted)
     if not conflicted:
         return ApartResult(out, held, least, blocked_by, np.zeros(n, bool))
+    # Only now (a conflict: most samples of a team in formation have none) the braking futures.
+    braking = futures(
+        state[involved], braking_torques(state[involved], params.beta_nominal, period, u_max), params, period, steps
+    )
     neighbours: dict[int, list[int]] = {int(k): [] for k in involved}
     for a, b in zip(pi, pj, strict=True):
         neighbours[int(a)].append(int(b))
