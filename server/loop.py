@@ -25,11 +25,12 @@ import numpy as np
 
 from server.rules import MAX_OBSTACLES, RuleError, check_speed, check_weights
 from sim.avoidance import Need, ReplanEvent, solve_need
+from sim.bands import Band
 from sim.formation import FormationChange, FormationError
 from sim.log import collisions, formation_error, replan_counts
 from sim.obstacles import Obstacle
 from sim.scenario import Scenario, ScenarioError, check_budget
-from sim.sdp import Weights
+from sim.sdp import WEIGHT_RANGES, Weights
 from sim.separation import team_note
 from sim.simulation import Simulation, StepRecord
 
@@ -222,6 +223,11 @@ class SimulationLoop:
         """Some weights changed, checked by server.rules: read-modify-write on this thread,
         so two clients' partial updates both land (the API and the GUI both come here)."""
         return self.set_weights(check_weights(self.sim.weights, **changes))
+
+    def weight_bands(self) -> tuple[float, dict[str, Band | None]]:
+        """For the present state (its time and, per weight, sim.bands' workable band): a few
+        seconds of SDPs on this thread, so asked for by the user, never per step."""
+        return self.sim.t, {name: self.sim.weight_band(name) for name in WEIGHT_RANGES}
 
     def set_formation(self, shape: str, spacing: float) -> Snapshot:
         """The team takes another shape from now on (`sim.formation.SHAPES`); Reset keeps it."""

@@ -39,6 +39,9 @@ class PlotPanel:
             self.sdp = self._add("SDP time (slowest robot)", "ms")
         self.panel.dock_left()
         self.panel.set_width(PANEL_WIDTH)
+        # Collapsed to a strip at first: the 3D scene is what a page opens on (issue 23);
+        # opened, the panel is docked, so it narrows the canvas rather than covering it.
+        self.panel.minimize()
         self._robots = -1
         self._series: dict[str, tuple] = {}
         self._marker_at: float | None = None

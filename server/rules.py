@@ -12,7 +12,15 @@ from pathlib import Path
 from sim.scenario import MAX_OBSTACLES
 from sim.sdp import Weights
 
-__all__ = ["MAX_OBSTACLES", "RuleError", "check_speed", "check_weights", "scenario_file", "scenario_names"]
+__all__ = [
+    "MAX_OBSTACLES",
+    "RuleError",
+    "check_speed",
+    "check_weights",
+    "scenario_file",
+    "scenario_names",
+    "typed_number",
+]
 
 SPEED_RANGE = (0.01, 100.0)
 """Simulated seconds per wall second the loop can be asked for."""
@@ -20,6 +28,22 @@ SPEED_RANGE = (0.01, 100.0)
 
 class RuleError(ValueError):
     """A request that the live simulation refuses; the message says why."""
+
+
+def typed_number(text: str, what: str) -> float:
+    """The number a person typed in a box: any form Python reads (`1e3`, `2.5e1`, `.001`,
+    `1e-3`), surrounding spaces ignored. Anything else is refused in words: a decimal comma
+    is not guessed at (`0,5` once became 5), and neither is a non-finite value."""
+    cleaned = text.strip()
+    if "," in cleaned:
+        raise RuleError(f"{what}: {cleaned!r} has a comma; write the decimal point as '.', as in 0.5")
+    try:
+        value = float(cleaned)
+    except ValueError:
+        raise RuleError(f"{what}: {cleaned[:40]!r} is not a number") from None
+    if not math.isfinite(value):
+        raise RuleError(f"{what} must be a finite number, got {cleaned!r}")
+    return value
 
 
 def check_speed(speed: object) -> float:

@@ -19,29 +19,77 @@ from pathlib import Path
 import numpy as np
 import viser
 
+from server.camera import TOP_DOWN, fitted_pose, initial_scale, translated_pose
 from server.drawing import BODY, COLOURS, LEGEND, extrude, grip_point, heading_wxyz, polyline, ring, translated
 from server.guard import guarded_handshakes
 from server.loop import SimulationLoop, Snapshot
 from server.plots import PlotPanel
-from server.rules import RuleError, check_speed, check_weights, scenario_file, scenario_names
+from server.rules import (
+    SPEED_RANGE,
+    RuleError,
+    check_speed,
+    check_weights,
+    scenario_file,
+    scenario_names,
+    typed_number,
+)
 from server.settings import Settings
 from server.status import status_text
 from server.timeline import Recorded, Timeline, obstacles_at, plan_at
+from sim.bands import Band
 from sim.formation import SHAPES, FormationError, check_spacing
 from sim.obstacles import Obstacle
-from sim.scenario import ScenarioError, load_scenario
-from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES
+from sim.scenario import COORDINATE_LIMIT, ScenarioError, load_scenario
+from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES, Weights
 from sim.simulation import sample_index
 
 TRAIL = 600
 NOTICE_SECONDS = 8.0
 """s a refusal stays at the top of the status."""
-GIZMO_SCALE = 3.0
+GIZMO_SCALE = 130.0
+"""px: the drag handles keep this size on the screen at every zoom (fixed), big enough to grab."""
+CONTROL_WIDTH = 340
+"""px of the docked control panel."""
+VIEW_ORDER = 35.0
+INITIAL_OFFSET = np.array([-14.0, -12.0, 12.0])
+"""The view a page opens with: from behind and to the right of the team, 22 m off."""
+"""The View folder's place in the panel, after Status (each tab's own: see _add_view)."""
 
 
 def log_of(value: float) -> float:
     """A weight's position on its log10 slider."""
     return round(math.log10(value), 2)
+
+
+def ground_point(origin: np.ndarray, direction: np.ndarray) -> np.ndarray | None:
+    """Where a click's ray meets the ground (z = 0), x and y; None if it never does."""
+    if direction[2] > -1e-6:
+        return None
+    return (origin - origin[2] / direction[2] * direction)[:2]
+
+
+def overlaps(polygon: np.ndarray, centre: np.ndarray, size: np.ndarray) -> bool:
+    """Whether a box of `size` at `centre` would overlap the polygon's bounding box."""
+    lo, hi = polygon.min(axis=0), polygon.max(axis=0)
+    return bool(np.all(centre + 0.5 * size > lo) and np.all(centre - 0.5 * size < hi))
+
+
+def bands_text(t: float, bands: dict[str, Band | None], weights: Weights) -> str:
+    """The workable bands as the Weights folder shows them."""
+    lines = [f"At t = {t:.1f} s every robot's SDP solves with, the other weights as they are:"]
+    for name, band in bands.items():
+        now = getattr(weights, name)
+        if band is None:
+            lines.append(f"- {name}: nowhere from 0.001 to 1000 (now {now:g})")
+        else:
+            where = "" if band.holds_now else f" ({now:g} now is outside: the robots use the fallback law)"
+            lines.append(f"- {name}: {band.lo:.3g} to {band.hi:.3g}{where}")
+    return "  \n".join(lines)
+
+
+def shown_number(value: float) -> str:
+    """A value as its box shows it: the shortest text that reads back as the same float."""
+    return repr(float(value)).removesuffix(".0")
 
 
 def scenario_titles(directory: Path) -> dict[str, str]:
@@ -73,8 +121,6 @@ class SceneView:
             print(f"formation-sim: port {settings.viser_port} is taken; the scene is on {self.server.get_port()}")
             settings.viser_port = self.server.get_port()
         self.server.scene.set_up_direction("+z")
-        self.server.initial_camera.position = (-40.0, -14.0, 16.0)
-        self.server.initial_camera.look_at = (-30.0, 0.0, 0.0)
         self._frames: deque[float] = deque(maxlen=120)
         self._stop = threading.Event()
         self._scenario_version = -1
@@ -86,10 +132,16 @@ class SceneView:
         self._last_plot_version = -1
         self._last_status = 0.0
         self._last_follow = 0.0
-        self._initial_centre = np.zeros(2)
+        self._initial_scale = initial_scale(loop.snapshot.state[:, :2])
+        self._aim_initial_camera(loop.snapshot.state[:, :2].mean(axis=0))
         self._grips: dict[str, np.ndarray] = {}
         """Per obstacle, its gizmo's offset from the obstacle's centre."""
-        self._followed: np.ndarray | None = None
+        self._follow_boxes: dict[int, viser.GuiCheckboxHandle] = {}
+        """Per open tab (viser client id), its own "Camera follows the team"."""
+        self._opened_tabs: set[int] = set()
+        """Tabs whose camera this side has put on the team (see _opened)."""
+        self._team_key: tuple = ()
+        """The scenario name and team size drawn (a Reset keeps them, a Load changes them)."""
         self._trails: list[deque] = []
         self._team_handles: list = []
         self._plans_shown = 0
@@ -126,51 +178,63 @@ class SceneView:
     def _build_gui(self) -> None:
         gui, loop = self.server.gui, self.loop
         snap = loop.snapshot
-        with gui.add_folder("Run"):
+        # Docked, not floating: a floating panel covered the canvas's right third, where the
+        # camera centres the team (issue 23). Docked, the canvas is what is left beside it.
+        gui.main_panel.dock_right()
+        gui.main_panel.set_width(CONTROL_WIDTH)
+        with gui.add_folder("Run", order=10):
             self.play = gui.add_button("Pause" if snap.running else "Play", hint="space")
             step = gui.add_button("Single step", hint="S")
             reset = gui.add_button("Reset", hint="R: back to t = 0, keeping the weights and obstacles")
-            self.speed = gui.add_slider(
-                "Speed (x real time)", min=0.25, max=20.0, step=0.25, initial_value=min(max(snap.speed, 0.25), 20.0)
+            # The API's whole range, on a log10 slider with the value in force in a box:
+            # both show the speed whatever set it (the API's 50x once left them at 20).
+            lo, hi = SPEED_RANGE
+            self.speed = gui.add_text("Speed (x real time)", shown_number(snap.speed), hint=f"{lo:g} to {hi:g}")
+            self.speed_slider = gui.add_slider(
+                "log10 speed", min=math.log10(lo), max=math.log10(hi), step=0.01, initial_value=log_of(snap.speed)
             )
             self._scenario_titles = scenario_titles(self.settings.scenarios_dir)
             names = list(self._scenario_titles) or ["-"]
             self.scenario = gui.add_dropdown("Scenario", names, initial_value=names[0])
             self._load_button = load = gui.add_button("Load scenario", hint="starts paused at 1x")
         self.timeline = Timeline(gui, loop)
-        with gui.add_folder("Status"):  # near the top: what is true now comes first
+        with gui.add_folder("Status", order=30):  # near the top: what is true now comes first
             self.status = gui.add_markdown("")
-        with gui.add_folder("Weights"):
+        with gui.add_folder("Weights", order=40):
             gui.add_markdown(
-                "Each from 0.001 to 1000, as in the API and scenario files: type a value, or slide its log10."
+                "Each from 0.001 to 1000, as in the API and scenario files: type a value "
+                "(`0.001`, `1e-3`, `2.5e1`), or slide its log10."
             )
             self.weight_boxes, self.weight_sliders = {}, {}
             for name, (lo, hi) in WEIGHT_RANGES.items():
                 value = float(getattr(snap.weights, name))
                 hint = WEIGHT_MEANINGS[name]
-                # No min/max on the box: the page would clamp silently; server.rules refuses and says why.
-                self.weight_boxes[name] = gui.add_number(name, value, step=0.001, hint=hint)
+                # A text box, read by server.rules: the page's number box read `1e3` as 13
+                # and `2.5e1` as 2.51, silently; a refusal here says why and shows the value in force.
+                self.weight_boxes[name] = gui.add_text(name, shown_number(value), hint=hint)
                 self.weight_sliders[name] = gui.add_slider(
                     f"log10 {name}", min=math.log10(lo), max=math.log10(hi), step=0.01, initial_value=log_of(value)
                 )
-        with gui.add_folder("Formation"):
+            bands = gui.add_button("Where do the SDPs solve?", hint="each weight's band for the state now")
+            self.bands = gui.add_markdown("")
+        with gui.add_folder("Formation", order=50):
             shape, spacing = snap.formation
             self.shape = gui.add_dropdown("Shape", list(SHAPES), initial_value=shape)
             self.spacing = gui.add_number("Spacing (m)", spacing, step=0.1, hint="between neighbouring places")
             apply = gui.add_button("Apply formation", hint="the team reconfigures from where it is")
             self._formation_shown = snap.formation
-        with gui.add_folder("Obstacles"):
+        with gui.add_folder("Obstacles", order=60):
+            gui.add_markdown("Shift-click the ground to put a box there, or add one ahead of the team.")
+            self.box_size = gui.add_vector2("Box size (m)", (1.5, 1.5), min=(0.1, 0.1), max=(50.0, 50.0), step=0.1)
+            self.box_velocity = gui.add_vector2(
+                "Box velocity (m/s)", (0.0, 0.0), min=(-5.0, -5.0), max=(5.0, 5.0), step=0.1, hint="0, 0: static"
+            )
             add = gui.add_button("Add a box ahead of the team")
             self.obstacle_choice = gui.add_dropdown("Obstacle", ["-"], initial_value="-")
             remove = gui.add_button("Remove it")
-        with gui.add_folder("View"):
-            self.follow = gui.add_checkbox("Camera follows the team", initial_value=True, hint="moves, never turns")
-            views = {
-                "top": gui.add_button("Top-down", hint="T"),
-                "team": gui.add_button("Fit team", hint="F"),
-                "scene": gui.add_button("Fit scene", hint="G"),
-            }
-            gui.add_markdown(LEGEND)
+        # The View folder is each tab's own (made as it connects): its camera, its follow.
+        self.server.on_client_connect(self._add_view)
+        self.server.on_client_disconnect(self._closed)
         # The plots in a panel of their own, wide enough to read (its width is the user's to change).
         self.plots = PlotPanel(gui)
 
@@ -188,28 +252,33 @@ class SceneView:
         self.play.on_click(play_pause)
         step.on_click(single_step)
         reset.on_click(reset_run)
-        for key, button in views.items():
-            button.on_click(lambda _, key=key: self.set_view(key))
         # Keys (viser's command palette; the page at / has the same keys while it has focus).
         for label, hotkey, fn in (
             ("Play / pause", "space", play_pause),
             ("Single step", "S", single_step),
             ("Reset", "R", reset_run),
-            ("Top-down view", "T", lambda _: self.set_view("top")),
-            ("Fit the team", "F", lambda _: self.set_view("team")),
-            ("Fit the scene", "G", lambda _: self.set_view("scene")),
+            ("Top-down view", "T", lambda e: self.set_view("top", [e.client])),
+            ("Fit the team", "F", lambda e: self.set_view("team", [e.client])),
+            ("Fit the scene", "G", lambda e: self.set_view("scene", [e.client])),
         ):
             gui.add_command(label, hotkey=hotkey).on_trigger(fn)
 
-        @self.speed.on_update
-        def _(_: object) -> None:
+        def set_speed(read: Callable[[], float]) -> None:
             try:
-                value = check_speed(self.speed.value)
+                value = check_speed(read())
             except RuleError as exc:
                 self._refuse(str(exc))
+                self._show_speed(loop.snapshot.speed)
                 return
             if value != loop.snapshot.speed:
                 self._submit(lambda: loop.set_speed(value))
+
+        self.speed.on_update(lambda _: set_speed(lambda: typed_number(self.speed.value, "speed")))
+
+        @self.speed_slider.on_update
+        def _(_: object) -> None:
+            if abs(self.speed_slider.value - log_of(loop.snapshot.speed)) > 0.005 + 1e-9:
+                set_speed(lambda: float(f"{10.0**self.speed_slider.value:.3g}"))
 
         @load.on_click
         def _(_: object) -> None:
@@ -226,8 +295,21 @@ class SceneView:
 
         for name in WEIGHT_RANGES:
             box, slider = self.weight_boxes[name], self.weight_sliders[name]
-            box.on_update(lambda _, name=name, box=box: self._set_weight(name, float(box.value)))
+            box.on_update(lambda _, name=name, box=box: self._typed_weight(name, box.value))
             slider.on_update(lambda _, name=name, slider=slider: self._slid(name, float(slider.value)))
+
+        @bands.on_click
+        def _(_: object) -> None:
+            self.bands.content = "finding each weight's band for the state now (the run waits) ..."
+
+            def shown(fut: Future) -> None:
+                if fut.cancelled() or fut.exception() is not None:
+                    self.bands.content = f"could not find the bands: {fut.exception()}"
+                    return
+                t, found = fut.result()
+                self.bands.content = bands_text(t, found, loop.snapshot.weights)
+
+            loop.submit(loop.weight_bands).add_done_callback(shown)
 
         @apply.on_click
         def _(_: object) -> None:
@@ -241,16 +323,67 @@ class SceneView:
 
         @add.on_click
         def _(_: object) -> None:
-            lead = loop.snapshot.state[0]
-            centre = lead[:2] + 10.0 * np.array([np.cos(lead[2]), np.sin(lead[2])])
-            box = np.array([[-0.75, -0.75], [0.75, -0.75], [0.75, 0.75], [-0.75, 0.75]]) + centre
-            ob = Obstacle.from_vertices(box)
-            self._submit(lambda: loop.add_obstacle(ob))
+            snap = loop.snapshot
+            lead = snap.state[0]
+            heading = np.array([np.cos(lead[2]), np.sin(lead[2])])
+            # 10 m ahead, or further on past the boxes already there: two adds once stacked.
+            size = self._box_size()
+            step = float(np.max(size)) + 1.0
+            taken = [ob.finite_polygon(snap.t) for ob in snap.obstacles.values()]
+            centre = lead[:2] + 10.0 * heading
+            for _ in range(20):
+                if not any(overlaps(poly, centre, size) for poly in taken):
+                    break
+                centre = centre + step * heading
+            self._place_box(centre, size)
+
+        @self.server.scene.on_click(modifier="shift")
+        def _(event: viser.SceneClickEvent) -> None:
+            point = ground_point(np.asarray(event.ray_origin), np.asarray(event.ray_direction))
+            if point is None:
+                self._refuse("shift-click the ground (not the sky) to put a box there")
+                return
+            self._place_box(point, self._box_size())
 
         @remove.on_click
         def _(_: object) -> None:
             oid = self.obstacle_choice.value
             self._submit(lambda: loop.remove_obstacle(oid))
+
+    def _add_view(self, client: viser.ClientHandle) -> None:
+        """A new tab's View folder: its camera's follow and presets act on that tab only
+        (one tab's choices once moved or unticked every other open view)."""
+        with client.gui.add_folder("View", order=VIEW_ORDER):
+            follow = client.gui.add_checkbox(
+                "Camera follows the team", initial_value=True, hint="this tab's camera: moves, never turns"
+            )
+            for key, label, hint in (("top", "Top-down", "T"), ("team", "Fit team", "F"), ("scene", "Fit scene", "G")):
+                button = client.gui.add_button(label, hint=hint)
+                button.on_click(lambda e, key=key: self.set_view(key, [e.client]))
+            client.gui.add_markdown(LEGEND)
+        self._follow_boxes[client.client_id] = follow
+        client.camera.on_update(lambda _: self._opened(client))
+
+    def _closed(self, client: viser.ClientHandle) -> None:
+        self._follow_boxes.pop(client.client_id, None)
+        self._opened_tabs.discard(client.client_id)
+
+    def follows(self, client: viser.ClientHandle) -> bool:
+        box = self._follow_boxes.get(client.client_id)
+        return box is not None and bool(box.value)
+
+    def _box_size(self) -> np.ndarray:
+        return np.clip(np.asarray(self.box_size.value, float), 0.1, 50.0)
+
+    def _place_box(self, centre: np.ndarray, size: np.ndarray) -> None:
+        """A box of the size and velocity the Obstacles folder says, centred there."""
+        if not np.all(np.abs(centre) <= COORDINATE_LIMIT - 100.0):
+            self._refuse(f"a box must be within {COORDINATE_LIMIT:g} m of the origin")
+            return
+        corners = 0.5 * size * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) + centre
+        velocity = np.clip(np.asarray(self.box_velocity.value, float), -5.0, 5.0)
+        ob = Obstacle.from_vertices(corners, velocity if np.any(velocity) else None)
+        self._submit(lambda: self.loop.add_obstacle(ob))
 
     def _slid(self, name: str, log_value: float) -> None:
         """A log10 slider moved: the weight it stands for, unless it sits at today's value."""
@@ -258,12 +391,22 @@ class SceneView:
         if abs(log_value - log_of(current)) > 0.005 + 1e-9:
             self._set_weight(name, float(f"{10.0**log_value:.3g}"))
 
+    def _typed_weight(self, name: str, text: str) -> None:
+        try:
+            value = typed_number(text, name)
+        except RuleError as exc:
+            self._refuse(str(exc))
+            self._show_weights(self.loop.snapshot)
+            return
+        self._set_weight(name, value)
+
     def _set_weight(self, name: str, value: float) -> None:
         """A weight typed or slid: checked by server.rules; a refused one is put back at once,
         and the reason shown."""
         loop = self.loop
         current = getattr(loop.snapshot.weights, name)
         if value == current:
+            self._show_weights(loop.snapshot)  # `2e0` for 2: the box shows the value as it is
             return
         try:
             check_weights(loop.snapshot.weights, **{name: value})
@@ -276,9 +419,16 @@ class SceneView:
     def _show_weights(self, snap: Snapshot) -> None:
         for name in WEIGHT_RANGES:
             value = float(getattr(snap.weights, name))
-            self.weight_boxes[name].value = value
+            if self.weight_boxes[name].value != shown_number(value):
+                self.weight_boxes[name].value = shown_number(value)
             if abs(self.weight_sliders[name].value - log_of(value)) > 0.005 + 1e-9:
                 self.weight_sliders[name].value = log_of(value)
+
+    def _show_speed(self, speed: float) -> None:
+        if self.speed.value != shown_number(speed):
+            self.speed.value = shown_number(speed)
+        if abs(self.speed_slider.value - log_of(speed)) > 0.005 + 1e-9:
+            self.speed_slider.value = log_of(speed)
 
     def _refuse(self, message: str) -> None:
         """Show why a control's value was refused, for a while, at the top of the status."""
@@ -337,7 +487,6 @@ class SceneView:
             handle.remove()
         self._obstacle_nodes.clear()
         self._scenario_version = snap.scenario_version
-        self._followed = None
         self.plots.forget_team()
         self._last_plot_version = -1  # the old run's plot lines go at once
         # The dropdown says what runs; a scenario from a file (serve --scenario FILE) gets an
@@ -349,63 +498,105 @@ class SceneView:
             self.scenario.options = options
         self.scenario.value = shown
         centre = snap.state[:, :2].mean(axis=0)
+        # A page opened later sees the whole team: further off for a wide team (team50).
+        self._initial_scale = initial_scale(snap.state[:, :2])
         self._aim_initial_camera(centre)
-        # Reset and Load scenario: every open view goes to the new team.
-        for client in self.server.get_clients().values():
+        # Reset and Load scenario: every open view goes to the new team. Reset keeps each
+        # view's angle and zoom (it once threw a zoomed view away); another team is fitted.
+        same_team = (snap.scenario_name, len(snap.state)) == self._team_key
+        self._team_key = (snap.scenario_name, len(snap.state))
+        for client in list(self.server.get_clients().values()):
             try:
-                with client.atomic():
-                    client.camera.position = self.server.initial_camera.position
-                    client.camera.look_at = self.server.initial_camera.look_at
+                if same_team:
+                    self._put_camera(client, *translated_pose(client.camera.position, client.camera.look_at, centre))
+                else:
+                    self._put_camera(client, *self._fit(client, "team", snap.state[:, :2], snap))
             except (AssertionError, ValueError):  # this client has not reported its camera yet
                 continue
 
     def _aim_initial_camera(self, centre: np.ndarray) -> None:
-        """The view a new page opens with and the gear menu's Reset View: the team now."""
-        self._initial_centre = np.asarray(centre, float).copy()
-        self.server.initial_camera.position = (float(centre[0]) - 10.0, float(centre[1]) - 12.0, 12.0)
-        self.server.initial_camera.look_at = (float(centre[0]) + 4.0, float(centre[1]), 0.0)
+        """The view viser gives a new page and its gear menu's Reset View: the team at its
+        start. Set once a run: each change is a pair of messages to every page, and a page
+        opening while they came took a mixture of them (3 m from the team, at a slant).
+        Tabs are put on the team where it is now by _opened, and kept there by _follow."""
+        self._team_centre = np.asarray(centre, float).copy()
+        look_at = np.r_[self._team_centre, 0.0]
+        self.server.initial_camera.position = tuple(look_at + self._initial_scale * INITIAL_OFFSET)
+        self.server.initial_camera.look_at = tuple(look_at)
 
-    def _follow(self, state: np.ndarray) -> None:
-        """Move every client's camera with the team's centre: a translation only, the view's
-        angle and zoom kept (viser moves look_at with the position: setting look_at too
-        moved it twice, tilting the view a little more at every step)."""
-        centre = np.r_[state[:, :2].mean(axis=0), 0.0]
-        if np.linalg.norm(centre[:2] - self._initial_centre) > 1.0:
-            self._aim_initial_camera(centre[:2])
-        if self._followed is not None and self.follow.value:
-            delta = centre - self._followed
-            if np.linalg.norm(delta) > 1e-3:
-                for client in self.server.get_clients().values():
-                    try:
-                        client.camera.position = tuple(np.asarray(client.camera.position) + delta)
-                    except AssertionError:  # this client has not reported its camera yet
-                        continue
-        self._followed = centre
+    def _opened(self, client: viser.ClientHandle) -> None:
+        """A tab's first camera report: its camera is put on the team (the initial camera).
+        Before, it reports the client's own default (3 m from the origin; following that
+        zoomed the view onto one robot), and the initial camera the server offers was not
+        taken by a tab opened while another was open (it stayed at the default)."""
+        if client.client_id in self._opened_tabs:
+            return
+        self._opened_tabs.add(client.client_id)
+        look_at = np.r_[self._team_centre, 0.0]
+        try:
+            self._put_camera(client, look_at + self._initial_scale * INITIAL_OFFSET, look_at)
+        except (AssertionError, ValueError):  # gone meanwhile
+            self._opened_tabs.discard(client.client_id)
 
-    def set_view(self, kind: str) -> None:
-        """Camera presets for every open view: 'top' (top-down over the team), 'team' or
-        'scene' (the team, or it with the obstacles and references, fitted in view from the
-        direction the view has)."""
-        snap = self.loop.snapshot
-        points = snap.state[:, :2]
-        if kind == "scene":
-            shapes = [ob.finite_polygon(snap.t, 20.0) for ob in snap.obstacles.values()]
-            points = np.concatenate([points, snap.drawing.reference_path, snap.drawing.original_path, *shapes])
-        centre = np.r_[0.5 * (points.min(axis=0) + points.max(axis=0)), 0.0]
-        extent = 0.5 * float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) + 2.0
-        for client in self.server.get_clients().values():
-            camera = client.camera
-            try:
-                direction = np.asarray(camera.look_at) - np.asarray(camera.position)
-                distance = 1.1 * extent / math.tan(camera.fov / 2)
-            except AssertionError:  # this client has not reported its camera yet
+    def _follow(self, team: np.ndarray) -> None:
+        """Keep the team (x, y of the robots shown) at the middle of each following tab's
+        view: a translation only, the view's angle and zoom kept. Not while an obstacle is
+        dragged: the handle would slide from under the cursor."""
+        centre = team.mean(axis=0)
+        self._team_centre = centre
+        for client in list(self.server.get_clients().values()):
+            if client.client_id not in self._opened_tabs:
+                self._opened(client)  # its first report may have come before _add_view
                 continue
-            if kind == "top":
-                direction = np.array([0.0, 0.02, -1.0])
-            direction = direction / np.linalg.norm(direction)
-            with client.atomic():
-                camera.position = tuple(centre - distance * direction)  # moves look_at with it ...
-                camera.look_at = tuple(centre)  # ... which is then put back on the centre
+            if not self.follows(client) or self._dragging:
+                continue
+            try:
+                if client.client_id in self._opened_tabs and np.linalg.norm(client.camera.look_at[:2] - centre) > 0.02:
+                    self._put_camera(client, *translated_pose(client.camera.position, client.camera.look_at, centre))
+            except (AssertionError, ValueError):  # this client has not reported its camera yet
+                continue
+
+    @staticmethod
+    def _put_camera(client: viser.ClientHandle, position: np.ndarray, look_at: np.ndarray) -> None:
+        with client.atomic():
+            client.camera.position = tuple(position)  # moves look_at with it ...
+            client.camera.look_at = tuple(look_at)  # ... which is then put where it belongs
+
+    def _team_shown(self, snap: Snapshot) -> np.ndarray:
+        """x, y of the robots as the scene shows them: at the timeline's time, or now."""
+        recorded, shown = self.timeline.recorded, self.timeline.shown
+        if shown is not None and recorded is not None:
+            return recorded.pose[sample_index(recorded.dense_t, shown), :, :2]
+        return snap.state[:, :2]
+
+    def _fit(self, client: viser.ClientHandle, kind: str, team: np.ndarray, snap: Snapshot) -> tuple:
+        """A preset's pose for one tab (see set_view)."""
+        points, centre = team, team.mean(axis=0)
+        if kind in ("scene", "top"):
+            shapes = [ob.finite_polygon(snap.t, 20.0) for ob in snap.obstacles.values()]
+            near = np.concatenate([snap.drawing.reference_path, *shapes])
+            if kind == "scene":
+                points = np.concatenate([points, near, snap.drawing.original_path])
+            else:  # the team and what is within 15 m of it: an obstacle coming up is in view
+                points = np.concatenate([points, near[np.linalg.norm(near - centre, axis=1) < 15.0]])
+        direction = TOP_DOWN if kind == "top" else client.camera.look_at - client.camera.position
+        return fitted_pose(points, direction, client.camera.fov, client.camera.aspect)
+
+    def set_view(self, kind: str, clients: list | None = None) -> None:
+        """Camera presets, for the tabs given (a key or button: the tab it came from) or
+        every open view (the API): 'top' (top-down over the team and what is near it),
+        'team' or 'scene' (the team, or it with the obstacles and references, fitted in
+        view from the direction the view has). They aim at the team shown: in the past
+        while the timeline shows the past."""
+        snap = self.loop.snapshot
+        team = self._team_shown(snap)
+        for client in clients if clients is not None else list(self.server.get_clients().values()):
+            if client is None:
+                continue
+            try:
+                self._put_camera(client, *self._fit(client, kind, team, snap))
+            except (AssertionError, ValueError):  # this client has not reported its camera yet
+                continue
 
     def _sync_obstacles(self, snap: Snapshot, t: float) -> None:
         scene = self.server.scene
@@ -428,6 +619,7 @@ class SceneView:
                 control = scene.add_transform_controls(
                     f"/obstacles/{oid}",
                     scale=GIZMO_SCALE,
+                    fixed=True,
                     active_axes=(True, True, False),
                     disable_rotations=True,
                     position=(float(grip[0]), float(grip[1]), 0.0),
@@ -435,6 +627,7 @@ class SceneView:
                 )
                 verts, faces = extrude(poly - grip, 0.6)
                 scene.add_mesh_simple(f"/obstacles/{oid}/body", verts, faces, color=(90, 90, 100), opacity=0.8)
+                scene.add_label(f"/obstacles/{oid}/label", oid, position=(0.0, 0.0, 1.2))  # as "Remove it" lists it
                 if np.any(ob.velocity):
                     tip = np.r_[8.0 * ob.velocity, 0.8]  # where it will be in 8 s
                     scene.add_arrows(
@@ -503,7 +696,7 @@ class SceneView:
         # The black line is the reference followed now, live: hidden while the past is shown
         # (the plan then in use is the orange one, the original the grey one).
         self._reference.points = polyline(np.zeros((0, 2)))
-        self._follow(tl.pose[d])  # the camera goes with the team shown
+        self._follow(tl.pose[d, :, :2])  # the camera goes with the team shown
         for control, _ in self._obstacle_nodes.values():
             control.visible = False
         index, polygons, moved = obstacles_at(tl.rec, t)
@@ -566,7 +759,7 @@ class SceneView:
             self._sync_obstacles(snap, t_shown)
             if time.monotonic() - self._last_follow > 0.2:
                 self._last_follow = time.monotonic()
-                self._follow(state)
+                self._follow(state[:, :2])
             if snap.version != self._last_plot_version:
                 self._last_plot_version = snap.version
                 for i, node in enumerate(self._trail_nodes):
@@ -585,9 +778,7 @@ class SceneView:
         """The controls say what the simulation has."""
         self._show_weights(snap)
         self.play.label = "Pause" if snap.running else "Play"
-        lo, hi = self.speed.min, self.speed.max
-        if abs(self.speed.value - snap.speed) > 1e-9 and lo <= snap.speed <= hi:
-            self.speed.value = snap.speed
+        self._show_speed(snap.speed)
         if snap.formation != self._formation_shown:  # set elsewhere (the API, Reset, a load)
             self._formation_shown = snap.formation
             self.shape.value, self.spacing.value = snap.formation

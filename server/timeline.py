@@ -37,6 +37,17 @@ def plan_at(rec: dict[str, Any], t: float) -> np.ndarray:
     return np.asarray(plans[-1]["xy"], float) if plans else np.zeros((0, 2))
 
 
+def event_time(rec: dict[str, Any], event: dict[str, Any]) -> float:
+    """Where a jump to an event goes: its time, or for a replan the time its plan came into
+    use. Live, a replan is asked for ahead of time and adopted later: a jump to the asking
+    time once showed no plan at all (issue 23)."""
+    t = float(event["t"])
+    if event["kind"] != "replan":
+        return t
+    starts = [p["t"] for p in rec["plans"] if p["t"] >= t - 1e-9]
+    return float(starts[0]) if starts else t
+
+
 def obstacles_at(rec: dict[str, Any], t: float) -> tuple[int, list[np.ndarray], list[np.ndarray]]:
     """The set of obstacles in force at t: its index (-1 before any), each obstacle's
     polygon (V, 2) when the set began, and how far each has moved since, (2,)."""
@@ -85,13 +96,15 @@ class Timeline:
         """time.monotonic() of the last move of the timeline (the benchmark's scrub latency)."""
         self.recorded: Recorded | None = None
         self._marks: tuple = ()
+        self._jumps: dict[str, float] = {}
+        """Each "Jump to" choice's time (see event_time)."""
         self._refreshed = 0.0
         self._builder = ThreadPoolExecutor(1, thread_name_prefix="timeline")
         self._building: Future | None = None
         self._building_for = -1
         """The run (scenario version) the recording being built is of."""
         self._run_version = -1
-        with gui.add_folder("Timeline"):
+        with gui.add_folder("Timeline", order=20):
             self.slider = gui.add_slider("Time (s)", min=0.0, max=1e-3, step=STEP, initial_value=1e-3)
             self._pushed_stamp = self.slider.update_timestamp
             """The slider's stamp after this side's last move of it (`refresh`)."""
@@ -108,8 +121,8 @@ class Timeline:
 
     def _jumped(self, event: viser.GuiEvent) -> None:
         choice = self.jump.value
-        if event.client is not None and choice != NO_EVENT:
-            self.show(float(choice.split(" s:")[0]))
+        if event.client is not None and choice in self._jumps:
+            self.show(self._jumps[choice])
 
     def show(self, t: float) -> None:
         """Show the run at time t (clipped to what has been run). The recording is rebuilt
@@ -164,7 +177,9 @@ class Timeline:
             fresh = building.exception() is None and self._building_for == snap.scenario_version
             rec = building.result() if fresh else None
             events = rec["events"] if rec is not None else []
-            options = [NO_EVENT, *(f"{e['t']:.1f} s: {e['kind']}: {e['label']}" for e in events)]
+            jumps = {f"{e['t']:.1f} s: {e['kind']}: {e['label']}": event_time(rec, e) for e in events}
+            self._jumps = jumps
+            options = [NO_EVENT, *jumps]
             if tuple(self.jump.options) != tuple(options):
                 self.jump.options = options
             marks = tuple(GuiSliderMark(value=round(e["t"], 2), label=None) for e in events)

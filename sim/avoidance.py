@@ -292,7 +292,12 @@ class Avoidance:
         base = Delayed(self.original, delay) if delay else self.original
         # The first run of conflicts, on the reference followed or on the original one (the
         # plan ends on it), and the time to get back up to speed after a stop, decide M.
-        base_hits = self._conflicts(base, obstacles, t0, s.max_steps * self.period)
+        # [gap] A detour dropped because the original is clear again rejoins it within the
+        # look-ahead: conflicts further on are another need's. Looking as far as the longest
+        # plan once aimed a rejoin at an obstacle's far side (Example 1's wall, 40 s on) that
+        # it could not reach, and the detour round an obstacle moved away stayed (issue 23).
+        horizon = s.lookahead if reason == "detour no longer needed" else s.max_steps * self.period
+        base_hits = self._conflicts(base, obstacles, t0, horizon)
         all_hits = np.concatenate([hits, base_hits])
         last = first_episode_end(all_hits, 2.0 * s.rejoin_time) if len(all_hits) else t0
         last = max(last, t0 + 2.0 * self._stopping_time(base.state(np.array([t0]))[0]))
@@ -372,6 +377,8 @@ class Avoidance:
             # again at the next sample (the situation changes as the team comes nearer).
             action = Action.KEPT_LAST_PLAN
             self._next_attempt = t + self.period
+            # A detour that is no longer needed is asked to end again at the next attempt.
+            self._moved = self._moved or need.reason == "detour no longer needed"
         else:
             self._stop_here(t)
             action = Action.STOPPING

@@ -141,6 +141,12 @@ class TeamController:
             )
         return out
 
+    def solves(self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray, weights: Weights) -> bool:
+        """Whether every robot's SDP (27) solves at these weights (no fallback, no diagnosis)."""
+        inputs = self.sdp_inputs(e_tilde, places_ahead, u_place, weights)
+        q_i = self.formation.q_scalar(weights.q1, weights.q2)
+        return all(res.ok and bool(np.all(np.isfinite(res.u))) for res in self._solve_all(inputs, weights, q_i))
+
     def _solve(self, data: SdpInput, weights: Weights, q_i: float) -> SdpResult:
         return compiled_sdp(self.b1, self.b2, data.vertices.shape[0]).solve(data, weights, q_i)
 
@@ -172,10 +178,13 @@ class TeamController:
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
         relaxed = self._solve(data, replace(weights, gamma=GAMMA_LARGE), q_i)
         if relaxed.ok:
+            # The state as much as the weights: at the default weights a robot knocked far off
+            # its place (a box dropped on the team) lands here, and "for these weights" alone
+            # sent the user to retune what was fine (issue 23).
             return (
                 f"(27c)-(27d): {result.status.split(':')[0]} at gamma = {weights.gamma:g}, "
-                f"solved at gamma = {GAMMA_LARGE:g}: "
-                "gamma too small for these weights"
+                f"solved at gamma = {GAMMA_LARGE:g}: gamma too small for this robot's error now "
+                f"(position error {float(np.hypot(*data.ae[:2])):.2f} m a sample on, heading error {e3:+.2f} rad)"
             )
         if abs(place[3]) < 1e-3:
             return "(27d): the reference is at rest (v_d = 0): the sideways error is not controllable"

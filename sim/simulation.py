@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from sim.avoidance import Avoidance, Need, ReplanEvent
+from sim.bands import Band, workable_band
 from sim.controller import ControlDecision, TeamController, shifted_error
 from sim.formation import reshaped
 from sim.obstacles import Obstacle, point_segment_distance, swept_clearance
@@ -26,7 +27,7 @@ from sim.reference import Reference, place_states
 from sim.robot import Team, rk4_integrate
 from sim.safety import filter_inputs
 from sim.scenario import Scenario
-from sim.sdp import Weights
+from sim.sdp import WEIGHT_RANGES, Weights
 from sim.separation import ApartResult, Steering, keep_apart, steer
 
 TRAIL = 120
@@ -246,6 +247,18 @@ class Simulation:
         self.state = dense[-1]
         self.k += 1
         return record
+
+    def weight_band(self, name: str) -> Band | None:
+        """Where weight `name` (q1, q2, q3, r, gamma) can go with every robot's SDP (27)
+        still solving at the present state, the other weights as they are (sim.bands)."""
+        places, u_place = self.places_ahead(self.t, self.scenario.controller.lookahead)
+        e_tilde = shifted_error(self.state, places[0])
+        lo, hi = WEIGHT_RANGES[name]
+
+        def solves(value: float) -> bool:
+            return self.controller.solves(e_tilde, places, u_place[0], replace(self.weights, **{name: value}))
+
+        return workable_band(solves, float(getattr(self.weights, name)), lo, hi)
 
     def view(self) -> Simulation:
         """A copy that later steps leave as it is (records, events and plans copied, the

@@ -18,6 +18,7 @@ from PIL import Image
 
 from server.app import create_app
 from server.local import CHROMIUM, CHROMIUM_FLAGS, free_port, serving
+from server.scene import GIZMO_SCALE
 from server.settings import Settings
 from sim.obstacles import Obstacle
 
@@ -83,7 +84,7 @@ def test_scene_slider_and_drag(live, browser):
     page.wait_for_selector("canvas", timeout=30000)
     client = wait_for(lambda: next(iter(scene.server.get_clients().values()), None), 30, "the scene's client")
     wait_for(lambda: client.camera.update_timestamp > 0, 10, "the client to report its camera")
-    scene.follow.value = False
+    scene._follow_boxes[client.client_id].value = False
     client.camera.position = (-47.0, -8.0, 15.0)  # the team and, later, the box between the panels
     client.camera.look_at = (-47.0, 1.0, 0.0)
     time.sleep(2.0)
@@ -131,8 +132,12 @@ def test_scene_slider_and_drag(live, browser):
     # The gizmo sits on the box's corner nearest the team, half a metre in, not at its centre.
     grip = np.r_[scene._obstacle_nodes[oid][0].position[:2], 0.0]
     assert np.linalg.norm(grip[:2] - np.array([-42.65, 4.35])) < 0.1, grip
-    start = project(client.camera, canvas, grip + np.array([0.0, 1.8, 0.0]))  # on the y arrow's shaft
-    end = project(client.camera, canvas, grip + np.array([0.0, 1.8 - 4.75, 0.0]))
+    # The handles keep their size on the screen (GIZMO_SCALE px): the y arrow's shaft is
+    # found along the screen direction of +y from the grip, half the handle's size out.
+    at = np.array(project(client.camera, canvas, grip))
+    along = np.array(project(client.camera, canvas, grip + np.array([0.0, 1.0, 0.0]))) - at
+    start = at + 0.5 * GIZMO_SCALE * along / np.linalg.norm(along)
+    end = start + np.array(project(client.camera, canvas, grip + np.array([0.0, -4.75, 0.0]))) - at
     page.mouse.move(*start)
     page.mouse.down()
     page.mouse.move(*end, steps=25)
@@ -185,11 +190,17 @@ def newest_client(scene, known: set):
     # The page puts its camera at the server's initial camera in a React effect once that
     # arrives, which on a loaded machine can come after its first camera report: a pose
     # set in between is overwritten (the view "turned" by the initial camera's 52.7 degrees).
-    wait_for(
-        lambda: np.allclose(client.camera.position, scene.server.initial_camera.position, atol=0.5),
-        20,
-        "the page's camera at the initial camera",
-    )
+    initial = scene.server.initial_camera
+
+    def at_initial() -> bool:  # as the initial camera looks: the follow may have moved it since
+        seen, wanted = client.camera.position - client.camera.look_at, initial.position - initial.look_at
+        return bool(np.linalg.norm(seen - wanted) < 1.0)
+
+    try:
+        wait_for(at_initial, 60, "the page's camera at the initial camera")
+    except AssertionError:
+        seen, wanted = client.camera.position - client.camera.look_at, initial.position - initial.look_at
+        raise AssertionError(f"the page's camera looks along {seen}, not the initial camera's {wanted}") from None
     return client
 
 
@@ -203,7 +214,7 @@ def test_follow_translates_and_a_late_page_sees_the_team(live, browser):
     page.goto(scene_url + "/")
     page.wait_for_selector("canvas", timeout=30000)
     client = newest_client(scene, known)
-    scene.follow.value = True
+    assert scene.follows(client)  # each tab follows the team until it says otherwise
     team = loop.snapshot.state[:, :2].mean(axis=0)
     position, target = np.array([team[0], team[1] - 3.0, 25.0]), np.r_[team, 0.0]  # nearly top-down, by hand
     with client.atomic():
@@ -267,7 +278,9 @@ def test_controls_plots_and_views_say_what_is_true(live, browser):
     for _ in range(4):
         loop.call(loop.step_once)
 
-    # Plots: big enough, robots in distinct colours that are not grey, seconds on the x axis.
+    # Plots: closed to a strip at first (the scene comes first); opened, big enough, robots
+    # in distinct colours that are not grey, seconds on the x axis.
+    page.get_by_text("Plots", exact=True).first.click()
     page.wait_for_function("document.querySelectorAll('.uplot').length >= 4", timeout=20000)
     time.sleep(1.0)
     for size in page.eval_on_selector_all(".uplot canvas", "cs => cs.map(c => c.getBoundingClientRect().toJSON())"):
@@ -299,21 +312,24 @@ def test_controls_plots_and_views_say_what_is_true(live, browser):
     assert "gamma" in scene._notice
     page.wait_for_function("document.body.innerText.includes('Refused')", timeout=5000)
 
-    # The top-down preset: key t in the page at / looks straight down at the team.
+    # The top-down preset: key t in the 3D view looks straight down at the team.
     home = browser.new_page(viewport={"width": 1200, "height": 800})
     home.goto(http + "/")
     home.wait_for_function("document.getElementById('status').textContent.includes('real-time factor')")
     assert "-x" not in home.locator("#status").inner_text()  # it once read "real-time factor -x"
-    home.locator("h1").click()  # the page, not the embedded scene, has the focus
+    home.close()
 
     def looks_down() -> bool:
         direction = np.asarray(client.camera.look_at) - np.asarray(client.camera.position)
         return direction[2] / np.linalg.norm(direction) < -0.99
 
     assert not looks_down()
-    home.keyboard.press("t")
+    page.keyboard.press("Escape")  # out of the gamma box
+    page.locator("canvas").first.focus()
+    page.keyboard.press("t")
     wait_for(looks_down, 10, "the key t to give a top-down view")
-    home.close()
+    client.camera.position, client.camera.look_at = (-60.0, -12.0, 12.0), (-50.0, 0.0, 0.0)
+    wait_for(lambda: not looks_down(), 10, "the view to turn back")
     assert api("POST", "/api/view/top") == 204  # the same through the API
     time.sleep(1.0)
     assert looks_down()
@@ -486,3 +502,199 @@ def test_formation_changed_from_the_page_keeps_robots_apart(browser):
         off = np.linalg.norm(log["state"][-1, :, :2] - log["reference"][-1, :, :2], axis=1)
         assert off.max() < 0.1, off
         page.close()
+
+
+# -- Issue 23: the page shows the team -----------------------------------------------------
+def scene_in(page, http: str):
+    """The page at / and the scene's frame in it, once the scene's canvas is there."""
+    page.goto(http + "/")
+    page.wait_for_function("document.getElementById('scene').src.length > 0", timeout=30000)
+    frame = page.frame_locator("#scene")
+    frame.locator("canvas").first.wait_for(timeout=90000)  # tens of seconds on a loaded machine
+    return next(f for f in page.frames if f.url.startswith(page.evaluate("document.getElementById('scene').src")))
+
+
+def unseen_robots(frame, client, scene, offset=(0.0, 0.0)) -> list[str]:
+    """The robots a person cannot see: each robot as drawn, projected through the camera
+    the page reports, must land on the canvas and on nothing laid over it (the element at
+    that pixel is the canvas itself). offset: where the frame sits in the page."""
+    canvas = frame.locator("canvas").first.bounding_box()
+    points = [project(client.camera, canvas, np.r_[robot.position[:2], 0.12]) for robot in list(scene._robots)]
+    local = [[x - offset[0], y - offset[1]] for x, y in points]
+    tags = frame.evaluate(
+        "(pts) => pts.map(([x, y]) => { const e = document.elementFromPoint(x, y); return e ? e.tagName : 'none'; })",
+        local,
+    )
+    problems = []
+    for i, ((x, y), tag) in enumerate(zip(points, tags, strict=True)):
+        inside = canvas["x"] < x < canvas["x"] + canvas["width"] and canvas["y"] < y < canvas["y"] + canvas["height"]
+        if not inside or tag != "CANVAS":
+            where = "off the canvas" if not inside else f"under {tag}"
+            problems.append(f"robot {i + 1} at ({x:.0f}, {y:.0f}) {where}")
+    return problems
+
+
+def team_seen(frame, client, scene, offset, what: str, timeout: float = 20.0) -> None:
+    last: list[str] = []
+
+    def seen() -> bool:
+        nonlocal last
+        last = unseen_robots(frame, client, scene, offset)
+        return not last
+
+    try:
+        wait_for(seen, timeout, what)
+    except AssertionError:
+        raise AssertionError(f"{what}: {last}") from None
+
+
+def frame_offset(page) -> tuple[float, float]:
+    box = page.locator("#scene").bounding_box()
+    return box["x"], box["y"]
+
+
+@pytest.mark.parametrize("size", [(1280, 720), (1440, 900), (1920, 1080), (900, 800)])
+def test_the_scene_is_the_main_area_and_nothing_covers_it(live, browser, size):
+    """At 1440x900 the docked plots left a 546 px canvas, the control panel floated over its
+    right 320 px, and the camera put the team there. Now the canvas is at least 60% of a
+    desktop window (the explanation and the plots folded away), and the control panel sits
+    beside it: the canvas's middle, where the camera puts the team, is the canvas."""
+    _, http, _ = live
+    width, height = size
+    page = browser.new_page(viewport={"width": width, "height": height})
+    frame = scene_in(page, http)
+    canvas = frame.locator("canvas").first.bounding_box()
+    share = canvas["width"] * canvas["height"] / (width * height)
+    if width >= 1280:
+        assert share >= 0.6, f"the scene is {share:.0%} of the window"
+    x0, y0 = frame_offset(page)
+    for fx, fy in ((0.5, 0.5), (0.25, 0.5), (0.75, 0.5), (0.5, 0.25), (0.5, 0.75)):
+        x, y = canvas["x"] + fx * canvas["width"] - x0, canvas["y"] + fy * canvas["height"] - y0
+        tag = frame.evaluate("([x, y]) => document.elementFromPoint(x, y).tagName", [x, y])
+        assert tag == "CANVAS", f"{tag} covers the canvas at {fx:.0%}, {fy:.0%}"
+    # The explanation is a click away, and narrows the scene rather than covering it.
+    page.get_by_role("button", name="About & keys").click()
+    page.wait_for_function("!document.getElementById('about').hidden")
+    assert page.locator("#about").bounding_box()["x"] + page.locator("#about").bounding_box()["width"] <= (
+        page.locator("#scene").bounding_box()["x"] + 1
+    )
+    page.screenshot(path=str(ARTIFACTS / f"browser-layout-{width}x{height}.png"))
+    page.close()
+
+
+SHIPPED = sorted(p.stem for p in Path(__file__).resolve().parent.parent.joinpath("sim", "scenarios").glob("*.toml"))
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_robot_is_seen_through_a_whole_run(browser, name):
+    """Issue 23: no robot was visible at t = 5-90 s of Example 1 at 1440x900, and with the
+    plots folded the follow drifted the team under the panel by t = 62 s. Here, at
+    1280x720 (the smallest desktop size), each shipped scenario is run to its end at 10x
+    and every robot, as drawn and projected through the page's own camera, is on the
+    visible, uncovered canvas at every look (twice a second)."""
+    from sim.scenario import find_scenario, load_scenario
+
+    scenario = load_scenario(find_scenario(name))
+    http_port, viser_port = free_port(), free_port()
+    app = create_app(Settings(port=http_port, viser_port=viser_port, autoplay=False), scenario=scenario)
+    with serving(app, http_port):
+        loop, scene = app.state.loop, app.state.scene
+        page = browser.new_page(viewport={"width": 1280, "height": 720})
+        known = set(scene.server.get_clients())
+        frame = scene_in(page, f"http://127.0.0.1:{http_port}")
+        client = newest_client(scene, known)
+        offset = frame_offset(page)
+        team_seen(frame, client, scene, offset, f"{name} opened")
+        loop.call(lambda: loop.set_speed(10.0))
+        loop.call(lambda: loop.set_running(True))
+        looks, end = 0, time.monotonic() + 120.0 + 10.0 * scenario.duration  # a loaded machine runs slower
+        while not loop.snapshot.finished:
+            assert time.monotonic() < end, f"{name} did not finish"
+            problems = unseen_robots(frame, client, scene, offset)
+            assert not problems, f"{name} at t = {loop.snapshot.t:.1f} s: {problems}"
+            looks += 1
+            time.sleep(0.5)
+        assert looks >= 5
+        page.screenshot(path=str(ARTIFACTS / f"browser-run-{name}.png"))
+        page.close()
+
+
+@pytest.mark.parametrize("size", [(1440, 900), (1920, 1080)])
+def test_the_team_is_seen_after_reset_fit_load_a_late_page_and_the_scene_alone(browser, size):
+    """After Reset, Load, Fit team, on a page opened mid-run and on /scene alone, every
+    robot is on the uncovered canvas; Reset keeps the user's zoom; each tab has its own
+    follow and presets (unticking it or pressing Top-down in one tab once did it in all)."""
+    from sim.scenario import find_scenario, load_scenario
+
+    width, height = size
+    http_port, viser_port = free_port(), free_port()
+    app = create_app(Settings(port=http_port, viser_port=viser_port, autoplay=False))
+    http = f"http://127.0.0.1:{http_port}"
+    with serving(app, http_port):
+        loop, scene = app.state.loop, app.state.scene
+        page = browser.new_page(viewport={"width": width, "height": height})
+        known = set(scene.server.get_clients())
+        frame = scene_in(page, http)
+        client = newest_client(scene, known)
+        offset = frame_offset(page)
+        team_seen(frame, client, scene, offset, "the page opened")
+        loop.call(lambda: loop.set_speed(5.0))
+        loop.call(lambda: loop.set_running(True))
+        wait_for(lambda: loop.snapshot.t > 20.0, 60, "the run to reach 20 s")
+
+        # Zoom in by hand, then Reset: the team at once, at the same zoom.
+        team = loop.snapshot.state[:, :2].mean(axis=0)
+        scene._follow_boxes[client.client_id].value = False
+        client.camera.position, client.camera.look_at = (team[0] - 6.0, team[1] - 5.0, 5.0), (team[0], team[1], 0.0)
+        settled(client)
+        distance = np.linalg.norm(client.camera.position - client.camera.look_at)
+        loop.call(loop.reset)
+        team_seen(frame, client, scene, offset, "after Reset")
+        settled(client)
+        assert abs(np.linalg.norm(client.camera.position - client.camera.look_at) - distance) < 0.1 * distance
+
+        # Fit team from the tab's own View folder.
+        client.camera.position, client.camera.look_at = (150.0, 150.0, 20.0), (150.0, 160.0, 0.0)
+        settled(client)
+        page.frame_locator("#scene").get_by_role("button", name="Fit team").click()
+        team_seen(frame, client, scene, offset, "after Fit team")
+
+        # Load another team.
+        loop.call(lambda: loop.load_scenario(load_scenario(find_scenario("circle"))))
+        team_seen(frame, client, scene, offset, "after Load")
+        loop.call(lambda: loop.set_running(True))
+        wait_for(lambda: loop.snapshot.t > 10.0, 60, "the circle to run 10 s")
+
+        # A page opened mid-run, and /scene alone: both on the team. The second tab's own
+        # follow unticked and its Top-down pressed leave the first tab as it was.
+        scene._follow_boxes[client.client_id].value = True
+        late = browser.new_page(viewport={"width": width, "height": height})
+        known = set(scene.server.get_clients())
+        late_frame = scene_in(late, http)
+        late_client = newest_client(scene, known)
+        team_seen(late_frame, late_client, scene, frame_offset(late), "a page opened mid-run")
+        alone = browser.new_page(viewport={"width": 1440, "height": 900})
+        known = set(scene.server.get_clients())
+        alone.goto(f"{http}/scene")  # redirected to the scene's own port
+        alone.wait_for_selector("canvas", timeout=90000)
+        alone_client = newest_client(scene, known)
+        team_seen(alone.main_frame, alone_client, scene, (0.0, 0.0), "/scene alone at 1440x900")
+        alone.screenshot(path=str(ARTIFACTS / "browser-scene-alone.png"))
+
+        loop.call(lambda: loop.set_running(False))
+        settled(client)
+        before = np.r_[client.camera.position, client.camera.look_at]
+        late.frame_locator("#scene").get_by_label("Camera follows the team").uncheck()
+        wait_for(lambda: not scene.follows(late_client), 10, "the second tab's follow to be unticked")
+        assert scene.follows(client)
+        late.frame_locator("#scene").get_by_role("button", name="Top-down").click()
+        wait_for(
+            lambda: (d := late_client.camera.look_at - late_client.camera.position)[2] / np.linalg.norm(d) < -0.99,
+            10,
+            "the second tab to look down",
+        )
+        time.sleep(1.0)  # anything sent to the first tab would be echoed back by now
+        assert np.allclose(np.r_[client.camera.position, client.camera.look_at], before, atol=1e-3)
+        page.screenshot(path=str(ARTIFACTS / f"browser-views-{width}x{height}.png"))
+        for p in (page, late, alone):
+            p.close()

@@ -160,3 +160,29 @@ def test_a_detour_no_longer_needed_is_dropped(example1):
     late = log["t"] >= 52.0
     np.testing.assert_allclose(log["reference"][late, 0], log["original_reference"][late], atol=1e-6)
     assert np.all(np.abs(log["input"]) <= example1.params.u_max_array + 1e-12)
+
+
+@pytest.mark.slow
+def test_a_box_dragged_clear_mid_detour_drops_the_detour(example1):
+    """Issue 23: a box put 10 m ahead of the team at 3 s is planned round; dragged clear
+    (to y = 7) at 9.5 s, the detour stayed, with "no way round: the team is shut in by the
+    obstacles - kept last plan": the rejoin plan was aimed 40 s on, at the far side of
+    Example 1's wall. Now the detour is dropped: the team is back on the original reference
+    within the plan's length, and no event says the team is shut in."""
+    with Simulation(example1) as sim:
+        sim.run(3.0)
+        lead = sim.state[0]
+        centre = lead[:2] + 10.0 * np.array([np.cos(lead[2]), np.sin(lead[2])])
+        box = Obstacle.from_vertices(np.array([[-0.75, -0.75], [0.75, -0.75], [0.75, 0.75], [-0.75, 0.75]]) + centre)
+        wall = list(sim.obstacles)
+        sim.set_obstacles([*wall, box])
+        sim.run(6.5)
+        assert sim.avoidance.plan is not None and sim.avoidance.plan.status == "optimal"
+        sim.set_obstacles([*wall, box.translated(np.array([0.0, 7.0 - centre[1]]))])
+        sim.run(15.0)
+        log = log_arrays(sim)
+    events = [(e.t, e.reason, e.action) for e in sim.avoidance.events]
+    assert (9.5, "detour no longer needed", "new plan") in events, events
+    assert not any("shut in" in e.status for e in sim.avoidance.events)
+    late = (log["t"] >= 24.0) & (log["t"] <= 30.0)  # before the wall's own replan at 36.5 s
+    np.testing.assert_allclose(log["reference"][late, 0], log["original_reference"][late], atol=1e-6)
