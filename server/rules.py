@@ -30,11 +30,11 @@ class RuleError(ValueError):
     """A request that the live simulation refuses; the message says why."""
 
 
-def typed_number(text: str, what: str) -> float:
+def typed_number(text: object, what: str) -> float:
     """The number a person typed in a box: any form Python reads (`1e3`, `2.5e1`, `.001`,
     `1e-3`), surrounding spaces ignored. Anything else is refused in words: a decimal comma
     is not guessed at (`0,5` once became 5), and neither is a non-finite value."""
-    cleaned = text.strip()
+    cleaned = str(text).strip()  # a websocket message may carry any JSON value
     if "," in cleaned:
         raise RuleError(f"{what}: {cleaned!r} has a comma; write the decimal point as '.', as in 0.5")
     try:

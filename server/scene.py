@@ -138,6 +138,8 @@ class SceneView:
         """Per obstacle, its gizmo's offset from the obstacle's centre."""
         self._follow_boxes: dict[int, viser.GuiCheckboxHandle] = {}
         """Per open tab (viser client id), its own "Camera follows the team"."""
+        self._put_back = False
+        """A control's refused value is to be put back by the next frame (_sync_controls)."""
         self._opened_tabs: set[int] = set()
         """Tabs whose camera this side has put on the team (see _opened)."""
         self._team_key: tuple = ()
@@ -268,7 +270,7 @@ class SceneView:
                 value = check_speed(read())
             except RuleError as exc:
                 self._refuse(str(exc))
-                self._show_speed(loop.snapshot.speed)
+                self._put_back = True  # by the next frame: a callback writing the box raced the next message
                 return
             if value != loop.snapshot.speed:
                 self._submit(lambda: loop.set_speed(value))
@@ -396,7 +398,7 @@ class SceneView:
             value = typed_number(text, name)
         except RuleError as exc:
             self._refuse(str(exc))
-            self._show_weights(self.loop.snapshot)
+            self._put_back = True  # by the next frame: a callback writing the box raced the next message
             return
         self._set_weight(name, value)
 
@@ -406,13 +408,13 @@ class SceneView:
         loop = self.loop
         current = getattr(loop.snapshot.weights, name)
         if value == current:
-            self._show_weights(loop.snapshot)  # `2e0` for 2: the box shows the value as it is
+            self._put_back = True  # by the next frame: a callback writing the box raced the next message
             return
         try:
             check_weights(loop.snapshot.weights, **{name: value})
         except RuleError as exc:
             self._refuse(str(exc))
-            self._show_weights(loop.snapshot)
+            self._put_back = True  # by the next frame: a callback writing the box raced the next message
             return
         self._submit(lambda: loop.update_weights(**{name: value}))
 
@@ -731,6 +733,9 @@ class SceneView:
             if snap.scenario_version != self._scenario_version:
                 self._rebuild_team(snap)
             self.timeline.refresh(snap)
+            if self._put_back:  # a refused value: the controls say what the simulation has
+                self._put_back = False
+                self._sync_controls(snap)
             state, t_shown = self._display_state(snap)
             for i in range(len(self._robots)):
                 trail = self._trails[i]
@@ -789,6 +794,9 @@ class SceneView:
             self._last_status = time.monotonic()
             notice = self._notice if time.monotonic() < self._notice_until else ""
             text = status_text(snap, t_shown, self.updates_per_second, notice)
+            views = len(self._follow_boxes)
+            if views > 1:  # one simulation, shared: each tab has only its camera to itself
+                text += f"  \n{views} views open on this simulation: the run is shared, each view's camera its own"
             shown = self.timeline.shown
             if shown is not None:
                 text = f"**Showing t = {shown:.2f} s** of the run (Live returns to now)  \n" + text

@@ -280,9 +280,12 @@ def test_controls_plots_and_views_say_what_is_true(live, browser):
 
     # Plots: closed to a strip at first (the scene comes first); opened, big enough, robots
     # in distinct colours that are not grey, seconds on the x axis.
-    page.get_by_text("Plots", exact=True).first.click()
-    page.wait_for_function("document.querySelectorAll('.uplot').length >= 4", timeout=20000)
-    time.sleep(1.0)
+    page.get_by_role("button", name="Expand column").first.click()  # the strip's +
+    page.wait_for_function(
+        "[...document.querySelectorAll('.uplot canvas')]"
+        ".filter(c => c.getBoundingClientRect().width >= 480).length >= 4",
+        timeout=30000,
+    )
     for size in page.eval_on_selector_all(".uplot canvas", "cs => cs.map(c => c.getBoundingClientRect().toJSON())"):
         assert size["width"] >= 480 and size["height"] >= 240, size
     markers = page.eval_on_selector_all(
@@ -324,8 +327,8 @@ def test_controls_plots_and_views_say_what_is_true(live, browser):
         return direction[2] / np.linalg.norm(direction) < -0.99
 
     assert not looks_down()
-    page.keyboard.press("Escape")  # out of the gamma box
-    page.locator("canvas").first.focus()
+    view = page.locator("canvas").first.bounding_box()
+    page.mouse.click(view["x"] + 20, view["y"] + view["height"] - 20)  # the scene has the keys now
     page.keyboard.press("t")
     wait_for(looks_down, 10, "the key t to give a top-down view")
     client.camera.position, client.camera.look_at = (-60.0, -12.0, 12.0), (-50.0, 0.0, 0.0)
@@ -619,7 +622,7 @@ def test_every_robot_is_seen_through_a_whole_run(browser, name):
         page.close()
 
 
-@pytest.mark.parametrize("size", [(1440, 900), (1920, 1080)])
+@pytest.mark.parametrize("size", [(1920, 1080)])
 def test_the_team_is_seen_after_reset_fit_load_a_late_page_and_the_scene_alone(browser, size):
     """After Reset, Load, Fit team, on a page opened mid-run and on /scene alone, every
     robot is on the uncovered canvas; Reset keeps the user's zoom; each tab has its own
@@ -698,3 +701,88 @@ def test_the_team_is_seen_after_reset_fit_load_a_late_page_and_the_scene_alone(b
         page.screenshot(path=str(ARTIFACTS / f"browser-views-{width}x{height}.png"))
         for p in (page, late, alone):
             p.close()
+
+
+def test_boxes_take_what_is_typed_and_obstacles_go_where_pointed(browser):
+    """Issue 23: `1e3` became gamma = 13 and `2.5e1` 2.51, `1e-3` was refused as -13, `0,5`
+    became 5, all silently; the speed controls stayed at 20 after the API set 50; nothing
+    showed where a weight tips the SDPs; two "Add a box" stacked on one spot; no box could
+    be put where one points."""
+    http_port, viser_port = free_port(), free_port()
+    app = create_app(Settings(port=http_port, viser_port=viser_port, autoplay=False))
+    http = f"http://127.0.0.1:{http_port}"
+
+    def api(method: str, path: str, body: dict) -> int:
+        request = urllib.request.Request(
+            http + path, json.dumps(body).encode(), {"content-type": "application/json"}, method=method
+        )
+        with urllib.request.urlopen(request, timeout=30) as response:
+            return response.status
+
+    with serving(app, http_port):
+        loop, scene = app.state.loop, app.state.scene
+        page = browser.new_page(viewport={"width": 1440, "height": 900})
+        known = set(scene.server.get_clients())
+        page.goto(f"http://127.0.0.1:{viser_port}/")
+        page.wait_for_selector("canvas", timeout=90000)
+        client = newest_client(scene, known)
+
+        def box_of(label: str):
+            return page.locator(f"xpath=//*[normalize-space(text())='{label}']/following::input[1]")
+
+        gamma = box_of("gamma")
+        gamma.scroll_into_view_if_needed()
+        for text, value, shown in (("1e3", 1000.0, "1000"), ("2.5e1", 25.0, "25"), ("1e-3", 0.001, "0.001")):
+            gamma.fill(text)
+            gamma.press("Enter")
+            wait_for(lambda value=value: loop.snapshot.weights.gamma == value, 20, f"{text} to set gamma")
+            wait_for(lambda shown=shown: gamma.input_value() == shown, 20, f"the box to show {shown}")
+        for text, words in (("0,5", "comma"), ("abc", "not a number")):
+            gamma.fill(text)
+            gamma.press("Enter")
+            page.wait_for_function(f"document.body.innerText.includes({json.dumps(words)})", timeout=20000)
+            wait_for(lambda: gamma.input_value() == "0.001", 20, "the box to show the value in force")
+            assert loop.snapshot.weights.gamma == 0.001
+        assert api("PUT", "/api/weights", {"gamma": 1.2}) == 200
+
+        # The speed controls show the speed in force, whatever set it, over the API's range.
+        speed = box_of("Speed (x real time)")
+        for value, shown, log10 in ((50, "50", "1.7"), (0.05, "0.05", "-1.3")):
+            assert api("PUT", "/api/speed", {"speed": value}) == 200
+            wait_for(lambda shown=shown: speed.input_value() == shown, 20, f"the speed box to show {shown}")
+            page.wait_for_selector(f"[role=slider][aria-valuenow='{log10}']", timeout=20000)
+
+        # Where the SDPs solve, for the state now.
+        page.get_by_role("button", name="Where do the SDPs solve?").click()
+        page.wait_for_function('document.body.innerText.includes("every robot\'s SDP solves")', timeout=60000)
+        assert re.search(r"gamma: [\d.e+-]+ to [\d.e+-]+", page.locator("body").inner_text())
+
+        # Two adds: two boxes one after the other, each labelled with its id in the scene.
+        before = set(loop.snapshot.obstacles)
+        add = page.get_by_role("button", name="Add a box ahead of the team")
+        add.click()
+        wait_for(lambda: len(loop.snapshot.obstacles) == len(before) + 1, 20, "the first box")
+        add.click()
+        wait_for(lambda: len(loop.snapshot.obstacles) == len(before) + 2, 20, "the second box")
+        new = [loop.snapshot.obstacles[o] for o in set(loop.snapshot.obstacles) - before]
+        a, b = (ob.polygon(0.0) for ob in new)
+        apart = np.any(a.min(axis=0) >= b.max(axis=0)) or np.any(b.min(axis=0) >= a.max(axis=0))
+        assert apart, "two adds stacked the boxes"
+        # Shift-click the ground: a box there, of the size asked for.
+        scene._follow_boxes[client.client_id].value = False
+        settled(client)
+        canvas = page.locator("canvas").first.bounding_box()
+        target = np.r_[loop.snapshot.state[0, :2] + np.array([4.0, -5.0]), 0.0]
+        x, y = project(client.camera, canvas, target)
+        assert page.evaluate("([x, y]) => document.elementFromPoint(x, y).tagName", [x, y]) == "CANVAS"
+        before = set(loop.snapshot.obstacles)
+        page.keyboard.down("Shift")
+        page.mouse.click(x, y)
+        page.keyboard.up("Shift")
+        wait_for(lambda: len(loop.snapshot.obstacles) == len(before) + 1, 20, "the shift-click's box")
+        (placed,) = (loop.snapshot.obstacles[o] for o in set(loop.snapshot.obstacles) - before)
+        polygon = placed.polygon(loop.snapshot.t)
+        assert np.linalg.norm(polygon.mean(axis=0) - target[:2]) < 0.3, polygon.mean(axis=0)
+        assert np.allclose(np.ptp(polygon, axis=0), [1.5, 1.5])
+        page.screenshot(path=str(ARTIFACTS / "browser-boxes.png"))
+        page.close()

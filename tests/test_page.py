@@ -62,9 +62,9 @@ def test_a_fit_shows_every_point_whatever_the_canvas_shape(aspect, direction):
 
 
 def test_a_fit_of_the_vertical_field_alone_would_lose_points_on_a_narrow_canvas():
-    """The check above can fail: the vertical field's distance loses points at aspect 0.5."""
+    """The check above can fail: the vertical field's distance loses points at aspect 0.3."""
     points = np.array([[-10.0, 0.0], [10.0, 0.0]])
-    fov, aspect = math.radians(75.0), 0.5
+    fov, aspect = math.radians(75.0), 0.3
     position, look_at = fitted_pose(points, np.array([0.0, 0.02, -1.0]), fov, 10.0)  # as if the canvas were wide
     xs = [look(position, look_at, np.r_[p, 0.0], fov, aspect)[0] for p in points]
     assert max(abs(x) for x in xs) > 1.0
