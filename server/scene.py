@@ -503,11 +503,15 @@ class SceneView:
         # A page opened later sees the whole team: further off for a wide team (team50).
         self._initial_scale = initial_scale(snap.state[:, :2])
         self._aim_initial_camera(centre)
-        # Reset and Load scenario: every open view goes to the new team. Reset keeps each
-        # view's angle and zoom (it once threw a zoomed view away); another team is fitted.
+        # Reset and Load scenario (from any tab, a link or the API): every view that follows
+        # the team goes to the new one; Reset keeps its angle and zoom (it once threw a
+        # zoomed view away), another team is fitted. A view that does not follow is left
+        # where its user put it.
         same_team = (snap.scenario_name, len(snap.state)) == self._team_key
         self._team_key = (snap.scenario_name, len(snap.state))
         for client in list(self.server.get_clients().values()):
+            if client.client_id in self._follow_boxes and not self.follows(client):
+                continue
             try:
                 if same_team:
                     self._put_camera(client, *translated_pose(client.camera.position, client.camera.look_at, centre))

@@ -385,8 +385,8 @@ def test_timeline_scrubs_the_live_run(browser):
         page = browser.new_page(viewport={"width": 1600, "height": 1000})
         known = set(scene.server.get_clients())
         page.goto(f"http://127.0.0.1:{viser_port}/")
-        page.wait_for_selector("canvas", timeout=30000)
-        newest_client(scene, known)
+        page.wait_for_selector("canvas", timeout=90000)
+        client = newest_client(scene, known)
         wait_for(lambda: len(scene.timeline.jump.options) == 2, 20, "the replan among the events")
         log = log_arrays(loop.call(loop.log_view)[0])
 
@@ -410,6 +410,12 @@ def test_timeline_scrubs_the_live_run(browser):
         assert np.ptp(scene._plan.points[..., :2]) == 0  # no plan yet at 0 s (an empty line is one point)
         wait_for(lambda: "Showing t = 0.00 s" in scene.status.content, 5, "the status to say what is shown")
         assert scene.plots.u1.data[0][-1] == 0.0  # the plots end at the time shown
+        # A preset aims at the team shown (it once aimed at the live team, off the screen).
+        scene._follow_boxes[client.client_id].value = False
+        page.get_by_role("button", name="Fit team").click()
+        then = log["dense_state"][0, :, :2]
+        middle = 0.5 * (then.min(axis=0) + then.max(axis=0))
+        wait_for(lambda: np.linalg.norm(client.camera.look_at[:2] - middle) < 0.1, 10, "Fit team on the team at 0 s")
         wait_for(lambda: loop.snapshot.t > 42.0, 20, "the run to go on")
         assert scene.timeline.shown == 0.0
 
@@ -647,7 +653,7 @@ def test_the_team_is_seen_after_reset_fit_load_a_late_page_and_the_scene_alone(b
 
         # Zoom in by hand, then Reset: the team at once, at the same zoom.
         team = loop.snapshot.state[:, :2].mean(axis=0)
-        scene._follow_boxes[client.client_id].value = False
+        loop.call(lambda: loop.set_running(False))
         client.camera.position, client.camera.look_at = (team[0] - 6.0, team[1] - 5.0, 5.0), (team[0], team[1], 0.0)
         settled(client)
         distance = np.linalg.norm(client.camera.position - client.camera.look_at)
@@ -657,12 +663,14 @@ def test_the_team_is_seen_after_reset_fit_load_a_late_page_and_the_scene_alone(b
         assert abs(np.linalg.norm(client.camera.position - client.camera.look_at) - distance) < 0.1 * distance
 
         # Fit team from the tab's own View folder.
+        scene._follow_boxes[client.client_id].value = False
         client.camera.position, client.camera.look_at = (150.0, 150.0, 20.0), (150.0, 160.0, 0.0)
         settled(client)
         page.frame_locator("#scene").get_by_role("button", name="Fit team").click()
         team_seen(frame, client, scene, offset, "after Fit team")
 
-        # Load another team.
+        # Load another team: a view that follows goes to it.
+        scene._follow_boxes[client.client_id].value = True
         loop.call(lambda: loop.load_scenario(load_scenario(find_scenario("circle"))))
         team_seen(frame, client, scene, offset, "after Load")
         loop.call(lambda: loop.set_running(True))
@@ -670,8 +678,8 @@ def test_the_team_is_seen_after_reset_fit_load_a_late_page_and_the_scene_alone(b
 
         # A page opened mid-run, and /scene alone: both on the team. The second tab's own
         # follow unticked and its Top-down pressed leave the first tab as it was.
-        scene._follow_boxes[client.client_id].value = True
-        late = browser.new_page(viewport={"width": width, "height": height})
+        loop.call(lambda: loop.set_running(False))  # mid-run still; two pages in software GL are slow to open
+        late = browser.new_page(viewport={"width": 1280, "height": 720})
         known = set(scene.server.get_clients())
         late_frame = scene_in(late, http)
         late_client = newest_client(scene, known)
@@ -684,7 +692,6 @@ def test_the_team_is_seen_after_reset_fit_load_a_late_page_and_the_scene_alone(b
         team_seen(alone.main_frame, alone_client, scene, (0.0, 0.0), "/scene alone at 1440x900")
         alone.screenshot(path=str(ARTIFACTS / "browser-scene-alone.png"))
 
-        loop.call(lambda: loop.set_running(False))
         settled(client)
         before = np.r_[client.camera.position, client.camera.look_at]
         late.frame_locator("#scene").get_by_label("Camera follows the team").uncheck()
