@@ -134,6 +134,8 @@ class SceneView:
         self._last_follow = 0.0
         self._initial_scale = initial_scale(loop.snapshot.state[:, :2])
         self._aim_initial_camera(loop.snapshot.state[:, :2].mean(axis=0))
+        self.labels: dict[str, viser.LabelHandle] = {}
+        """Each live obstacle's id, drawn over it."""
         self._grips: dict[str, np.ndarray] = {}
         """Per obstacle, its gizmo's offset from the obstacle's centre."""
         self._follow_boxes: dict[int, viser.GuiCheckboxHandle] = {}
@@ -254,7 +256,7 @@ class SceneView:
         self.play.on_click(play_pause)
         step.on_click(single_step)
         reset.on_click(reset_run)
-        # Keys (viser's command palette; the page at / has the same keys while it has focus).
+        # Keys (viser's command palette; the page at / has space, S and R while it has focus).
         for label, hotkey, fn in (
             ("Play / pause", "space", play_pause),
             ("Single step", "S", single_step),
@@ -379,11 +381,14 @@ class SceneView:
 
     def _place_box(self, centre: np.ndarray, size: np.ndarray) -> None:
         """A box of the size and velocity the Obstacles folder says, centred there."""
+        velocity = np.clip(np.asarray(self.box_velocity.value, float), -5.0, 5.0)
+        if not (np.all(np.isfinite(size)) and np.all(np.isfinite(velocity))):
+            self._refuse("a box's size and velocity must be numbers")
+            return
         if not np.all(np.abs(centre) <= COORDINATE_LIMIT - 100.0):
             self._refuse(f"a box must be within {COORDINATE_LIMIT:g} m of the origin")
             return
         corners = 0.5 * size * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) + centre
-        velocity = np.clip(np.asarray(self.box_velocity.value, float), -5.0, 5.0)
         ob = Obstacle.from_vertices(corners, velocity if np.any(velocity) else None)
         self._submit(lambda: self.loop.add_obstacle(ob))
 
@@ -403,12 +408,12 @@ class SceneView:
         self._set_weight(name, value)
 
     def _set_weight(self, name: str, value: float) -> None:
-        """A weight typed or slid: checked by server.rules; a refused one is put back at once,
-        and the reason shown."""
+        """A weight typed or slid: checked by server.rules; a refused one is put back by the
+        next frame, and the reason shown."""
         loop = self.loop
         current = getattr(loop.snapshot.weights, name)
         if value == current:
-            self._put_back = True  # by the next frame: a callback writing the box raced the next message
+            self._put_back = True  # `2e0` for 2: the box shows the value as it is
             return
         try:
             check_weights(loop.snapshot.weights, **{name: value})
@@ -488,6 +493,7 @@ class SceneView:
         for handle, _ in self._obstacle_nodes.values():
             handle.remove()
         self._obstacle_nodes.clear()
+        self.labels.clear()
         self._scenario_version = snap.scenario_version
         self.plots.forget_team()
         self._last_plot_version = -1  # the old run's plot lines go at once
@@ -608,7 +614,8 @@ class SceneView:
         scene = self.server.scene
         for oid in list(self._obstacle_nodes):
             if oid not in snap.obstacles:
-                self._obstacle_nodes.pop(oid)[0].remove()
+                self._obstacle_nodes.pop(oid)[0].remove()  # its body and label with it
+                self.labels.pop(oid, None)
         for oid, ob in snap.obstacles.items():
             node = self._obstacle_nodes.get(oid)
             if node is not None and node[1] is not ob and translated(node[1], ob):
@@ -633,7 +640,8 @@ class SceneView:
                 )
                 verts, faces = extrude(poly - grip, 0.6)
                 scene.add_mesh_simple(f"/obstacles/{oid}/body", verts, faces, color=(90, 90, 100), opacity=0.8)
-                scene.add_label(f"/obstacles/{oid}/label", oid, position=(0.0, 0.0, 1.2))  # as "Remove it" lists it
+                # Its id as "Remove it" lists it.
+                self.labels[oid] = scene.add_label(f"/obstacles/{oid}/label", oid, position=(0.0, 0.0, 1.2))
                 if np.any(ob.velocity):
                     tip = np.r_[8.0 * ob.velocity, 0.8]  # where it will be in 8 s
                     scene.add_arrows(

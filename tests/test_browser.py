@@ -710,6 +710,12 @@ def test_the_team_is_seen_after_reset_fit_load_a_late_page_and_the_scene_alone(b
             p.close()
 
 
+def _grab(page) -> np.ndarray:
+    import io
+
+    return np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))
+
+
 def test_boxes_take_what_is_typed_and_obstacles_go_where_pointed(browser):
     """Issue 23: `1e3` became gamma = 13 and `2.5e1` 2.51, `1e-3` was refused as -13, `0,5`
     became 5, all silently; the speed controls stayed at 20 after the API set 50; nothing
@@ -775,6 +781,23 @@ def test_boxes_take_what_is_typed_and_obstacles_go_where_pointed(browser):
         a, b = (ob.polygon(0.0) for ob in new)
         apart = np.any(a.min(axis=0) >= b.max(axis=0)) or np.any(b.min(axis=0) >= a.max(axis=0))
         assert apart, "two adds stacked the boxes"
+        # Each is labelled with its id where it is: those pixels change when the labels go.
+        page.screenshot(path=str(ARTIFACTS / "browser-labels.png"))
+        time.sleep(1.0)  # software GL: what is drawn, drawn
+        shown = _grab(page).astype(int)
+        for oid in set(loop.snapshot.obstacles) - before:
+            scene.labels[oid].visible = False
+        time.sleep(1.0)
+        hidden = _grab(page).astype(int)
+        canvas = page.locator("canvas").first.bounding_box()
+        for oid in set(loop.snapshot.obstacles) - before:
+            grip = np.r_[scene._obstacle_nodes[oid][0].position[:2], 1.2]
+            x, y = project(client.camera, canvas, grip)
+            window = (slice(int(y) - 12, int(y) + 12), slice(int(x) - 5, int(x) + 60))
+            assert np.sum(np.abs(shown[window] - hidden[window]).sum(axis=-1) > 60) > 20, f"{oid}'s label not drawn"
+        for oid in set(loop.snapshot.obstacles) - before:
+            scene.labels[oid].visible = True
+
         # Shift-click the ground: a box there, of the size asked for.
         scene._follow_boxes[client.client_id].value = False
         settled(client)
