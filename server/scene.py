@@ -532,9 +532,14 @@ class SceneView:
         opening while they came took a mixture of them (3 m from the team, at a slant).
         Tabs are put on the team where it is now by _opened, and kept there by _follow."""
         self._team_centre = np.asarray(centre, float).copy()
-        look_at = np.r_[self._team_centre, 0.0]
-        self.server.initial_camera.position = tuple(look_at + self._initial_scale * INITIAL_OFFSET)
+        position, look_at = self._initial_pose()
+        self.server.initial_camera.position = tuple(position)
         self.server.initial_camera.look_at = tuple(look_at)
+
+    def _initial_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """The opening view of the team where it is: INITIAL_OFFSET, further for a wide team."""
+        look_at = np.r_[self._team_centre, 0.0]
+        return look_at + self._initial_scale * INITIAL_OFFSET, look_at
 
     def _opened(self, client: viser.ClientHandle) -> None:
         """A tab's first camera report: its camera is put on the team (the initial camera).
@@ -544,9 +549,8 @@ class SceneView:
         if client.client_id in self._opened_tabs:
             return
         self._opened_tabs.add(client.client_id)
-        look_at = np.r_[self._team_centre, 0.0]
         try:
-            self._put_camera(client, look_at + self._initial_scale * INITIAL_OFFSET, look_at)
+            self._put_camera(client, *self._initial_pose())
         except (AssertionError, ValueError):  # gone meanwhile
             self._opened_tabs.discard(client.client_id)
 
@@ -563,7 +567,7 @@ class SceneView:
             if not self.follows(client) or self._dragging:
                 continue
             try:
-                if client.client_id in self._opened_tabs and np.linalg.norm(client.camera.look_at[:2] - centre) > 0.02:
+                if np.linalg.norm(client.camera.look_at[:2] - centre) > 0.02:
                     self._put_camera(client, *translated_pose(client.camera.position, client.camera.look_at, centre))
             except (AssertionError, ValueError):  # this client has not reported its camera yet
                 continue

@@ -77,6 +77,11 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
+def solved(result: SdpResult) -> bool:
+    """Whether a solve of (27) gives an input the law (32) can use."""
+    return result.ok and bool(np.all(np.isfinite(result.u)))
+
+
 def shifted_error(state: np.ndarray, place: np.ndarray) -> np.ndarray:
     """e~_i = xi_i - xi_place with the heading error wrapped, (Na, 5)."""
     e = state - place
@@ -145,7 +150,7 @@ class TeamController:
         """Whether every robot's SDP (27) solves at these weights (no fallback, no diagnosis)."""
         inputs = self.sdp_inputs(e_tilde, places_ahead, u_place, weights)
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
-        return all(res.ok and bool(np.all(np.isfinite(res.u))) for res in self._solve_all(inputs, weights, q_i))
+        return all(solved(res) for res in self._solve_all(inputs, weights, q_i))
 
     def _solve(self, data: SdpInput, weights: Weights, q_i: float) -> SdpResult:
         return compiled_sdp(self.b1, self.b2, data.vertices.shape[0]).solve(data, weights, q_i)
@@ -201,10 +206,10 @@ class TeamController:
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
         n = len(inputs)
         results = self._solve_all(inputs, weights, q_i)
-        solved = np.array([res.ok and bool(np.all(np.isfinite(res.u))) for res in results])
-        fallback = ~solved
+        ok = np.array([solved(res) for res in results])
+        fallback = ~ok
         u_tilde = np.zeros((n, 2))
-        for i in np.flatnonzero(solved):
+        for i in np.flatnonzero(ok):
             u_tilde[i] = np.clip(results[i].u, inputs[i].lo, inputs[i].hi)
         u = saturate(u_place + u_tilde, self.params.u_max_array)
         reasons = [""] * n
