@@ -142,10 +142,8 @@ class SceneView:
         """Per open tab (viser client id), its own "Camera follows the team"."""
         self._put_back = False
         """A control's refused value is to be put back by the next frame (_sync_controls)."""
-        self._placed_at: dict[int, float] = {}
-        """When each tab not yet seen on the team was last put there (see _opened)."""
         self._opened_tabs: set[int] = set()
-        """Tabs whose camera has been seen on the team since they opened (see _opened)."""
+        """Tabs whose camera this side has put on the team (see _opened)."""
         self._team_key: tuple = ()
         """The scenario name and team size drawn (a Reset keeps them, a Load changes them)."""
         self._trails: list[deque] = []
@@ -373,7 +371,6 @@ class SceneView:
     def _closed(self, client: viser.ClientHandle) -> None:
         self._follow_boxes.pop(client.client_id, None)
         self._opened_tabs.discard(client.client_id)
-        self._placed_at.pop(client.client_id, None)
 
     def follows(self, client: viser.ClientHandle) -> bool:
         box = self._follow_boxes.get(client.client_id)
@@ -545,22 +542,17 @@ class SceneView:
         return look_at + self._initial_scale * INITIAL_OFFSET, look_at
 
     def _opened(self, client: viser.ClientHandle) -> None:
-        """Put a new tab's camera on the team (the initial pose), again every second until its
-        report shows it there. Before, it reports the client's own default (3 m from the
-        origin; following that zoomed the view onto one robot); the initial camera the
-        server offers was not taken by a tab opened while another was open, and a pose sent
-        before the page's camera was ready was lost (it stayed at the default)."""
+        """A tab's first camera report: its camera is put on the team (the initial camera).
+        Before, it reports the client's own default (3 m from the origin; following that
+        zoomed the view onto one robot), and the initial camera the server offers was not
+        taken by a tab opened while another was open (it stayed at the default)."""
         if client.client_id in self._opened_tabs:
             return
-        position, look_at = self._initial_pose()
+        self._opened_tabs.add(client.client_id)
         try:
-            if np.allclose(client.camera.position - client.camera.look_at, position - look_at, atol=0.5):
-                self._opened_tabs.add(client.client_id)
-            elif time.monotonic() - self._placed_at.get(client.client_id, -np.inf) > 1.0:
-                self._placed_at[client.client_id] = time.monotonic()
-                self._put_camera(client, position, look_at)
-        except (AssertionError, ValueError):  # no report yet, or gone meanwhile
-            return
+            self._put_camera(client, *self._initial_pose())
+        except (AssertionError, ValueError):  # gone meanwhile
+            self._opened_tabs.discard(client.client_id)
 
     def _follow(self, team: np.ndarray) -> None:
         """Keep the team (x, y of the robots shown) at the middle of each following tab's
