@@ -10,6 +10,7 @@ sorted by run; DIR/report.html with PNG figures beside it.
 from __future__ import annotations
 
 import csv
+import html as html_text
 import io
 import json
 import math
@@ -247,12 +248,12 @@ def write_report(runs: list[RunRow], spec: SweepSpec, base: Scenario, out: Path)
         return f"<table><tr>{head}</tr>{body}</table>"
 
     summary_rows = "".join(f"<tr><th>{k}</th><td>{_fmt(v)}</td></tr>" for k, v in numbers.items())
-    html = f"""<!doctype html><html><head><meta charset="utf-8"><title>Sweep: {base.name}</title>
+    html = f"""<!doctype html><html><head><meta charset="utf-8"><title>Sweep: {html_text.escape(base.name)}</title>
 <style>body{{font:14px system-ui,sans-serif;margin:24px;max-width:1100px}}
 table{{border-collapse:collapse;margin:8px 0 18px}} td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}
 img{{max-width:48%;margin:4px}}</style></head><body>
-<h1>Sweep of {base.name}</h1>
-<p>{len(rows)} runs; spec: <code>{json.dumps(asdict(spec))}</code>. Each run's scenario is in
+<h1>Sweep of {html_text.escape(base.name)}</h1>
+<p>{len(rows)} runs; spec: <code>{html_text.escape(json.dumps(asdict(spec)))}</code>. Each run's scenario is in
 <code>runs/NNNNN.toml</code>: <code>formation-sim run runs/00017.toml --out DIR</code> replays it alone.</p>
 <h2>Summary</h2><table>{summary_rows}</table>
 {"".join(f'<img src="{f}" alt="{f}">' for f in figures)}
@@ -278,10 +279,15 @@ def measured_gains(base: Scenario, runs: list[RunRow]) -> list[dict[str, Any]]:
 
 
 def _fmt(v: Any) -> str:
+    """A value as the report's HTML shows it (escaped: a run's error text can hold anything)."""
+    return html_text.escape(_text(v))
+
+
+def _text(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
     if isinstance(v, dict):
-        return ", ".join(f"{k} {_fmt(x)}" for k, x in v.items())
+        return ", ".join(f"{k} {_text(x)}" for k, x in v.items())
     if isinstance(v, list):
-        return "; ".join(_fmt(x) for x in v)
+        return "; ".join(_text(x) for x in v)
     return "" if v is None else str(v)

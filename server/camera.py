@@ -4,6 +4,7 @@ team, to fit a set of points, or to come back to a new team without losing its z
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -14,6 +15,41 @@ MARGIN = 1.15
 ROOM = 4.0
 """... and m more round the points: a team fitted close left the view at the first lag of
 the follow (the circle's four robots were fitted from 6 m)."""
+
+VISER_DEFAULT = 3.0
+"""viser's page camera before anyone sets it: at (3, 3, 3) in three.js coordinates, which a
+page reports as world coordinates with the axes turned by the scene's up direction."""
+
+
+def at_viser_default(position: np.ndarray, tol: float = 1e-2) -> bool:
+    """Whether a page's reported camera position is still viser's default (any signs and
+    order of the axes: the page reports it through whichever up direction it had then)."""
+    return bool(np.all(np.abs(np.abs(np.asarray(position, float)) - VISER_DEFAULT) < tol))
+
+
+ECHO_WINDOW = 2.0
+"""s after a pose is put in which a tab's report of viser's default is taken for a late echo
+(after that, for a pose that was lost: it is put again)."""
+
+
+@dataclass(frozen=True)
+class SentView:
+    """What this side last put on a tab's camera: its offset (position - look_at), the
+    offset the tab had before, and when (time.monotonic())."""
+
+    offset: np.ndarray
+    before: np.ndarray
+    at: float
+
+
+def believed_offset(reported: np.ndarray, sent: SentView | None) -> np.ndarray:
+    """A tab's view offset (position - look_at) as the tab has it: its report, unless that
+    is a late echo of the view before this side's last put. Reports lag what was sent, and
+    following a stale one turned a top-down view back to the opening one (52.7 degrees)."""
+    reported = np.asarray(reported, float)
+    if sent is None or not np.allclose(reported, sent.before, atol=1e-3):
+        return reported
+    return reported if np.allclose(reported, sent.offset, atol=1e-3) else sent.offset
 
 
 def initial_scale(team: np.ndarray, room: float = 6.0) -> float:

@@ -39,9 +39,29 @@ def allowed_hosts(settings: Settings) -> set[str]:
     return LOOPBACK | {settings.host.lower()} | extra
 
 
-def hostname(value: str) -> str:
-    """The host part of a Host header or an origin's netloc, without port or brackets."""
-    return (urlsplit(f"//{value}").hostname or "").lower()
+def hostname(value: str) -> str | None:
+    """The host part of a Host header or an origin's netloc, without port or brackets;
+    None if it is malformed (`[::1`: urlsplit raises, and the guard once answered 500)."""
+    try:
+        return (urlsplit(f"//{value}").hostname or "").lower()
+    except ValueError:
+        return None
+
+
+def origin_parts(origin: str) -> tuple[str, int] | None:
+    """An Origin header's host and port (80 if none), or None if it is malformed
+    (`http://127.0.0.1:abc`, `:99999`: reading the port raised, and the guard answered 500)."""
+    try:
+        parts = urlsplit(origin)
+        return (parts.hostname or "").lower(), parts.port or 80
+    except ValueError:
+        return None
+
+
+def is_json(content_type: str) -> bool:
+    """Whether a Content-Type names JSON: the media type, any case, parameters aside
+    (`Application/JSON` was refused and `application/jsonx` let through)."""
+    return content_type.split(";", 1)[0].strip().lower() == "application/json"
 
 
 def token_of(headers: Mapping[str, str], query: str) -> str | None:
@@ -61,15 +81,18 @@ def refusal(
 ) -> tuple[int, str] | None:
     """Why a request is refused (status, message), or None. headers: lower-case names."""
     hosts = allowed_hosts(settings)
-    if "*" not in hosts and hostname(headers.get("host", "")) not in hosts:
+    host = hostname(headers.get("host", ""))
+    if host is None:
+        return 400, "malformed Host header"
+    if "*" not in hosts and host not in hosts:
         return 400, "unknown Host: add it to FORMATION_SIM_ALLOWED_HOSTS to serve it"
     origin = headers.get("origin")
     if origin is not None and method not in SAFE_METHODS:
-        parts = urlsplit(origin)
+        parts = origin_parts(origin)
         ports = {settings.port, settings.viser_port}
-        if ("*" not in hosts and (parts.hostname or "").lower() not in hosts) or (parts.port or 80) not in ports:
+        if parts is None or ("*" not in hosts and parts[0] not in hosts) or parts[1] not in ports:
             return 403, f"requests from {origin} may not control this simulator"
-    if api and method not in SAFE_METHODS and not headers.get("content-type", "").startswith("application/json"):
+    if api and method not in SAFE_METHODS and not is_json(headers.get("content-type", "")):
         return 415, "state-changing requests must be JSON (Content-Type: application/json)"
     if settings.token:
         given = token_of(headers, query)
@@ -86,8 +109,8 @@ def handshake_refusal(settings: Settings, headers: Mapping[str, str], query: str
 
 
 class Guard:
-    """ASGI middleware applying `refusal` to every HTTP request; sets the token cookie
-    when the token came in the query (the page's link)."""
+    """ASGI middleware applying `refusal` to every HTTP request; says no page may frame
+    ours, and sets the token cookie when the token came in the query (the page's link)."""
 
     def __init__(self, app: ASGIApp, settings: Settings) -> None:
         self.app, self.settings = app, settings
@@ -103,17 +126,21 @@ class Guard:
         if reason is not None:
             await JSONResponse({"detail": reason[1]}, status_code=reason[0])(scope, receive, send)
             return
-        if not self.settings.token or "token" not in parse_qs(query):
-            await self.app(scope, receive, send)
-            return
+        cookie = None
+        if self.settings.token and "token" in parse_qs(query):
+            cookie = f"{COOKIE}={self.settings.token}; Path=/; HttpOnly; SameSite=Strict".encode()
 
-        async def with_cookie(message: dict) -> None:
+        async def with_headers(message: dict) -> None:
             if message["type"] == "http.response.start":
-                cookie = f"{COOKIE}={self.settings.token}; Path=/; HttpOnly; SameSite=Strict"
-                message["headers"] = [*message.get("headers", []), (b"set-cookie", cookie.encode())]
+                # No page elsewhere may frame ours: a framed page's buttons (a link's "Load
+                # it") could be clicked through a decoy.
+                extra = [(b"x-frame-options", b"DENY"), (b"content-security-policy", b"frame-ancestors 'none'")]
+                if cookie:
+                    extra.append((b"set-cookie", cookie))
+                message["headers"] = [*message.get("headers", []), *extra]
             await send(message)
 
-        await self.app(scope, receive, with_cookie)
+        await self.app(scope, receive, with_headers)
 
 
 @contextmanager

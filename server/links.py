@@ -2,7 +2,9 @@
 name when it is one the server ships, else its whole TOML), the weights, the obstacles
 and the seed, as JSON, deflated, in URL-safe base64 after "v1.".
 
-Opening `/?setup=TOKEN` loads exactly that set-up, from t = 0. A link is input like any
+Opening `/?setup=TOKEN` shows what the set-up is and loads exactly it, from t = 0, once the
+person confirms on the page: a page elsewhere can send anyone to such an address, and one
+click on it once replaced the run with no question asked (issue 27). A link is input like any
 other: it goes through the API's own checks (the scenario parser and its budget, the
 weights' ranges, the obstacles' model and their count), and one that is damaged, too big
 or refused is said so in words; it never reaches the loop half-read.
@@ -20,7 +22,7 @@ from pathlib import Path
 from pydantic import ConfigDict, Field, ValidationError
 
 from server.rules import MAX_OBSTACLES, RuleError, check_weights, scenario_file, scenario_names
-from server.schemas import ObstacleCreate, ScenarioLoad
+from server.schemas import Number, ObstacleCreate, ScenarioLoad
 from sim.obstacles import Obstacle, ObstacleError
 from sim.scenario import Scenario, ScenarioError, check_budget, load_scenario, parse_scenario, scenario_toml
 from sim.sdp import WEIGHT_RANGES, Weights
@@ -41,7 +43,7 @@ class SetupLink(ScenarioLoad):
     weights, the obstacles (as POST /api/obstacles takes them, at t = 0) and the seed."""
 
     model_config = ConfigDict(extra="forbid")
-    weights: dict[str, float]
+    weights: dict[str, Number]  # as PUT /api/weights takes them: "2.5" or true once passed here
     obstacles: list[ObstacleCreate] = Field(default_factory=list, max_length=MAX_OBSTACLES)
     seed: int = Field(0, ge=0, le=2**32 - 1)
 
@@ -66,6 +68,8 @@ def _unpack(token: str) -> dict:
         data = json.loads(text)
     except (binascii.Error, zlib.error, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise LinkError(f"the link is damaged (cut short or changed?): {exc}") from None
+    except RecursionError:  # deeply nested JSON: once an uncaught error and a 500
+        raise LinkError("the link's set-up is nested too deeply to be one") from None
     if not isinstance(data, dict):
         raise LinkError("the link's set-up is not a table of settings")
     return data
@@ -115,3 +119,15 @@ def scenario_of_link(token: str, directory: Path) -> Scenario:
     except (RuleError, ScenarioError, ObstacleError) as exc:
         raise LinkError(f"the link's set-up is refused: {exc}") from None
     return scenario
+
+
+def described(scenario: Scenario) -> dict:
+    """What a link's set-up is, for the page to show before anyone loads it."""
+    return {
+        "scenario": scenario.name,
+        "robots": scenario.n_robots,
+        "obstacles": len(scenario.obstacles),
+        "duration": scenario.duration,
+        "weights": scenario.weights.as_dict(),
+        "seed": int(scenario.seed),
+    }

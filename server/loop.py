@@ -29,7 +29,7 @@ from sim.bands import Band
 from sim.formation import FormationChange, FormationError
 from sim.log import collisions, formation_error, replan_counts
 from sim.obstacles import Obstacle
-from sim.scenario import Scenario, ScenarioError, check_budget
+from sim.scenario import COORDINATE_LIMIT, Scenario, ScenarioError, check_budget
 from sim.sdp import WEIGHT_RANGES, Weights
 from sim.separation import team_note
 from sim.simulation import Simulation, StepRecord
@@ -302,7 +302,14 @@ class SimulationLoop:
         if delta is None:
             assert position is not None
             delta = np.asarray(position, float) - ob.centre(self.sim.t)
-        self.obstacles[oid] = ob.translated(np.asarray(delta, float))
+        moved = ob.translated(np.asarray(delta, float))
+        # The API checks each move's numbers, not where moves add up to: a hundred `delta`
+        # moves walked a box to 1e7 m, and a gizmo drag took it to 5e6 (then a 500).
+        # One whose drawn centre lies just past it (a half-plane at the limit) may come back.
+        far, was = np.abs(moved.centre(self.sim.t)).max(), np.abs(ob.centre(self.sim.t)).max()
+        if not np.isfinite(far) or (far > COORDINATE_LIMIT and far > was):
+            raise RuleError(f"an obstacle must stay within {COORDINATE_LIMIT:g} m of the origin: not moved")
+        self.obstacles[oid] = moved
         self._apply_obstacles()
         return self.obstacles[oid]
 
@@ -318,17 +325,20 @@ class SimulationLoop:
 
     # -- internals ---------------------------------------------------------------------
     def _load(self, scenario: Scenario) -> None:
+        # The new simulation first: if it cannot be built, the running one is left as it
+        # was (a scenario that failed there once left the loop half-switched, every
+        # command a 500 until another was loaded).
+        self._new_simulation(scenario)
         self.scenario = scenario
         self.formation_choice: tuple[str, float] = ("scenario", FormationChange.spacing)
         self.scenario_version = next(self._scenario_versions)
         self._obstacle_ids = itertools.count(1)
-        self._new_simulation(scenario)
         self.obstacles = {f"obstacle-{next(self._obstacle_ids)}": o for o in scenario.obstacles}
         self._apply_obstacles()
 
     def _new_simulation(self, scenario: Scenario) -> None:
         keep = min(self.max_records, max(10, HISTORY_BYTES // record_bytes(scenario)))
-        self.sim = Simulation(scenario, max_records=keep, live=True)
+        self.sim = Simulation(scenario, max_records=keep, live=True)  # nothing changed before it is built
         self._planning = None  # an answer for the old simulation is never adopted
         self.finished = False
         """The run has reached the scenario's duration (and paused there once)."""

@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 
-from server.links import LinkError, make_link, scenario_of_link
+from server.links import LinkError, described, make_link, scenario_of_link
 from server.loop import SimulationLoop, Snapshot, UnknownObstacleError
 from server.replay import page, recording
 from server.rules import RuleError, scenario_file, scenario_names
@@ -239,6 +239,16 @@ def read_link(loop: LoopDep, request: Request) -> LinkPublic:
     scenario, weights, obstacles = loop.call(lambda: (loop.scenario, loop.sim.weights, list(loop.obstacles.values())))
     token = make_link(scenario, weights, obstacles, directory)
     return LinkPublic(setup=token, link=f"{str(request.base_url).rstrip('/')}/?setup={token}")
+
+
+@control_router.post("/link/preview")
+def preview_link(body: LinkOpen, request: Request) -> dict:
+    """What a link's set-up is, checked as loading it would check it, without loading it
+    (the page shows this and loads only when the person confirms). 422 for a bad link."""
+    try:
+        return described(scenario_of_link(body.setup, request.app.state.settings.scenarios_dir))
+    except LinkError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
 
 
 @control_router.post("/link", response_model=StatePublic)

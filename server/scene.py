@@ -19,7 +19,16 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from server.camera import TOP_DOWN, fitted_pose, initial_scale, translated_pose
+from server.camera import (
+    ECHO_WINDOW,
+    TOP_DOWN,
+    SentView,
+    at_viser_default,
+    believed_offset,
+    fitted_pose,
+    initial_scale,
+    translated_pose,
+)
 from server.drawing import BODY, COLOURS, LEGEND, extrude, grip_point, heading_wxyz, polyline, ring, translated
 from server.guard import guarded_handshakes
 from server.loop import SimulationLoop, Snapshot
@@ -29,12 +38,13 @@ from server.rules import (
     RuleError,
     check_speed,
     check_weights,
+    from_log,
     scenario_file,
     scenario_names,
     typed_number,
 )
 from server.settings import Settings
-from server.status import status_text
+from server.status import plain, status_text
 from server.timeline import Recorded, Timeline, obstacles_at, plan_at
 from sim.bands import Band
 from sim.formation import SHAPES, FormationError, check_spacing
@@ -131,9 +141,9 @@ class SceneView:
         """The latest refusals, oldest first (callbacks run on viser's pool, in any order)."""
         self._last_plot_version = -1
         self._last_status = 0.0
-        self._last_follow = 0.0
+        self._last_follow = self._last_open = 0.0
         self._initial_scale = initial_scale(loop.snapshot.state[:, :2])
-        self._aim_initial_camera(loop.snapshot.state[:, :2].mean(axis=0))
+        self._team_centre = loop.snapshot.state[:, :2].mean(axis=0)
         self.labels: dict[str, viser.LabelHandle] = {}
         """Each live obstacle's id, drawn over it."""
         self._grips: dict[str, np.ndarray] = {}
@@ -142,8 +152,8 @@ class SceneView:
         """Per open tab (viser client id), its own "Camera follows the team"."""
         self._put_back = False
         """A control's refused value is to be put back by the next frame (_sync_controls)."""
-        self._opened_tabs: set[int] = set()
-        """Tabs whose camera this side has put on the team (see _opened)."""
+        self._sent: dict[int, SentView] = {}
+        """Per open tab, the view this side last put on its camera (believed_offset)."""
         self._team_key: tuple = ()
         """The scenario name and team size drawn (a Reset keeps them, a Load changes them)."""
         self._trails: list[deque] = []
@@ -281,8 +291,10 @@ class SceneView:
 
         @self.speed_slider.on_update
         def _(_: object) -> None:
-            if abs(self.speed_slider.value - log_of(loop.snapshot.speed)) > 0.005 + 1e-9:
-                set_speed(lambda: float(f"{10.0**self.speed_slider.value:.3g}"))
+            value = self.speed_slider.value
+            if isinstance(value, int | float) and abs(value - log_of(loop.snapshot.speed)) <= 0.005 + 1e-9:
+                return  # where it is already (the slider follows the speed)
+            set_speed(lambda: from_log(value, "speed"))
 
         @load.on_click
         def _(_: object) -> None:
@@ -300,7 +312,7 @@ class SceneView:
         for name in WEIGHT_RANGES:
             box, slider = self.weight_boxes[name], self.weight_sliders[name]
             box.on_update(lambda _, name=name, box=box: self._typed_weight(name, box.value))
-            slider.on_update(lambda _, name=name, slider=slider: self._slid(name, float(slider.value)))
+            slider.on_update(lambda _, name=name, slider=slider: self._slid(name, slider.value))
 
         @bands.on_click
         def _(_: object) -> None:
@@ -308,7 +320,7 @@ class SceneView:
 
             def shown(fut: Future) -> None:
                 if fut.cancelled() or fut.exception() is not None:
-                    self.bands.content = f"could not find the bands: {fut.exception()}"
+                    self.bands.content = f"could not find the bands: {plain(fut.exception())}"
                     return
                 t, found = fut.result()
                 self.bands.content = bands_text(t, found, loop.snapshot.weights)
@@ -366,11 +378,11 @@ class SceneView:
                 button.on_click(lambda e, key=key: self.set_view(key, [e.client]))
             client.gui.add_markdown(LEGEND)
         self._follow_boxes[client.client_id] = follow
-        client.camera.on_update(lambda _: self._opened(client))
+        client.camera.on_update(lambda _: self._open([client]))
 
     def _closed(self, client: viser.ClientHandle) -> None:
         self._follow_boxes.pop(client.client_id, None)
-        self._opened_tabs.discard(client.client_id)
+        self._sent.pop(client.client_id, None)
 
     def follows(self, client: viser.ClientHandle) -> bool:
         box = self._follow_boxes.get(client.client_id)
@@ -392,11 +404,17 @@ class SceneView:
         ob = Obstacle.from_vertices(corners, velocity if np.any(velocity) else None)
         self._submit(lambda: self.loop.add_obstacle(ob))
 
-    def _slid(self, name: str, log_value: float) -> None:
+    def _slid(self, name: str, log_value: object) -> None:
         """A log10 slider moved: the weight it stands for, unless it sits at today's value."""
         current = getattr(self.loop.snapshot.weights, name)
-        if abs(log_value - log_of(current)) > 0.005 + 1e-9:
-            self._set_weight(name, float(f"{10.0**log_value:.3g}"))
+        try:
+            value = from_log(log_value, name)
+        except RuleError as exc:
+            self._refuse(str(exc))
+            self._put_back = True
+            return
+        if abs(math.log10(value) - log_of(current)) > 0.005 + 1e-9:  # not where it is already
+            self._set_weight(name, value)
 
     def _typed_weight(self, name: str, text: str) -> None:
         try:
@@ -508,7 +526,7 @@ class SceneView:
         centre = snap.state[:, :2].mean(axis=0)
         # A page opened later sees the whole team: further off for a wide team (team50).
         self._initial_scale = initial_scale(snap.state[:, :2])
-        self._aim_initial_camera(centre)
+        self._team_centre = centre
         # Reset and Load scenario (from any tab, a link or the API): every view that follows
         # the team goes to the new one; Reset keeps its angle and zoom (it once threw a
         # zoomed view away), another team is fitted. A view that does not follow is left
@@ -519,40 +537,40 @@ class SceneView:
             if client.client_id in self._follow_boxes and not self.follows(client):
                 continue
             try:
+                if at_viser_default(client.camera.position):
+                    continue  # not opened yet: _open puts it on the new team
                 if same_team:
-                    self._put_camera(client, *translated_pose(client.camera.position, client.camera.look_at, centre))
+                    self._put_camera(client, *translated_pose(self._offset(client), np.zeros(3), centre))
                 else:
                     self._put_camera(client, *self._fit(client, "team", snap.state[:, :2], snap))
             except (AssertionError, ValueError):  # this client has not reported its camera yet
                 continue
-
-    def _aim_initial_camera(self, centre: np.ndarray) -> None:
-        """The view viser gives a new page and its gear menu's Reset View: the team at its
-        start. Set once a run: each change is a pair of messages to every page, and a page
-        opening while they came took a mixture of them (3 m from the team, at a slant).
-        Tabs are put on the team where it is now by _opened, and kept there by _follow."""
-        self._team_centre = np.asarray(centre, float).copy()
-        position, look_at = self._initial_pose()
-        self.server.initial_camera.position = tuple(position)
-        self.server.initial_camera.look_at = tuple(look_at)
 
     def _initial_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """The opening view of the team where it is: INITIAL_OFFSET, further for a wide team."""
         look_at = np.r_[self._team_centre, 0.0]
         return look_at + self._initial_scale * INITIAL_OFFSET, look_at
 
-    def _opened(self, client: viser.ClientHandle) -> None:
-        """A tab's first camera report: its camera is put on the team (the initial camera).
-        Before, it reports the client's own default (3 m from the origin; following that
-        zoomed the view onto one robot), and the initial camera the server offers was not
-        taken by a tab opened while another was open (it stayed at the default)."""
-        if client.client_id in self._opened_tabs:
-            return
-        self._opened_tabs.add(client.client_id)
-        try:
-            self._put_camera(client, *self._initial_pose())
-        except (AssertionError, ValueError):  # gone meanwhile
-            self._opened_tabs.discard(client.client_id)
+    def _open(self, clients: list[viser.ClientHandle]) -> None:
+        """Put on the team each tab whose camera report still shows viser's default camera:
+        a page just opened, or one whose user pressed viser's Reset View. Done again at
+        each call while the report stays there: a pose sent before the page could take it
+        is lost (one lost that way once left a tab at the default for good).
+
+        viser's own initial camera is left at its default on purpose: a page re-applies a
+        set one whenever its messages come in (in a React effect, possibly after its first
+        camera report, and again when the scene's up direction arrives), so it overwrote
+        the pose put here, or a user's, at a time nobody chose, and a page left half-reset
+        (the default position looking at the team) stayed so."""
+        for client in clients:
+            try:
+                if not at_viser_default(client.camera.position):
+                    continue
+                sent = self._sent.get(client.client_id)
+                if sent is None or time.monotonic() - sent.at > ECHO_WINDOW:  # else a late echo
+                    self._put_camera(client, *self._initial_pose())
+            except (AssertionError, ValueError):  # no report yet, or gone meanwhile
+                continue
 
     def _follow(self, team: np.ndarray) -> None:
         """Keep the team (x, y of the robots shown) at the middle of each following tab's
@@ -561,19 +579,30 @@ class SceneView:
         centre = team.mean(axis=0)
         self._team_centre = centre
         for client in list(self.server.get_clients().values()):
-            if client.client_id not in self._opened_tabs:
-                self._opened(client)  # its first report may have come before _add_view
-                continue
             if not self.follows(client) or self._dragging:
                 continue
             try:
+                if at_viser_default(client.camera.position):
+                    continue  # not opened yet (see _open): following it zoomed onto one robot
                 if np.linalg.norm(client.camera.look_at[:2] - centre) > 0.02:
-                    self._put_camera(client, *translated_pose(client.camera.position, client.camera.look_at, centre))
+                    self._put_camera(client, *translated_pose(self._offset(client), np.zeros(3), centre))
             except (AssertionError, ValueError):  # this client has not reported its camera yet
                 continue
 
-    @staticmethod
-    def _put_camera(client: viser.ClientHandle, position: np.ndarray, look_at: np.ndarray) -> None:
+    def _offset(self, client: viser.ClientHandle) -> np.ndarray:
+        """The tab's view offset, position - look_at, as the tab has it (believed_offset)."""
+        reported = np.asarray(client.camera.position) - np.asarray(client.camera.look_at)
+        return believed_offset(reported, self._sent.get(client.client_id))
+
+    def _put_camera(self, client: viser.ClientHandle, position: np.ndarray, look_at: np.ndarray) -> None:
+        offset = np.asarray(position, float) - np.asarray(look_at, float)
+        last = self._sent.get(client.client_id)
+        if last is None or not np.allclose(offset, last.offset, atol=1e-3):  # a new view, not a move
+            try:
+                before = self._offset(client)
+            except AssertionError:  # no report yet
+                before = offset
+            self._sent[client.client_id] = SentView(offset, before, time.monotonic())
         with client.atomic():
             client.camera.position = tuple(position)  # moves look_at with it ...
             client.camera.look_at = tuple(look_at)  # ... which is then put where it belongs
@@ -595,7 +624,7 @@ class SceneView:
                 points = np.concatenate([points, near, snap.drawing.original_path])
             else:  # the team and what is within 15 m of it: an obstacle coming up is in view
                 points = np.concatenate([points, near[np.linalg.norm(near - centre, axis=1) < 15.0]])
-        direction = TOP_DOWN if kind == "top" else client.camera.look_at - client.camera.position
+        direction = TOP_DOWN if kind == "top" else -self._offset(client)
         return fitted_pose(points, direction, client.camera.fov, client.camera.aspect)
 
     def set_view(self, kind: str, clients: list | None = None) -> None:
@@ -685,7 +714,16 @@ class SceneView:
 
             # The gizmo sits at the obstacle's centre plus its grip offset: the centre goes there.
             centre = position - self._grips.get(oid, np.zeros(2))
-            self._submit(lambda: loop.move_obstacle(oid, position=centre))
+
+            def refused(fut: Future) -> None:  # the gizmo goes back to the obstacle, which did not move
+                if fut.cancelled() or fut.exception() is None:
+                    return
+                self._refuse(str(fut.exception()))
+                node = self._obstacle_nodes.get(oid)
+                if node is not None:
+                    node[0].position = self._grip(oid, node[1], loop.snapshot.t)
+
+            loop.submit(lambda: loop.move_obstacle(oid, position=centre)).add_done_callback(refused)
         else:
             self._dragging[oid] = time.monotonic()
 
@@ -749,6 +787,9 @@ class SceneView:
             if snap.scenario_version != self._scenario_version:
                 self._rebuild_team(snap)
             self.timeline.refresh(snap)
+            if time.monotonic() - self._last_open > 0.2:
+                self._last_open = time.monotonic()
+                self._open(list(self.server.get_clients().values()))
             if self._put_back:  # a refused value: the controls say what the simulation has
                 self._put_back = False
                 self._sync_controls(snap)
@@ -825,7 +866,7 @@ class SceneView:
             try:
                 self._frame()
             except Exception as exc:  # a drawing problem must not end the scene
-                self.status.content = f"**Scene error:** {exc!r}"
+                self.status.content = f"**Scene error:** {plain(repr(exc))}"
             self._frames.append(time.monotonic())
             next_frame = max(next_frame + period, time.monotonic())
             self._stop.wait(max(0.0, next_frame - time.monotonic()))

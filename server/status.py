@@ -2,17 +2,29 @@
 
 from __future__ import annotations
 
+import html
+import re
+
 import numpy as np
 
 from server.loop import Snapshot
 from sim.log import describe_collision
 
+_MARKDOWN = re.compile(r"([\\`*_{}\[\]()#+\-.!|~\"'=:^$])")
+
+
+def plain(text: object) -> str:
+    """Any text as viser's markdown shows it literally: markdown's punctuation escaped, and
+    HTML's (viser renders raw HTML: a scenario named `<iframe srcdoc=...>` once ran its
+    script in the scene's page)."""
+    return html.escape(_MARKDOWN.sub(r"\\\1", str(text)), quote=False).replace("\n", " ")
+
 
 def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str = "") -> str:
     """The status as markdown: what runs, its time and speeds, errors, clearances, replans,
     each robot's SDP, the latest replanning events; `refused`: a refusal to show on top."""
-    notice = [f"**Refused:** {refused}  "] if refused else []
-    lines = [*notice, f"**{snap.scenario_name}**  "]
+    notice = [f"**Refused:** {plain(refused)}  "] if refused else []
+    lines = [*notice, f"**{plain(snap.scenario_name)}**  "]
     if snap.finished:
         lines.append("**scenario finished** (its duration); Play carries on  ")
     lines.append(f"t = {t_shown:.1f} s, {'running' if snap.running else 'paused'}  ")
@@ -31,10 +43,10 @@ def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str
         lines.append("real-time factor: not stepped yet  ")
     lines.append(f"scene {rate or 0:.0f} updates/s  ")
     shape, spacing = snap.formation
-    lines.append(f"formation: {shape}" + ("" if shape == "scenario" else f", {spacing:g} m apart") + "  ")
+    lines.append(f"formation: {plain(shape)}" + ("" if shape == "scenario" else f", {spacing:g} m apart") + "  ")
     if snap.collisions:
         c = snap.collisions[-1]
-        lines.append(f"**COLLISION** ({len(snap.collisions)}): {describe_collision(c)}  ")
+        lines.append(f"**COLLISION** ({len(snap.collisions)}): {plain(describe_collision(c))}  ")
     h = snap.drawing.history
     if len(h["t"]):
         formation, track = h["formation"][-1], h["track"][-1].max()
@@ -51,11 +63,12 @@ def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str
     for i in range(len(snap.sdp_ms)):
         fell = i < len(snap.fallback) and snap.fallback[i]
         reason = snap.fallback_reasons[i] if i < len(snap.fallback_reasons) else ""
-        state = f"fallback law: {reason}" if fell else "SDP solved"
+        state = f"fallback law: {plain(reason)}" if fell else "SDP solved"
         note = snap.team_notes[i] if i < len(snap.team_notes) else ""
-        lines.append(f"robot {i + 1}: {state} ({snap.sdp_ms[i]:.0f} ms){'; ' + note if note else ''}  ")
+        lines.append(f"robot {i + 1}: {state} ({snap.sdp_ms[i]:.0f} ms){'; ' + plain(note) if note else ''}  ")
     for e in snap.events[-3:]:
-        lines.append(f"t = {e.t:.1f} s: {e.reason}: {e.status}, {e.action} ({1e3 * e.solve_time:.0f} ms)  ")
+        what = plain(f"{e.reason}: {e.status}, {e.action}")
+        lines.append(f"t = {e.t:.1f} s: {what} ({1e3 * e.solve_time:.0f} ms)  ")
     if snap.error:
-        lines.append(f"**Error:** {snap.error}")
+        lines.append(f"**Error:** {plain(snap.error)}")
     return "\n".join(lines)

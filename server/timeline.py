@@ -127,6 +127,9 @@ class Timeline:
     def show(self, t: float) -> None:
         """Show the run at time t (clipped to what has been run). The recording is rebuilt
         only when t is past its end or it is of another run: a drag sends many moves."""
+        if not np.isfinite(t):  # a websocket message, not the slider: it once showed t = nan s
+            self.slider.value = self.shown if self.shown is not None else self.slider.max
+            return
         held = self.recorded
         version = self.loop.snapshot.scenario_version
         if held is None or held.version != version or t > held.dense_t[-1] + 1e-9:

@@ -121,7 +121,10 @@ class Obstacle:
         inner = poly[np.all(np.abs(poly - self.velocity * t) < 0.5 * FAR, axis=1)]
         if len(inner) == len(poly):
             return poly
-        centre = inner.mean(axis=0) if len(inner) else self.velocity * t
+        # With no finite corner (one half-plane far off: x <= -1e5), the box goes round the
+        # obstacle's point nearest where its motion started; round that start it held
+        # nothing, and the empty polygon broke every view (issue 27).
+        centre = inner.mean(axis=0) if len(inner) else nearest_point(poly, self.velocity * t)
         normals = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
         for a in normals:
             poly = clip_polygon(poly, a, float(a @ centre) + half_width)
@@ -188,6 +191,18 @@ def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> 
     rel = points - a
     s = np.clip(np.sum(rel * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
     return np.linalg.norm(rel - s[..., None] * ab, axis=-1)
+
+
+def nearest_point(poly: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """The point of a convex polygon (P, 2), counter-clockwise, nearest to `point`."""
+    a, b = poly, np.roll(poly, -1, axis=0)
+    edge_normals = np.stack([(b - a)[:, 1], -(b - a)[:, 0]], axis=1)
+    if np.all(np.sum(edge_normals * (point - a), axis=1) <= 0.0):
+        return np.asarray(point, float)  # inside
+    ab, rel = b - a, point - a
+    s = np.clip(np.sum(rel * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
+    feet = a + s[:, None] * ab
+    return feet[np.argmin(np.linalg.norm(point - feet, axis=1))]
 
 
 def clip_polygon(poly: np.ndarray, a: np.ndarray, r: float) -> np.ndarray:

@@ -43,6 +43,10 @@ MAX_STEP_WORK = 200_000
 and check (Example 1: 150). Above it a step would take seconds to minutes."""
 MAX_TRIGGER_POINTS = 200_000
 """robots x the samples of the trigger's look-ahead (4 a period): its arrays' size."""
+MAX_TRIGGER_WORK = 1_000_000
+"""robot-samples of the look-ahead x the obstacles' corners: the trigger's work each step
+and at a load (about 0.3 s at the cap here; 62 robots against 50 obstacles of 64 corners,
+within every other limit, once took 184 s to load and kept the loop from answering)."""
 MAX_STEP_BYTES = 1_000_000
 """The dense states one step records (robots x substeps x 5 numbers)."""
 
@@ -62,6 +66,12 @@ def check_budget(sc: Scenario) -> None:
         raise ScenarioError(
             f"cost: planner.lookahead = {sc.planner.lookahead:g} s at simulation.period = {sc.period:g} s checks "
             f"{points} robot-samples, at most {MAX_TRIGGER_POINTS}: a shorter look-ahead or a longer period"
+        )
+    if sc.planner.enabled and points * corners > MAX_TRIGGER_WORK:
+        raise ScenarioError(
+            f"cost: the look-ahead checks {points} robot-samples against {corners} obstacle corners"
+            f" = {points * corners} units of work a step, at most {MAX_TRIGGER_WORK}:"
+            " a shorter look-ahead, a longer period, fewer robots or simpler obstacles"
         )
     step_bytes = sc.n_robots * sc.substeps * 5 * 8
     if step_bytes > MAX_STEP_BYTES:
@@ -351,7 +361,7 @@ class _Parser:
         if kind == "line":
             self.keys(tbl, "[reference]", {"kind"} | settable(StraightLine))
             d = StraightLine()
-            start = self.vector(tbl, "start", "reference", 2, list(d.start))
+            start = self.within(self.vector(tbl, "start", "reference", 2, list(d.start)), "reference.start", "m")
             return StraightLine(
                 start=(float(start[0]), float(start[1])),
                 heading=self.number(tbl, "heading", "reference", d.heading),
@@ -360,7 +370,7 @@ class _Parser:
         if kind == "circle":
             self.keys(tbl, "[reference]", {"kind"} | settable(Circle))
             d = Circle()
-            center = self.vector(tbl, "center", "reference", 2, list(d.center))
+            center = self.within(self.vector(tbl, "center", "reference", 2, list(d.center)), "reference.center", "m")
             return Circle(
                 center=(float(center[0]), float(center[1])),
                 radius=self.number(tbl, "radius", "reference", d.radius, lo=0.5, hi=1e5),
@@ -370,7 +380,9 @@ class _Parser:
             )
         if kind == "waypoints":
             self.keys(tbl, "[reference]", {"kind"} | settable(WaypointPath))
-            pts = self.matrix(tbl, "points", "reference", 2)
+            # Bounded like every other coordinate: a waypoint at 1e300 gave a 500 and closed
+            # the running simulation (issue 27).
+            pts = self.within(self.matrix(tbl, "points", "reference", 2), "reference.points", "m")
             if len(pts) < 2:
                 raise ScenarioError("reference.points: at least 2 waypoints")
             if np.any(np.linalg.norm(np.diff(pts, axis=0), axis=1) < 1e-6):
@@ -431,6 +443,9 @@ class _Parser:
             self.keys(tbl, path, {"normals", "offsets", "vertices", "velocity", "at_time"})
             velocity = self.within(self.vector(tbl, "velocity", path, 2, [0.0, 0.0]), f"{path}.velocity", "m/s")
             at_time = self.number(tbl, "at_time", path, 0.0, lo=-1e5, hi=1e5)
+            rows = tbl.get("vertices", tbl.get("normals"))
+            if isinstance(rows, list) and len(rows) > MAX_CORNERS:  # before clipping: 7000 took a minute
+                raise ScenarioError(f"{path}: at most {MAX_CORNERS} corners or half-planes, got {len(rows)}")
             try:
                 if "vertices" in tbl:
                     if "normals" in tbl or "offsets" in tbl:

@@ -17,6 +17,7 @@ import viser.transforms as tf
 from PIL import Image
 
 from server.app import create_app
+from server.camera import TOP_DOWN
 from server.local import CHROMIUM, CHROMIUM_FLAGS, free_port, serving
 from server.scene import GIZMO_SCALE
 from server.settings import Settings
@@ -187,20 +188,20 @@ def newest_client(scene, known: set):
         "the new page's scene client",
     )
     wait_for(lambda: client.camera.update_timestamp > 0, 10, "the client to report its camera")
-    # The page puts its camera at the server's initial camera in a React effect once that
-    # arrives, which on a loaded machine can come after its first camera report: a pose
-    # set in between is overwritten (the view "turned" by the initial camera's 52.7 degrees).
-    initial = scene.server.initial_camera
 
-    def at_initial() -> bool:  # as the initial camera looks: the follow may have moved it since
-        seen, wanted = client.camera.position - client.camera.look_at, initial.position - initial.look_at
-        return bool(np.linalg.norm(seen - wanted) < 1.0)
+    # The scene puts a new page's camera on the team (SceneView._open) as long as it reports
+    # viser's default camera: a pose sent before the page could take it was once lost, and
+    # the tab stayed at the default (or, with viser's initial camera set, was reset to it
+    # later, over a pose set meanwhile: the view "turned" by 52.7 degrees).
+    def offsets():  # as the opening view looks: the follow may have moved it since
+        position, look_at = scene._initial_pose()
+        return client.camera.position - client.camera.look_at, position - look_at
 
     try:
-        wait_for(at_initial, 60, "the page's camera at the initial camera")
+        wait_for(lambda: np.linalg.norm(np.subtract(*offsets())) < 1.0, 60, "the page's camera on the team")
     except AssertionError:
-        seen, wanted = client.camera.position - client.camera.look_at, initial.position - initial.look_at
-        raise AssertionError(f"the page's camera looks along {seen}, not the initial camera's {wanted}") from None
+        seen, wanted = offsets()
+        raise AssertionError(f"the page's camera looks along {seen}, not the opening view's {wanted}") from None
     return client
 
 
@@ -216,17 +217,18 @@ def test_follow_translates_and_a_late_page_sees_the_team(live, browser):
     client = newest_client(scene, known)
     assert scene.follows(client)  # each tab follows the team until it says otherwise
     team = loop.snapshot.state[:, :2].mean(axis=0)
-    position, target = np.array([team[0], team[1] - 3.0, 25.0]), np.r_[team, 0.0]  # nearly top-down, by hand
-    with client.atomic():
-        client.camera.position = tuple(position)
-        client.camera.look_at = tuple(target)
-    settled(client, position, target)
+    # Top-down, as the tab's button does it. Reports lag: right after it the tab still
+    # reported the opening view, and the follow, translating that, turned it back (52.7°).
+    scene.set_view("top", [client])
 
     def view():
         direction = np.asarray(client.camera.look_at) - np.asarray(client.camera.position)
         return np.asarray(client.camera.position).copy(), direction / np.linalg.norm(direction)
 
-    _, direction = view()
+    direction = TOP_DOWN / np.linalg.norm(TOP_DOWN)
+    wait_for(lambda: view()[1] @ direction > np.cos(np.radians(0.5)), 30, "the page to look straight down")
+    settled(client)
+    start_distance = np.linalg.norm(np.asarray(client.camera.look_at) - np.asarray(client.camera.position))
     loop.call(lambda: loop.set_speed(5.0))
     loop.call(lambda: loop.set_running(True))
     time.sleep(6.0)
@@ -239,7 +241,7 @@ def test_follow_translates_and_a_late_page_sees_the_team(live, browser):
     angle = np.degrees(np.arccos(np.clip(direction @ new_direction, -1.0, 1.0)))
     assert angle < 2.0, f"follow turned the view by {angle:.1f} degrees"
     distance = np.linalg.norm(np.asarray(client.camera.look_at) - new_position)
-    assert abs(distance - np.hypot(3.0, 25.0)) < 0.05 * distance, "follow changed the zoom"
+    assert abs(distance - start_distance) < 0.05 * distance, "follow changed the zoom"
     canvas = page.locator("canvas").first.bounding_box()
     assert_team_in_view(loop, client, canvas)
     page.close()
@@ -442,8 +444,9 @@ def test_timeline_scrubs_the_live_run(browser):
 
 
 def test_copy_link_and_open_it(live, browser):
-    """Issue 14: "Copy link" gives this set-up's link; opening it loads the set-up, and a
-    tampered one says why in the page (and loads nothing)."""
+    """Issue 14: "Copy link" gives this set-up's link; opening it offers the set-up and loads
+    it when the person confirms (issue 27), and a tampered one says why in the page (and
+    loads nothing)."""
     app, http, _ = live
     loop = app.state.loop
     loop.call(lambda: loop.update_weights(gamma=3.0))
@@ -457,10 +460,22 @@ def test_copy_link_and_open_it(live, browser):
     assert home.evaluate("navigator.clipboard.readText()") == link
     loop.call(lambda: loop.update_weights(gamma=1.2))
 
+    # Opening it only offers it (a page elsewhere can send anyone to this address: it once
+    # replaced the run at once); Dismiss loads nothing, Load it loads it.
+    before = loop.snapshot.scenario_version
     home.goto(link)
-    home.wait_for_function("document.getElementById('link-status').textContent.includes('loaded')", timeout=10000)
+    offer = home.locator("#link-offer")
+    offer.wait_for(state="visible", timeout=10000)
+    assert "gamma 3" in offer.inner_text() and "replaces the run" in offer.inner_text()
+    assert loop.snapshot.scenario_version == before and loop.snapshot.weights.gamma == 1.2
+    home.get_by_role("button", name="Dismiss").click()
+    home.wait_for_function("document.getElementById('link-status').textContent.includes('not loaded')")
+    assert loop.snapshot.scenario_version == before and "setup=" not in home.url
+    home.goto(link)
+    home.get_by_role("button", name="Load it").click()
+    home.wait_for_function("document.getElementById('link-status').textContent.includes('loaded the')", timeout=10000)
     assert loop.snapshot.weights.gamma == 3.0 and loop.snapshot.t == 0.0
-    assert "setup=" not in home.url  # a reload does not load it again
+    assert "setup=" not in home.url and offer.is_hidden()  # a reload does not offer it again
 
     loaded = loop.snapshot.scenario_version
     home.goto(link[:-10] + "xyz")
@@ -815,4 +830,49 @@ def test_boxes_take_what_is_typed_and_obstacles_go_where_pointed(browser):
         assert np.linalg.norm(polygon.mean(axis=0) - target[:2]) < 0.3, polygon.mean(axis=0)
         assert np.allclose(np.ptp(polygon, axis=0), [1.5, 1.5])
         page.screenshot(path=str(ARTIFACTS / "browser-boxes.png"))
+        page.close()
+
+
+def test_markup_in_names_and_reasons_is_shown_as_text(browser):
+    """Issue 27: viser's panels render raw HTML, and a scenario named with an iframe ran its
+    script in the scene's page. A name, a refusal reason and a link's offer holding markup
+    are shown as the text they are, in the scene and on the page."""
+    from sim.scenario import parse_scenario
+
+    name = '<img src=x onerror="window.hacked=1"><b id="bold">B</b> **md** _u_'
+    toml = (Path(__file__).resolve().parent.parent / "sim" / "scenarios" / "example1.toml").read_text()
+    toml = re.sub(r'^name = ".*"$', "name = " + json.dumps(name), toml, count=1, flags=re.M)
+    http_port, viser_port = free_port(), free_port()
+    app = create_app(Settings(port=http_port, viser_port=viser_port, autoplay=False))
+    http = f"http://127.0.0.1:{http_port}"
+    with serving(app, http_port):
+        loop = app.state.loop
+        loop.call(lambda: loop.load_scenario(parse_scenario(toml)))
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(f"http://127.0.0.1:{viser_port}/")
+        page.wait_for_selector("canvas", timeout=90000)
+        page.wait_for_function(f"document.body.innerText.includes({json.dumps(name)})", timeout=30000)
+        gamma = page.locator("xpath=//*[normalize-space(text())='gamma']/following::input[1]")
+        gamma.scroll_into_view_if_needed()
+        typed = '<i id="it">x</i>'
+        gamma.fill(typed)
+        gamma.press("Enter")
+        page.wait_for_function(f"document.body.innerText.includes({json.dumps(repr(typed))})", timeout=30000)
+        assert page.evaluate(
+            "[!!document.getElementById('bold'), !!document.getElementById('it'), !!window.hacked]"
+        ) == [
+            False,
+            False,
+            False,
+        ]
+
+        home = browser.new_page(viewport={"width": 1280, "height": 800})
+        home.goto(http + "/")
+        home.wait_for_function(f"document.getElementById('status').textContent.includes({json.dumps(name)})")
+        link = home.evaluate("fetch('/api/link').then(r => r.json()).then(b => b.link)")
+        home.goto(link)
+        home.locator("#link-offer").wait_for(state="visible", timeout=10000)
+        assert name in home.locator("#link-what").inner_text()
+        assert home.evaluate("[!!document.getElementById('bold'), !!window.hacked]") == [False, False]
+        home.close()
         page.close()

@@ -188,9 +188,14 @@ def test_the_gui_obeys_the_api_rules():
         send(scene.speed, float("nan"))
         assert wait_for(lambda: sum("speed must be" in m for m in scene.refusals) == 3, 15), list(scene.refusals)
         assert wait_for(lambda: refused("weight r must be"), 15), list(scene.refusals)
+        # A log10 slider at 1e300: once an OverflowError traceback and no message (issue 27).
+        send(scene.weight_sliders["q1"], 1e300)
+        send(scene.speed_slider, 1e300)
+        assert wait_for(lambda: refused("q1: the slider's log10 value must be"), 15), list(scene.refusals)
+        assert wait_for(lambda: refused("speed: the slider's log10 value must be"), 15), list(scene.refusals)
         time.sleep(0.3)  # anything wrongly applied would have reached the loop by now
         state = c.get("/api/state").json()
-        assert state["weights"]["r"] == 1.0 and state["speed"] == 1.0
+        assert state["weights"]["r"] == 1.0 and state["weights"]["q1"] == 2.0 and state["speed"] == 1.0
         assert loop.alive
 
 

@@ -7,7 +7,15 @@ import numpy as np
 import pytest
 import viser.transforms as tf
 
-from server.camera import TOP_DOWN, fitted_pose, initial_scale, translated_pose
+from server.camera import (
+    TOP_DOWN,
+    SentView,
+    at_viser_default,
+    believed_offset,
+    fitted_pose,
+    initial_scale,
+    translated_pose,
+)
 from server.rules import RuleError, typed_number
 from server.timeline import event_time, plan_at
 
@@ -94,6 +102,82 @@ def test_the_follow_translates_absolutely_so_a_stale_report_does_not_lose_the_te
         new_sent.append(translated_pose(position - look_at + report, report, team)[1])
     assert np.linalg.norm(old_sent[-1][:2] - team) > 5.0
     assert np.allclose(new_sent[-1][:2], team)
+
+
+class _Camera:
+    """A page's camera as the scene sees it: the last report, and the poses sent to it."""
+
+    def __init__(self, position):
+        self.reported, self.sent = np.asarray(position, float), []
+
+    @property
+    def position(self):
+        return self.reported
+
+    @position.setter
+    def position(self, value):
+        self.sent.append(("position", np.asarray(value)))
+
+    @property
+    def look_at(self):
+        return np.zeros(3)
+
+    @look_at.setter
+    def look_at(self, value):
+        self.sent.append(("look_at", np.asarray(value)))
+
+
+class _Client:
+    client_id = 7
+
+    def __init__(self, position):
+        self.camera = _Camera(position)
+
+    def atomic(self):
+        import contextlib
+
+        return contextlib.nullcontext()
+
+
+def test_a_new_tab_is_put_on_the_team_again_while_it_shows_the_default(monkeypatch):
+    """A pose sent to a page before it could take it was lost, and the tab was never put
+    on the team again (its camera stayed at viser's default); a report of the default just
+    after the put is a late echo, not a lost pose; a user's own view is never overwritten."""
+    import server.scene
+    from server.camera import ECHO_WINDOW
+    from server.scene import SceneView
+
+    now = [100.0]
+    monkeypatch.setattr(server.scene.time, "monotonic", lambda: now[0])
+    view = SceneView.__new__(SceneView)  # _open needs only where the team is
+    view._team_centre, view._initial_scale, view._sent = np.array([-40.0, 2.0]), 1.0, {}
+    page = _Client([3.0, -3.0, 3.0])  # viser's default, through the +z up direction
+    view._open([page])
+    now[0] += 0.5
+    view._open([page])  # the default reported again at once: an echo from before the put
+    now[0] += ECHO_WINDOW
+    view._open([page])  # still the default: the pose was lost, and is put again
+    looks = [v for key, v in page.camera.sent if key == "look_at"]
+    assert len(looks) == 2 and all(np.allclose(v, [-40.0, 2.0, 0.0]) for v in looks)
+    view._sent = {}
+    user = _Client([-50.0, -5.0, 7.0])  # a tab moved by its user (or put already)
+    view._open([user])
+    assert user.camera.sent == []
+    assert at_viser_default([3.0, 3.0, 3.0]) and at_viser_default([-3.0, 3.0, 3.0])
+    assert not at_viser_default([3.0, 3.0, 3.5]) and not at_viser_default(view._initial_pose()[0])
+
+
+def test_a_late_report_of_the_old_view_does_not_turn_a_preset_back():
+    """Reports lag what is sent: right after Top-down, the tab still reports the view it
+    had, and the follow, translating that report, turned the view back (52.7 degrees).
+    A user's own new view is taken as reported."""
+    old, top = np.array([-14.0, -12.0, 12.0]), np.array([0.0, -0.5, 25.0])
+    sent = SentView(offset=top, before=old, at=0.0)
+    assert np.allclose(believed_offset(old, sent), top)  # the echo: the preset stands
+    assert np.allclose(believed_offset(top, sent), top)
+    orbited = np.array([5.0, -9.0, 14.0])
+    assert np.allclose(believed_offset(orbited, sent), orbited)
+    assert np.allclose(believed_offset(old, None), old)  # nothing put: the report is the view
 
 
 def test_a_page_opens_far_enough_for_a_wide_team():
