@@ -98,8 +98,12 @@ def run_sweep(
                 row = json.loads(line)
             except json.JSONDecodeError:  # a row torn by an interruption: that run is done again
                 continue
-            if isinstance(row, dict) and "run" in row:
+            if not (isinstance(row, dict) and isinstance(row.get("run"), int)):
+                continue
+            try:
                 done[row["run"]] = RunRow.of(row)
+            except (TypeError, ValueError):  # a row not as written (`{"run": 7}` once crashed --resume): done again
+                continue
         # Only whole rows stay, so that what is appended starts on a line of its own.
         write_atomic(results, "".join(json.dumps(r.as_dict(), default=_json_default) + "\n" for r in done.values()))
     (out / "runs").mkdir(exist_ok=True)

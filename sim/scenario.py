@@ -47,6 +47,8 @@ MAX_TRIGGER_WORK = 1_000_000
 """robot-samples of the look-ahead x the obstacles' corners: the trigger's work each step
 and at a load (about 0.3 s at the cap here; 62 robots against 50 obstacles of 64 corners,
 within every other limit, once took 184 s to load and kept the loop from answering)."""
+MAX_FILE_BYTES = 4_000_000
+"""A scenario file's size (team50's is 15 kB; the API takes 1 MB bodies)."""
 MAX_STEP_BYTES = 1_000_000
 """The dense states one step records (robots x substeps x 5 numbers)."""
 
@@ -129,7 +131,10 @@ def load_scenario(path: str) -> Scenario:
     """Read and parse a scenario file; errors name the file."""
     try:
         with open(path, "rb") as f:
-            text = f.read().decode("utf-8")
+            raw = f.read(MAX_FILE_BYTES + 1)  # `run /dev/zero` once read until MemoryError
+        if len(raw) > MAX_FILE_BYTES:
+            raise ScenarioError(f"{path}: over {MAX_FILE_BYTES} bytes: not a scenario file")
+        text = raw.decode("utf-8")
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None
     except UnicodeDecodeError:

@@ -257,6 +257,7 @@ def test_obstacles_far_from_the_origin_are_where_they_are(client):
     ("args", "match"),
     [
         (["run", "scenarios/example1.toml", "--out", "/proc/formation-sim-out", "--duration", "1"], "cannot write"),
+        (["run", "/dev/zero", "--out", "/tmp/fs-zero", "--duration", "1"], "/dev/zero: over 4000000 bytes"),
         (["theorem", "scenarios/example1.toml", "--seed", "-1"], "--seed: expected a whole number >= 0"),
         (["serve", "--port", "99999"], "--port: expected a port from 0 to 65535"),
         (

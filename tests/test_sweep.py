@@ -200,13 +200,14 @@ def test_scenario_file_round_trip(example1, example2):
 @pytest.mark.slow
 def test_resume_reruns_a_torn_last_row(example1, spec, local_rows, tmp_path):
     """A sweep killed while writing left half a line in results.jsonl, and --resume then
-    crashed with a JSONDecodeError."""
+    crashed with a JSONDecodeError; a row without its fields crashed it too."""
     _, full = local_rows
     with pytest.raises(KeyboardInterrupt):
         run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, runner=interrupted_after(4))
     results = tmp_path / "results.jsonl"
     lines = results.read_text().splitlines()
-    results.write_text("\n".join(lines[:3]) + "\n" + lines[3][: len(lines[3]) // 2])  # torn mid-row
+    # A row not as written ({"run": 7}: once a TypeError from --resume), then one torn mid-row.
+    results.write_text("\n".join(lines[:3]) + '\n{"run": 7}\n{"run": "x"}\n' + lines[3][: len(lines[3]) // 2])
     ran = []
     rows = run_sweep(example1, spec, tmp_path, duration=DURATION, progress=False, resume=True, runner=counting(ran))
     assert sorted(ran) == list(range(3, 12))
