@@ -32,6 +32,8 @@ from server.settings import Settings
 LOOPBACK = {"127.0.0.1", "localhost", "::1"}
 COOKIE = "formation_sim_token"
 SAFE_METHODS = {"GET", "HEAD", "OPTIONS"}
+MAX_MESSAGE = 1 << 20
+"""Bytes of one message a page may send the scene's websocket (a larger one closes it, 1009)."""
 
 
 def allowed_hosts(settings: Settings) -> set[str]:
@@ -146,8 +148,9 @@ class Guard:
 @contextmanager
 def guarded_handshakes(settings: Settings) -> Iterator[None]:
     """While viser's server starts inside this block, its handshakes (the scene's page and
-    websocket) pass `handshake_refusal` first. viser (pinned) builds its server with
-    websockets' `serve` and a `process_request` of its own, which runs after ours."""
+    websocket) pass `handshake_refusal` first, and its messages are bounded (MAX_MESSAGE).
+    viser (pinned) builds its server with websockets' `serve` and a `process_request` of
+    its own, which runs after ours."""
     import websockets.asyncio.server as ws
 
     original = ws.serve
@@ -160,6 +163,9 @@ def guarded_handshakes(settings: Settings) -> Iterator[None]:
                 return connection.respond(HTTPStatus.FORBIDDEN, reason + "\n")
             return process_request(connection, request) if process_request is not None else None
 
+        # viser takes messages of up to 50 MB; a page sends camera poses, clicks and GUI
+        # values, and 45 MB values sent to a text box were stored and sent to every new tab.
+        kwargs["max_size"] = MAX_MESSAGE
         return original(handler, *args, process_request=checked, **kwargs)
 
     ws.serve = serve

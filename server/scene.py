@@ -152,6 +152,8 @@ class SceneView:
         """Per open tab (viser client id), its own "Camera follows the team"."""
         self._put_back = False
         """A control's refused value is to be put back by the next frame (_sync_controls)."""
+        self._last_toggle: tuple[float, object, bool] | None = None
+        """The last Play / pause: when, from which tab, what it set."""
         self._sent: dict[int, SentView] = {}
         """Per open tab, the view this side last put on its camera (believed_offset)."""
         self._team_key: tuple = ()
@@ -254,8 +256,14 @@ class SceneView:
 
         # Every value from the browser goes through server.rules, as the HTTP API's do: a
         # refused one is put back (the controls follow the snapshot) and the reason shown.
-        def play_pause(_: object) -> None:
-            self._submit(lambda: loop.set_running(not loop.running))
+        def play_pause(event: object) -> None:
+            # Two tabs pressing Play at once left it paused (each toggled): a press from
+            # another tab within a second of one does what that one did.
+            now, tab = time.monotonic(), getattr(getattr(event, "client", None), "client_id", None)
+            last = self._last_toggle
+            running = last[2] if last and now - last[0] < 1.0 and last[1] != tab else not loop.running
+            self._last_toggle = (now, tab, running)
+            self._submit(lambda: loop.set_running(running))
 
         def single_step(_: object) -> None:
             self._submit(loop.step_once)

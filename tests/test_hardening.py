@@ -331,6 +331,45 @@ def test_the_scene_websocket_checks_origin_and_host():
             ws.connect(url, additional_headers={"Host": "evil.example"}, open_timeout=5)
         ok = ws.connect(url, origin=f"http://127.0.0.1:{port}", subprotocols=["viser-v1.1.1"], open_timeout=5)
         ok.close()
+        # A message over 1 MiB closes the connection (viser took 50 MB: 45 MB GUI values were
+        # stored and sent to every new tab); the scene still takes the next page.
+        from websockets.exceptions import ConnectionClosed
+
+        big = ws.connect(url, origin=f"http://127.0.0.1:{port}", subprotocols=["viser-v1.1.1"], open_timeout=5)
+        with pytest.raises(ConnectionClosed) as closed:
+            big.send(b"\0" * (2 << 20))
+            while True:
+                big.recv(timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1009
+        ws.connect(url, origin=f"http://127.0.0.1:{port}", subprotocols=["viser-v1.1.1"], open_timeout=5).close()
+
+
+def test_two_tabs_pressing_play_at_once_leave_it_playing():
+    """The button toggled: two tabs pressing Play at once left the run paused. One tab's
+    own double press still toggles twice."""
+    import types
+
+    from viser._messages import GuiUpdateMessage
+
+    app = make_app(viser=True)
+    with local_client(app):
+        scene, loop = app.state.scene, app.state.loop
+        scene.server.gui._resolve_client = lambda client_id: types.SimpleNamespace(client_id=client_id)
+
+        def press(tab: str) -> None:
+            message = GuiUpdateMessage(scene.play._impl.uuid, {"value": True})
+            asyncio.run(scene.server.gui._handle_gui_updates(tab, message))
+
+        press("tab-a")
+        assert wait_for(lambda: loop.snapshot.running, 10)
+        press("tab-b")  # pressed on the "Play" it showed: the new label had not reached it yet
+        time.sleep(0.5)  # a second toggle, if any, would have reached the loop by now
+        assert loop.snapshot.running
+        time.sleep(1.0)
+        press("tab-a")
+        assert wait_for(lambda: not loop.snapshot.running, 10)
+        press("tab-a")
+        assert wait_for(lambda: loop.snapshot.running, 10)
 
 
 def test_a_busy_scene_port_is_reported_as_it_is():
