@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import base64
 import json
+import zipfile
 import zlib
 from collections.abc import Mapping
 from pathlib import Path
@@ -40,6 +41,28 @@ class RecordingError(ValueError):
     """A log that cannot be replayed: the message says what is missing."""
 
 
+MAX_LOG_BYTES = 2 << 30
+"""What a log's arrays may hold in all (team50 for 2 h is about 0.3 GB)."""
+
+
+def _check_sizes(log_file: Path) -> None:
+    """Refuse, before reading, a log whose arrays say they hold more than their file does or
+    than MAX_LOG_BYTES: a 3.9 MB file declaring a 4 GB array ended `export` in MemoryError."""
+    total = 0
+    with zipfile.ZipFile(log_file) as archive:
+        for member in archive.infolist():
+            with archive.open(member) as f:
+                version = np.lib.format.read_magic(f)
+                if version not in ((1, 0), (2, 0)):
+                    raise ValueError(f"{member.filename}: .npy version {version} is not one numpy writes here")
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, _, dtype = read(f)
+            declared = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            total += declared
+            if declared > member.file_size or total > MAX_LOG_BYTES:
+                raise ValueError(f"{member.filename} declares {declared} bytes in {member.file_size}")
+
+
 def load_run(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """A `run` output directory (log.npz and summary.json), a sweep's run directory, or
     a log.npz on its own (as `/api/log.npz` downloads it)."""
@@ -48,9 +71,10 @@ def load_run(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     if not log_file.is_file():
         raise RecordingError(f"{path}: no log.npz there (give a run's output directory or a log.npz)")
     try:
+        _check_sizes(log_file)
         with np.load(log_file, allow_pickle=False) as data:
             log = {key: data[key] for key in data.files}
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
         raise RecordingError(f"{log_file}: not a log this program wrote ({exc})") from exc
     summary_file = log_file.with_name("summary.json")
     summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}

@@ -171,6 +171,23 @@ def test_the_page_opens_offline_from_a_file(run_dir, tmp_path):
             browser.close()
 
 
+def test_a_log_declaring_more_than_it_holds_is_refused_before_reading(tmp_path):
+    """A 3.9 MB log.npz declaring a 4 GB array ended `export` in MemoryError."""
+    import io
+    import zipfile
+
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (1 << 29,)})
+    with zipfile.ZipFile(tmp_path / "log.npz", "w") as archive:
+        archive.writestr("t.npy", header.getvalue() + bytes(64))
+    with pytest.raises(RecordingError, match=r"t\.npy declares 4294967296 bytes"):
+        load_run(tmp_path)
+    proc = subprocess.run(
+        [*RUN, "export", str(tmp_path), "--html", str(tmp_path / "a.html")], capture_output=True, text=True
+    )
+    assert proc.returncode == 2 and "declares" in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_a_tampered_log_is_refused_in_words(run_dir, tmp_path):
     log = dict(np.load(run_dir / "log.npz"))
     log["obstacle_sets"] = np.array(["not json"])
