@@ -47,6 +47,8 @@ MAX_TRIGGER_WORK = 1_000_000
 """robot-samples of the look-ahead x the obstacles' corners: the trigger's work each step
 and at a load (about 0.3 s at the cap here; 62 robots against 50 obstacles of 64 corners,
 within every other limit, once took 184 s to load and kept the loop from answering)."""
+MAX_KEY_DEPTH = 32
+"""Dots in one key (a scenario's go 2 deep)."""
 MAX_FILE_BYTES = 4_000_000
 """A scenario file's size (team50's is 15 kB; the API takes 1 MB bodies)."""
 MAX_STEP_BYTES = 1_000_000
@@ -145,7 +147,21 @@ def load_scenario(path: str) -> Scenario:
         raise ScenarioError(f"{path}: {exc}") from None
 
 
+def deepest_key(text: str) -> int:
+    """The most dots in a key or table header of a TOML text, read line by line (linear:
+    tomllib takes quadratic time on a long dotted key, 10 s for 20 000 levels)."""
+    deepest = 0
+    for line in text.splitlines():
+        if "=" in line:
+            deepest = max(deepest, line.split("=", 1)[0].count("."))
+        elif line.lstrip().startswith("["):
+            deepest = max(deepest, line.count("."))
+    return deepest
+
+
 def parse_scenario(text: str) -> Scenario:
+    if deepest_key(text) > MAX_KEY_DEPTH:
+        raise ScenarioError(f"not a scenario: a key nested deeper than {MAX_KEY_DEPTH} levels")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

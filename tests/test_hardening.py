@@ -210,6 +210,7 @@ ONE = "[[robots]]\ninitial = [0, 0, 0, 0, 0]\n"
     ("text", "match"),
     [
         ("a = " + "[" * 1000 + "]" * 1000 + "\n" + ONE, "nested too deeply|not valid TOML"),
+        ("a" + ".a" * 20000 + " = 1\n" + ONE, "a key nested deeper than 32 levels"),  # 10 s in tomllib
         (ONE + box_toml(5, 0, "at_time = 1e300\n"), r"obstacles\[1\]\.at_time: must be >= -100000"),
         (ONE + '[reference]\nkind = "circle"\nradius = 1e-300\n', r"reference\.radius: must be >= 0\.5"),
         ("[simulation]\nperiod = 1e-6\n" + ONE, r"simulation\.period: must be >= 0\.01"),
@@ -521,6 +522,8 @@ def test_a_move_of_the_timeline_is_not_lost_to_the_live_follow():
         timeline.refresh(loop.snapshot)  # a frame in between
         for callback in slider.update_cb:
             callback(GuiEvent(client_id=1, client=object(), target=timeline.slider))
+        assert timeline.shown == 0.0
+        timeline.show(float("nan"))  # a websocket message: it once showed "t = nan s"
         assert timeline.shown == 0.0
         timeline.go_live()
         timeline.refresh(loop.snapshot)
