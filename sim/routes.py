@@ -40,6 +40,11 @@ route's reach is left out of the graph; a moving one is swept while it is this n
 MAX_REGIONS = 60
 """Above this many (obstacle, place) pairs near the way, each obstacle is one region (the
 hull over the places): a smaller graph, more conservative."""
+MAX_NODES = 300
+"""Corners the route graph may hold (its segments grow as their square, each tested against
+every region): above it each region is replaced by a circumscribed polygon of fewer
+corners (still holding it, so a route round it stays clear). 40 obstacles of 64 corners
+near the way once made a graph of some 10 000 corners and a load that ran for minutes."""
 MAX_CLASSES = 3
 """Route classes handed to the local stage: the shortest, then the shortest that leaves
 out the corners the best one used on one obstacle (it goes the other way round)."""
@@ -100,6 +105,20 @@ def leader_regions(polygon: np.ndarray, offsets: np.ndarray, rho: np.ndarray, wh
     pts = polygon[None, :, None, :] - offsets[:, None, None, :] + (rho + CORNER_ROOM)[:, None, None, None] * OCTAGON
     pts = pts.reshape(1 if whole else len(offsets), -1, 2)
     return [p[ConvexHull(p).vertices] for p in pts]
+
+
+def circumscribed(polygon: np.ndarray, corners: int) -> np.ndarray:
+    """A convex polygon of `corners` corners (counter-clockwise) holding a convex polygon
+    (P, 2): the half-planes of its support lines in `corners` evenly spaced directions
+    (a polygon with fewer corners is returned as it is)."""
+    if len(polygon) <= corners:
+        return polygon
+    angles = 2.0 * np.pi * np.arange(corners) / corners
+    u = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    h = np.max(polygon @ u.T, axis=0)
+    # Corner m: where the support lines of directions m and m + 1 meet.
+    a = np.stack([u, np.roll(u, -1, axis=0)], axis=1)  # (corners, 2, 2)
+    return np.linalg.solve(a, np.stack([h, np.roll(h, -1)], axis=1)[..., None])[..., 0]
 
 
 def _swept(obstacle: Obstacle, times: np.ndarray, half_width: float) -> np.ndarray:
@@ -173,6 +192,8 @@ def find_routes(
         pieces = leader_regions(corners, offsets, footprint.rho, whole)
         regions += pieces
         region_obstacle += [n_o] * len(pieces)
+    if regions and sum(len(r) for r in regions) > MAX_NODES:
+        regions = [circumscribed(r, max(8, MAX_NODES // len(regions))) for r in regions]
     faces = [_faces(r) for r in regions]
     inside_start = [bool(np.all(start @ n.T - r < 0)) for n, r in faces]
     inside_goal = [bool(np.all(goal @ n.T - r < 0)) for n, r in faces]

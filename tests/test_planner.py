@@ -186,3 +186,26 @@ def test_a_box_dragged_clear_mid_detour_drops_the_detour(example1):
     assert not any("shut in" in e.status for e in sim.avoidance.events)
     late = (log["t"] >= 24.0) & (log["t"] <= 30.0)  # before the wall's own replan at 36.5 s
     np.testing.assert_allclose(log["reference"][late, 0], log["original_reference"][late], atol=1e-6)
+
+
+def test_a_region_is_simplified_only_to_a_polygon_that_holds_it():
+    """The route graph's regions are replaced by fewer-cornered polygons when it grows too
+    large (40 obstacles of 64 corners made a load run for minutes): each must hold the
+    region whole, or a route round it could cut through the obstacle."""
+    from scipy.spatial import ConvexHull
+
+    from sim.routes import circumscribed
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        points = rng.normal(size=(80, 2)) * rng.uniform(0.2, 5.0, size=2) + rng.uniform(-50, 50, size=2)
+        region = points[ConvexHull(points).vertices]
+        for corners in (8, 11):
+            simple = circumscribed(region, corners)
+            assert len(simple) == min(corners, len(region)) or len(region) <= corners
+            edges = np.roll(simple, -1, axis=0) - simple
+            normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+            outside = np.einsum("fk,pfk->pf", normals, region[:, None, :] - simple[None])
+            assert outside.max() <= 1e-9 * np.abs(region).max() ** 2  # every corner inside
+            hull = ConvexHull(simple)
+            assert hull.volume <= 2.0 * ConvexHull(region).volume  # and not much larger
