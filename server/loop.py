@@ -9,6 +9,7 @@ simulation. While it runs, Problem 3 is solved on one planner thread from a pure
 
 from __future__ import annotations
 
+import ctypes
 import itertools
 import queue
 import threading
@@ -142,6 +143,15 @@ class Snapshot:
     """time.monotonic() when plans_made last changed (the scene's drawing latency)."""
 
 
+def return_memory() -> None:
+    """Give the memory a large solve freed back to the system (glibc keeps it otherwise: a
+    server stayed at 3x its fresh size after one heavy plan). Elsewhere, nothing."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 class SimulationLoop:
     """Owns a Simulation on its own thread; paces it at `speed` times real time."""
 
@@ -272,10 +282,17 @@ class SimulationLoop:
         return self._publish()
 
     def load_scenario(self, scenario: Scenario) -> Snapshot:
-        """A new scenario starts paused at 1x, whatever the old one was doing (the status says so)."""
-        self.sim.close()
+        """A new scenario starts paused at 1x, whatever the old one was doing (the status says so).
+        If it cannot be built, the old one goes on as it was."""
+        old, was = self.sim, (self.running, self.speed)
         self.running, self.speed = False, 1.0
-        self._load(scenario)
+        try:
+            self._load(scenario)
+        except Exception:
+            self.running, self.speed = was
+            raise
+        old.close()
+        return_memory()
         return self._snapshot
 
     def add_obstacle(self, obstacle: Obstacle) -> str:
@@ -367,6 +384,7 @@ class SimulationLoop:
         except Exception as exc:  # the next step tries again; say why meanwhile
             self.error = f"replanning failed at t = {self.sim.t:.2f} s: {exc!r}"
             traceback.print_exc()
+        return_memory()
         self._publish()
 
     def _plan_ahead(self) -> bool:
@@ -401,6 +419,7 @@ class SimulationLoop:
                 latency = time.monotonic() - asked
                 self._lead_periods = int(np.clip(np.ceil(1.2 * latency * self.speed / period), 1, MAX_LEAD))
                 sim.adopt(need, plan)
+                return_memory()
                 return True
         lead = self._lead_periods * period
         need = sim.regeneration_due(lead)

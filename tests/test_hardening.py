@@ -553,3 +553,29 @@ def test_a_scenario_from_a_file_is_named_in_the_dropdown(tmp_path):
         asyncio.run(scene.server.gui._handle_gui_updates("test-client", message))
         assert wait_for(lambda: any("came from a file" in m for m in scene.refusals), 15), list(scene.refusals)
         assert loop.snapshot.scenario_name == "my own"
+
+
+def test_a_scenario_that_cannot_be_built_leaves_the_run_as_it_was(monkeypatch):
+    """The old simulation was closed and the new scenario taken before the new simulation
+    was built: a failure there left the loop half-switched, every command a 500."""
+    import server.loop
+    from server.loop import SimulationLoop
+    from sim.scenario import find_scenario, load_scenario
+
+    loop = SimulationLoop(load_scenario(find_scenario("example1")), autoplay=False)
+    try:
+        loop.step_once()
+        before = (loop.scenario.name, loop.sim.t, loop.scenario_version)
+
+        def broken(*args, **kwargs):
+            raise RuntimeError("cannot build this one")
+
+        monkeypatch.setattr(server.loop, "Simulation", broken)
+        with pytest.raises(RuntimeError, match="cannot build"):
+            loop.load_scenario(load_scenario(find_scenario("circle")))
+        monkeypatch.undo()
+        assert (loop.scenario.name, loop.sim.t, loop.scenario_version) == before
+        loop.step_once()  # the old run still steps
+        assert loop.sim.t == pytest.approx(before[1] + loop.scenario.period)
+    finally:
+        loop.stop()
