@@ -86,8 +86,7 @@ def test_scene_slider_and_drag(live, browser):
     client = wait_for(lambda: next(iter(scene.server.get_clients().values()), None), 30, "the scene's client")
     wait_for(lambda: client.camera.update_timestamp > 0, 10, "the client to report its camera")
     scene._follow_boxes[client.client_id].value = False
-    client.camera.position = (-47.0, -8.0, 15.0)  # the team and, later, the box between the panels
-    client.camera.look_at = (-47.0, 1.0, 0.0)
+    put(scene, client, (-47.0, -8.0, 15.0), (-47.0, 1.0, 0.0))  # the team and, later, the box between the panels
     time.sleep(2.0)
     canvas = page.locator("canvas").first.bounding_box()
 
@@ -164,6 +163,13 @@ def assert_team_in_view(loop, client, canvas: dict) -> None:
         x, y = project(client.camera, canvas, np.r_[xy, 0.12])
         inside = canvas["x"] < x < canvas["x"] + canvas["width"] and canvas["y"] < y < canvas["y"] + canvas["height"]
         assert inside, f"robot {i + 1} is off the view at ({x:.0f}, {y:.0f})"
+
+
+def put(scene, client, position, look_at) -> None:
+    """A pose for the page's camera, sent as the scene sends its own (it keeps what it put:
+    a raw write from here let a late report of the view before it be taken for the view,
+    and the follow or Reset turned the camera back to that)."""
+    scene._put_camera(client, np.asarray(position, float), np.asarray(look_at, float))
 
 
 def settled(client, position=None, target=None, timeout: float = 10.0) -> None:
@@ -333,7 +339,7 @@ def test_controls_plots_and_views_say_what_is_true(live, browser):
     page.mouse.click(view["x"] + 20, view["y"] + view["height"] - 20)  # the scene has the keys now
     page.keyboard.press("t")
     wait_for(looks_down, 10, "the key t to give a top-down view")
-    client.camera.position, client.camera.look_at = (-60.0, -12.0, 12.0), (-50.0, 0.0, 0.0)
+    put(scene, client, (-60.0, -12.0, 12.0), (-50.0, 0.0, 0.0))
     wait_for(lambda: not looks_down(), 10, "the view to turn back")
     assert api("POST", "/api/view/top") == 204  # the same through the API
     time.sleep(1.0)
@@ -342,8 +348,7 @@ def test_controls_plots_and_views_say_what_is_true(live, browser):
     assert_team_in_view(loop, client, canvas)
 
     # Far away, then Reset: the view comes back to the team.
-    client.camera.position = (200.0, 200.0, 30.0)
-    client.camera.look_at = (200.0, 210.0, 0.0)
+    put(scene, client, (200.0, 200.0, 30.0), (200.0, 210.0, 0.0))
     time.sleep(0.5)
     loop.call(loop.reset)
     time.sleep(1.5)
@@ -669,7 +674,7 @@ def test_the_team_is_seen_after_reset_fit_load_a_late_page_and_the_scene_alone(b
         # Zoom in by hand, then Reset: the team at once, at the same zoom.
         team = loop.snapshot.state[:, :2].mean(axis=0)
         loop.call(lambda: loop.set_running(False))
-        client.camera.position, client.camera.look_at = (team[0] - 6.0, team[1] - 5.0, 5.0), (team[0], team[1], 0.0)
+        put(scene, client, (team[0] - 6.0, team[1] - 5.0, 5.0), (team[0], team[1], 0.0))
         settled(client)
         distance = np.linalg.norm(client.camera.position - client.camera.look_at)
         loop.call(loop.reset)
@@ -679,7 +684,7 @@ def test_the_team_is_seen_after_reset_fit_load_a_late_page_and_the_scene_alone(b
 
         # Fit team from the tab's own View folder.
         scene._follow_boxes[client.client_id].value = False
-        client.camera.position, client.camera.look_at = (150.0, 150.0, 20.0), (150.0, 160.0, 0.0)
+        put(scene, client, (150.0, 150.0, 20.0), (150.0, 160.0, 0.0))
         settled(client)
         page.frame_locator("#scene").get_by_role("button", name="Fit team").click()
         team_seen(frame, client, scene, offset, "after Fit team")
