@@ -187,10 +187,14 @@ class Obstacle:
 
 def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distance from points to the segments a -> b, broadcast over their leading axes."""
+    return np.linalg.norm(points - segment_feet(points, a, b), axis=-1)
+
+
+def segment_feet(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The points of the segments a -> b nearest to points, broadcast over leading axes."""
     ab = b - a
-    rel = points - a
-    s = np.clip(np.sum(rel * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
-    return np.linalg.norm(rel - s[..., None] * ab, axis=-1)
+    s = np.clip(np.sum((points - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
+    return a + s[..., None] * ab
 
 
 def nearest_point(poly: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -199,9 +203,7 @@ def nearest_point(poly: np.ndarray, point: np.ndarray) -> np.ndarray:
     edge_normals = np.stack([(b - a)[:, 1], -(b - a)[:, 0]], axis=1)
     if np.all(np.sum(edge_normals * (point - a), axis=1) <= 0.0):
         return np.asarray(point, float)  # inside
-    ab, rel = b - a, point - a
-    s = np.clip(np.sum(rel * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
-    feet = a + s[:, None] * ab
+    feet = segment_feet(np.asarray(point, float), a, b)
     return feet[np.argmin(np.linalg.norm(point - feet, axis=1))]
 
 
