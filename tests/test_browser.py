@@ -620,7 +620,8 @@ def test_every_robot_is_seen_through_a_whole_run(browser, name):
     plots folded the follow drifted the team under the panel by t = 62 s. Here, at
     1280x720 (the smallest desktop size), each shipped scenario is run to its end at 10x
     and every robot, as drawn and projected through the page's own camera, is on the
-    visible, uncovered canvas at every look (twice a second)."""
+    visible, uncovered canvas at every look (twice a second while it plays, and at 16
+    pauses spread over the run)."""
     from sim.scenario import find_scenario, load_scenario
 
     scenario = load_scenario(find_scenario(name))
@@ -635,15 +636,24 @@ def test_every_robot_is_seen_through_a_whole_run(browser, name):
         offset = frame_offset(page)
         team_seen(frame, client, scene, offset, f"{name} opened")
         loop.call(lambda: loop.set_speed(10.0))
-        loop.call(lambda: loop.set_running(True))
-        looks, end = 0, time.monotonic() + 120.0 + 10.0 * scenario.duration  # a loaded machine runs slower
-        while not loop.snapshot.finished:
-            assert time.monotonic() < end, f"{name} did not finish"
-            problems = unseen_robots(frame, client, scene, offset)
-            assert not problems, f"{name} at t = {loop.snapshot.t:.1f} s: {problems}"
-            looks += 1
-            time.sleep(0.5)
-        assert looks >= 5
+        # The run is looked at while it plays, and it is paused at 16 points spread over
+        # it so that every part of it is looked at however slowly each look is answered
+        # (on a loaded machine a look took over 3 s, so a free run of 8 s got two looks).
+        end = time.monotonic() + 120.0 + 10.0 * scenario.duration  # a loaded machine runs slower
+        for stop in np.linspace(0.0, scenario.duration, 17)[1:]:
+            loop.call(lambda: loop.set_running(True))
+            while loop.snapshot.t < stop and not loop.snapshot.finished:
+                assert time.monotonic() < end, f"{name} did not finish"
+                problems = unseen_robots(frame, client, scene, offset)
+                assert not problems, f"{name} at t = {loop.snapshot.t:.1f} s: {problems}"
+                time.sleep(0.5)
+            loop.call(lambda: loop.set_running(False))
+            # Paused, the follow has nothing to chase: the team must be seen once the
+            # tab's camera report catches up with what the scene last put.
+            team_seen(frame, client, scene, offset, f"{name} paused at t = {loop.snapshot.t:.1f} s", timeout=10.0)
+            if loop.snapshot.finished:
+                break
+        assert loop.snapshot.finished, f"{name} stopped at t = {loop.snapshot.t:.1f} s"
         page.screenshot(path=str(ARTIFACTS / f"browser-run-{name}.png"))
         page.close()
 
