@@ -3,8 +3,10 @@
 Everything else (HTTP handlers, viser callbacks, the scene updater) talks to it through
 `submit` / `call`, which queue a function to run on the loop's thread, and reads the
 immutable `Snapshot` it publishes after every change. No other thread touches the
-simulation. While it runs, Problem 3 is solved on one planner thread from a pure request
-(`sim.avoidance.Need`), so that a replan never stops the stepping (`_plan_ahead`).
+simulation. Problem 3 is solved on one planner thread from a pure request
+(`sim.avoidance.Need`), so that a replan never stops the stepping (`_plan_ahead`) and,
+paused, never keeps a command waiting (`_plan_paused`): the loop's thread only steps and
+applies commands, so it answers within a step's time whatever was loaded.
 """
 
 from __future__ import annotations
@@ -141,6 +143,10 @@ class Snapshot:
     error: str | None = None
     plan_adopted_at: float = 0.0
     """time.monotonic() when plans_made last changed (the scene's drawing latency)."""
+    planning: bool = False
+    """A plan is being made on the planner's thread."""
+    steps_wanted: int = 0
+    """Steps asked for while paused that wait for the plan due first."""
 
 
 def return_memory() -> None:
@@ -166,6 +172,7 @@ class SimulationLoop:
         self.max_records = max_records
         self.command_timeout = COMMAND_TIMEOUT
         self._planner = ThreadPoolExecutor(1, thread_name_prefix="planner")
+        self._side = ThreadPoolExecutor(1, thread_name_prefix="bands")
         self._planning: tuple[Need, Future, int, float] | None = None
         """The plan being made: its need, the answer to come, the obstacles' version and
         when it was asked (monotonic)."""
@@ -191,6 +198,7 @@ class SimulationLoop:
             self._thread.join(timeout=30.0)
             self._thread = None
         self._planner.shutdown(wait=False, cancel_futures=True)
+        self._side.shutdown(wait=False, cancel_futures=True)
         self.sim.close()
 
     @property
@@ -234,10 +242,12 @@ class SimulationLoop:
         so two clients' partial updates both land (the API and the GUI both come here)."""
         return self.set_weights(check_weights(self.sim.weights, **changes))
 
-    def weight_bands(self) -> tuple[float, dict[str, Band | None]]:
+    def weight_bands(self) -> Future[tuple[float, dict[str, Band | None]]]:
         """For the present state (its time and, per weight, sim.bands' workable band): a few
-        seconds of SDPs on this thread, so asked for by the user, never per step."""
-        return self.sim.t, {name: self.sim.weight_band(name) for name in WEIGHT_RANGES}
+        seconds of SDPs, so asked for by the user, never per step, and solved on a side
+        thread from a view of the run (the loop steps and answers meanwhile)."""
+        view = self.sim.view()
+        return self._side.submit(lambda: (view.t, {name: view.weight_band(name) for name in WEIGHT_RANGES}))
 
     def set_formation(self, shape: str, spacing: float) -> Snapshot:
         """The team takes another shape from now on (`sim.formation.SHAPES`); Reset keeps it."""
@@ -264,10 +274,26 @@ class SimulationLoop:
         return self._publish()
 
     def step_once(self) -> Snapshot:
-        """One period while paused: any plan is made inline (nobody is waiting on the clock)."""
-        self.running = False
-        self._step(plan_inline=True)
+        """One period while paused; see `step_when_planned`."""
+        self.step_when_planned()
         return self._snapshot
+
+    def step_when_planned(self) -> Future[Snapshot]:
+        """One period while paused: the future holds the snapshot once it is taken. A plan
+        due first is made on the planner's thread and the step taken when it is in, so the
+        loop never waits for a solve: a paused Step on a heavy set-up held every command
+        for the plan's whole time limit. With no loop thread (a script driving the loop
+        itself), the plan is made inline."""
+        self.running = False
+        taken: Future[Snapshot] = Future()
+        if not self.alive:
+            self._step(plan_inline=True)
+        elif self._steps_wanted or not self._step():
+            self._steps_wanted.append(taken)
+            self._publish()
+            return taken
+        taken.set_result(self._snapshot)
+        return taken
 
     def reset(self) -> Snapshot:
         """Back to t = 0 with the scenario's robots, keeping the weights and obstacles now in force."""
@@ -371,6 +397,10 @@ class SimulationLoop:
         self._collision_steps: list[StepRecord] = []
         self.error = None
         self._plans_seen, self._plan_adopted_at = 0, 0.0
+        for waiting in getattr(self, "_steps_wanted", ()):
+            waiting.cancel()  # a step asked of the old run is not taken in the new one
+        self._steps_wanted: deque[Future[Snapshot]] = deque()
+        """Steps asked for while paused that wait for the plan due first."""
 
     def _apply_obstacles(self) -> None:
         self.sim.set_obstacles(list(self.obstacles.values()))
@@ -379,13 +409,54 @@ class SimulationLoop:
             self._publish()  # the running loop asks for a plan at its next iteration, off this thread
             return
         # Paused: check the way at once, so that a plan shows as soon as it is made.
-        try:
-            self.sim.regenerate_now()
-        except Exception as exc:  # the next step tries again; say why meanwhile
-            self.error = f"replanning failed at t = {self.sim.t:.2f} s: {exc!r}"
-            traceback.print_exc()
-        return_memory()
+        if self.alive:
+            self._plan_paused()
+        else:  # no loop thread to keep free: a script driving the loop waits for the plan
+            try:
+                self.sim.regenerate_now()
+            except Exception as exc:  # the next step tries again; say why meanwhile
+                self.error = f"replanning failed at t = {self.sim.t:.2f} s: {exc!r}"
+                traceback.print_exc()
+            return_memory()
         self._publish()
+
+    def _plan_paused(self) -> None:
+        """Paused, a plan due now is asked of the planner's thread for this very sample
+        (lead 0: the team is not moving meanwhile); `_adopt_when_in` takes it. Made inline
+        here, a heavy set-up's plan held the loop, and every command, for up to its time limit."""
+        need = self.sim.regeneration_due(0.0)
+        if need is not None:
+            self._planning = (need, self._planner.submit(solve_need, need), self._obstacle_version, time.monotonic())
+
+    def _adopt_when_in(self) -> bool | None:
+        """The plan being made, once it is in and its sample reached: adopted (True), or its
+        failure said (the next sample asks again). False while it is due and not in; None
+        when there is none, or it is for later, or for obstacles that have moved since."""
+        if self._planning is None:
+            return None
+        need, fut, version, asked = self._planning
+        if version != self._obstacle_version:
+            self._planning = None  # asked about obstacles that have moved since
+            return None
+        if self.sim.t < need.requests[0].t0 - 1e-9:
+            return None
+        if not fut.done():
+            return False
+        self._planning = None
+        try:
+            plan = fut.result()
+        except Exception as exc:  # the next sample asks again; say why meanwhile
+            self.error = f"replanning failed at t = {self.sim.t:.2f} s: {exc!r}"
+            return True
+        if self.running:
+            # Lead for the next time: the simulated time this answer took (wall latency at
+            # this speed, queueing included), and a fifth more.
+            latency = time.monotonic() - asked
+            period = self.scenario.period
+            self._lead_periods = int(np.clip(np.ceil(1.2 * latency * self.speed / period), 1, MAX_LEAD))
+        self.sim.adopt(need, plan)
+        return_memory()
+        return True
 
     def _plan_ahead(self) -> bool:
         """Step 4 while running, without ever stopping the loop for a solve: Problem 3 is
@@ -396,32 +467,15 @@ class SimulationLoop:
         since is dropped. Returns False when the answer is due and not in yet: the
         simulated clock then waits for it (commands and the scene go on), so a plan is
         never adopted late; the lead, learnt from the latency, makes that rare at 1x."""
-        sim, period = self.sim, self.scenario.period
-        t = sim.t
-        if self._planning is not None:
-            need, fut, version, asked = self._planning
-            t0 = need.requests[0].t0
-            if version != self._obstacle_version:
-                self._planning = None  # asked about obstacles that have moved since
-            elif t < t0 - 1e-9:
-                return True
-            elif not fut.done():
-                return False
-            else:
-                self._planning = None
-                try:
-                    plan = fut.result()
-                except Exception as exc:  # the next sample asks again; say why meanwhile
-                    self.error = f"replanning failed at t = {t:.2f} s: {exc!r}"
-                    return
-                # Lead for the next time: the simulated time this answer took (wall latency at
-                # this speed, queueing included), and a fifth more.
-                latency = time.monotonic() - asked
-                self._lead_periods = int(np.clip(np.ceil(1.2 * latency * self.speed / period), 1, MAX_LEAD))
-                sim.adopt(need, plan)
-                return_memory()
-                return True
-        lead = self._lead_periods * period
+        sim = self.sim
+        pending = self._planning is not None
+        adopted = self._adopt_when_in()
+        if adopted is not None:
+            return adopted
+        if pending and self._planning is not None:
+            return True  # a plan for a later sample is being made
+        # Paused (a Step), a plan is posed for this sample: nothing moves while it is made.
+        lead = self._lead_periods * self.scenario.period if self.running else 0.0
         need = sim.regeneration_due(lead)
         if need is None:
             return True
@@ -429,7 +483,7 @@ class SimulationLoop:
             sim.brake()
             return True
         self._planning = (need, self._planner.submit(solve_need, need), self._obstacle_version, time.monotonic())
-        return True
+        return lead > 0.0  # paused, the step waits for the plan posed at its own sample
 
     def _step(self, plan_inline: bool = False) -> bool:
         """One period, unless the plan due now is not in yet (False)."""
@@ -538,6 +592,8 @@ class SimulationLoop:
             ),
             error=self.error,
             plan_adopted_at=self._plan_adopted_at,
+            planning=self._planning is not None,
+            steps_wanted=len(self._steps_wanted),
         )
         return self._snapshot
 
@@ -563,10 +619,21 @@ class SimulationLoop:
                     period = self.scenario.period / self.speed
                     # Behind schedule (a slow replan): carry on from now, do not race to catch up.
                     self._next_step = max(self._next_step + period, time.monotonic() - period)
+                elif not self.running:
+                    self._paused_work()
             except Exception as exc:  # nothing ends the loop: say what happened and go on
                 self.error = f"loop error at t = {self.sim.t:.2f} s: {exc!r}"
                 traceback.print_exc()
                 self._next_step = time.monotonic() + IDLE_WAIT
+
+    def _paused_work(self) -> None:
+        """Paused: a Step that waited for its plan is taken once the plan is in, and a plan
+        asked for by an edit is adopted (and shown) as soon as it is in."""
+        if self._steps_wanted:
+            if self._step():
+                self._steps_wanted.popleft().set_result(self._publish())
+        elif self._adopt_when_in():
+            self._publish()
 
     def _drain(self) -> None:
         """Run queued commands until the next step is due (or IDLE_WAIT has passed while

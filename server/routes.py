@@ -5,6 +5,8 @@ from __future__ import annotations
 import io
 import json
 import math
+from concurrent.futures import CancelledError
+from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -81,6 +83,8 @@ def state_of(snap: Snapshot, request: Request | None = None) -> StatePublic:
             for e in snap.events
         ],
         error=snap.error,
+        planning=snap.planning,
+        steps_wanted=snap.steps_wanted,
         scene_updates_per_second=scene.updates_per_second if scene is not None else None,
     )
 
@@ -273,7 +277,14 @@ def pause(loop: LoopDep, request: Request) -> StatePublic:
 
 @control_router.post("/step", response_model=StatePublic)
 def step(loop: LoopDep, request: Request) -> StatePublic:
-    return state_of(loop.call(loop.step_once), request)
+    # The step may wait for a plan made off the loop's thread: this request waits for it
+    # (other commands go on meanwhile), and answers with the step still to come if the
+    # plan takes longer than a command may (`planning`, `steps_wanted`).
+    taken = loop.call(loop.step_when_planned)
+    try:
+        return state_of(taken.result(timeout=loop.command_timeout), request)
+    except (FutureTimeout, CancelledError):
+        return state_of(loop.snapshot, request)
 
 
 @control_router.post("/reset", response_model=StatePublic)

@@ -324,7 +324,7 @@ class SceneView:
 
         @bands.on_click
         def _(_: object) -> None:
-            self.bands.content = "finding each weight's band for the state now (the run waits) ..."
+            self.bands.content = "finding each weight's band for the state now (a few seconds) ..."
 
             def shown(fut: Future) -> None:
                 if fut.cancelled() or fut.exception() is not None:
@@ -333,7 +333,13 @@ class SceneView:
                 t, found = fut.result()
                 self.bands.content = bands_text(t, found, loop.snapshot.weights)
 
-            loop.submit(loop.weight_bands).add_done_callback(shown)
+            def asked(fut: Future) -> None:
+                if fut.cancelled() or fut.exception() is not None:
+                    shown(fut)
+                else:
+                    fut.result().add_done_callback(shown)
+
+            loop.submit(loop.weight_bands).add_done_callback(asked)
 
         @apply.on_click
         def _(_: object) -> None:

@@ -213,3 +213,5 @@ class StatePublic(BaseModel):
     events: list[ReplanEventModel]
     error: str | None
     scene_updates_per_second: float | None = None
+    planning: bool = Field(False, description="a plan is being made on the planner's thread")
+    steps_wanted: int = Field(0, description="steps asked for while paused that wait for that plan")

@@ -28,6 +28,9 @@ def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str
     if snap.finished:
         lines.append("**scenario finished** (its duration); Play carries on  ")
     lines.append(f"t = {t_shown:.1f} s, {'running' if snap.running else 'paused'}  ")
+    if snap.planning and not snap.running:
+        wanted = f"; {snap.steps_wanted} step(s) taken when it is in" if snap.steps_wanted else ""
+        lines.append(f"planning a way round the obstacles{wanted}  ")
     speed = f"speed asked {snap.speed:g}x"
     if np.isfinite(snap.achieved_speed):
         speed += f", achieved {snap.achieved_speed:.2g}x"

@@ -579,3 +579,74 @@ def test_a_scenario_that_cannot_be_built_leaves_the_run_as_it_was(monkeypatch):
         assert loop.sim.t == pytest.approx(before[1] + loop.scenario.period)
     finally:
         loop.stop()
+
+
+def test_a_paused_edit_or_step_never_holds_commands_while_it_plans(monkeypatch):
+    """Issue 27: paused, an obstacle put in the way, or a Step, made its plan on the loop's
+    thread, so every command (from every tab) waited for the solve: up to the planner's
+    time limit on a heavy set-up. Here the plan is held until the test lets it go; the
+    edit, a Step and the state answer meanwhile, and once let go the plan is adopted at
+    the sample it was posed for and the Step is taken after it."""
+    import sim.avoidance as avoidance
+
+    real, let_go, solving = avoidance.replan, threading.Event(), threading.Event()
+    held_by_the_test = []
+
+    def held(request):
+        solving.set()
+        held_by_the_test.append(let_go.wait(30.0))  # old code: the loop thread itself waits here
+        return real(request)
+
+    monkeypatch.setattr(avoidance, "replan", held)
+    with local_client(make_app()) as c:
+        loop = c.app.state.loop
+        lead = loop.snapshot.state[0]
+        box = [[lead[0] + 6, -0.6], [lead[0] + 7.5, -0.6], [lead[0] + 7.5, 0.6], [lead[0] + 6, 0.6]]
+        assert c.post("/api/obstacles", json={"vertices": box}).status_code == 201
+        assert solving.wait(10.0)
+        snap = loop.call(loop.step_once)  # the scene's Step button
+        assert snap.t == 0.0 and snap.planning and snap.steps_wanted == 1
+        answers = []  # the API's Step waits for its step, without holding the loop
+        api_step = threading.Thread(target=lambda: answers.append(c.post("/api/step").json()))
+        api_step.start()
+        assert wait_for(lambda: loop.snapshot.steps_wanted == 2, 10.0)
+        state = c.get("/api/state").json()
+        assert state["planning"] and state["steps_wanted"] == 2 and state["t"] == 0.0
+        assert c.put("/api/speed", json={"speed": 2.0}).status_code == 200
+        let_go.set()
+        api_step.join(30.0)
+        assert held_by_the_test and all(held_by_the_test)
+        period = loop.scenario.period
+        assert answers and answers[0]["t"] == pytest.approx(2 * period) and answers[0]["replans"] == 1
+        snap = loop.snapshot
+        assert snap.events[-1].action == "new plan" and not snap.planning and snap.steps_wanted == 0
+        assert loop.sim.avoidance.plan.t0 == 0.0  # posed for the paused sample itself
+        assert not snap.running and snap.speed == 2.0
+
+
+def test_finding_the_weight_bands_never_holds_the_loop(monkeypatch):
+    """The bands (a few seconds of SDPs, more for a large team) were found on the loop's
+    thread: the run and every command waited. Here one band is held until the test lets
+    it go; meanwhile the loop steps and answers, and the bands found are for the state
+    at the press."""
+    from sim.simulation import Simulation
+
+    real, let_go, asked = Simulation.weight_band, threading.Event(), threading.Event()
+
+    def held(self, name):
+        asked.set()
+        let_go.wait(30.0)
+        return real(self, name)
+
+    monkeypatch.setattr(Simulation, "weight_band", held)
+    with local_client(make_app()) as c:
+        loop = c.app.state.loop
+        for _ in range(4):
+            c.post("/api/step")
+        bands = loop.call(loop.weight_bands, timeout=5.0)
+        assert asked.wait(10.0)
+        assert c.post("/api/step").json()["t"] == pytest.approx(5 * loop.scenario.period)
+        let_go.set()
+        t, found = bands.result(timeout=60.0)
+        assert t == pytest.approx(4 * loop.scenario.period) and set(found) == {"q1", "q2", "q3", "r", "gamma"}
+        assert found["gamma"] is not None and found["gamma"].holds_now
