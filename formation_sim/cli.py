@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import signal
 import sys
 import tempfile
@@ -61,7 +60,7 @@ def _cluster(scenario: Scenario, address: str, stack: contextlib.ExitStack) -> t
 
 def cmd_run(args: argparse.Namespace) -> int:
     from formation_sim.files import save_npz_atomic, write_atomic
-    from sim.log import certificate_arrays, describe_collision, log_arrays, summary
+    from sim.log import certificate_arrays, describe_collision, log_arrays, summary, summary_json
     from sim.scenario import find_scenario, load_scenario
     from sim.simulation import Simulation
 
@@ -75,18 +74,30 @@ def cmd_run(args: argparse.Namespace) -> int:
         sim = stack.enter_context(Simulation(scenario, executor=executor))
         sim.run(args.duration)
         wall = time.perf_counter() - start
-        log = log_arrays(sim)
-        save_npz_atomic(out / "log.npz", log)
-        info = summary(sim, wall)
-        write_atomic(out / "summary.json", json.dumps(info, indent=2))
-        written = [out / "log.npz", out / "summary.json"]
-        if args.certificates:
-            save_npz_atomic(out / "certificates.npz", certificate_arrays(sim))
-            written.append(out / "certificates.npz")
-        if args.plots:
-            from formation_sim.plots import write_plots
+        log, info = log_arrays(sim), summary(sim, wall)
 
-            written += write_plots(log, sim.obstacles, scenario.formation.edges, scenario.params.u_max_array, out)
+        def write(folder: Path) -> list[Path]:
+            save_npz_atomic(folder / "log.npz", log)
+            write_atomic(folder / "summary.json", summary_json(info))
+            written = [folder / "log.npz", folder / "summary.json"]
+            if args.certificates:
+                save_npz_atomic(folder / "certificates.npz", certificate_arrays(sim))
+                written.append(folder / "certificates.npz")
+            if args.plots:
+                from formation_sim.plots import write_plots
+
+                edges, u_max = scenario.formation.edges, scenario.params.u_max_array
+                written += write_plots(log, sim.obstacles, edges, u_max, folder)
+            return written
+
+        try:
+            written, lost = write(out), None
+        except OSError as exc:
+            # --out was writable at the start (writable_dir) and is not now: the run is not
+            # thrown away with a traceback, it is written elsewhere and the exit says so.
+            spare = Path(tempfile.mkdtemp(prefix="formation-sim-run-"))
+            lost = f"--out {out}: cannot write there now ({exc.strerror or exc}); the results are in {spare} instead"
+            written = write(spare)
     m = info["metrics"]
     print(
         f"{scenario.name}: {m['simulated_seconds']:.1f} s simulated in {wall:.1f} s "
@@ -122,9 +133,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"  wrote {path}")
     for c in m["collisions"]:
         print(f"formation-sim: COLLISION: {describe_collision(c)}", file=sys.stderr)
+    if lost is not None:
+        print(f"formation-sim: error: {lost}", file=sys.stderr)
     if m["collisions"] and not args.allow_collision:
         return EXIT_COLLISION
-    return 0
+    return 0 if lost is None else 2
 
 
 def cmd_theorem(args: argparse.Namespace) -> int:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import io
-import json
 import math
 from concurrent.futures import CancelledError
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -32,7 +31,7 @@ from server.schemas import (
     WeightsModel,
     WeightsUpdate,
 )
-from sim.log import log_arrays, summary
+from sim.log import log_arrays, summary, summary_json
 from sim.obstacles import ObstacleError
 from sim.scenario import ScenarioError, load_scenario, parse_scenario
 
@@ -131,7 +130,7 @@ def download_summary(loop: LoopDep) -> Response:
     view, wall = loop.call(loop.log_view)
     info = summary(view, wall)
     return Response(
-        json.dumps(info, indent=2),
+        summary_json(info),
         media_type="application/json",
         headers={"Content-Disposition": 'attachment; filename="summary.json"'},
     )

@@ -328,6 +328,23 @@ def replan_metrics(sim: Simulation) -> dict[str, Any]:
     }
 
 
+def finite(value: Any) -> Any:
+    """value with every float that is not finite as None: JSON has no Infinity or NaN (a
+    summary.json holding `Infinity` is refused by strict readers, JavaScript's among them)."""
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite(v) for v in value]
+    if isinstance(value, float | np.floating):
+        return float(value) if np.isfinite(value) else None
+    return value
+
+
+def summary_json(info: dict[str, Any]) -> str:
+    """summary.json's text: strict JSON, a value that is not finite written as null."""
+    return json.dumps(finite(info), indent=2, allow_nan=False)
+
+
 def summary(sim: Simulation, wall_time: float) -> dict[str, Any]:
     sc = sim.scenario
     return {

@@ -36,6 +36,8 @@ MAX_FORMATION_CHANGES = 100
 MAX_OBSTACLES = 50
 COORDINATE_LIMIT = 1e5
 """Largest |coordinate| (m) or speed (m/s) of an obstacle, wherever it comes from (a file, the API)."""
+MAX_INITIAL_SPEED = 100.0
+"""Largest |v| (m/s) and |omega| (rad/s) of a robot at the start: the shipped robots drive at a few m/s."""
 MAX_CORNERS = 64
 """Half-planes (or vertices) of one obstacle."""
 MAX_STEP_WORK = 200_000
@@ -274,6 +276,16 @@ class _Parser:
             raise ScenarioError(f"{where}: numbers must be within {COORDINATE_LIMIT:g} {unit}, got {worst:g}")
         return arr
 
+    def initial_state(self, x: np.ndarray, where: str) -> np.ndarray:
+        """A robot's (x, y, theta, v, omega), bounded: a robot placed at 1e300 was taken and
+        its run summed to Infinity. Its speeds stay within MAX_INITIAL_SPEED."""
+        self.within(x[:3], where, "m (rad for theta)")
+        if np.any(np.abs(x[3:]) > MAX_INITIAL_SPEED):
+            raise ScenarioError(
+                f"{where}: the speeds v, omega must be within {MAX_INITIAL_SPEED:g} m/s and rad/s, got {x[3:].tolist()}"
+            )
+        return x
+
     def boolean(self, tbl: dict[str, Any], key: str, path: str, default: bool) -> bool:
         value = tbl.get(key, default)
         if not isinstance(value, bool):
@@ -322,7 +334,7 @@ class _Parser:
         for n, rob in enumerate(robots):
             path = f"robots[{n + 1}]"
             self.keys(rob, path, {"initial", "param_error", "radius"})
-            initial.append(self.vector(rob, "initial", path, 5))
+            initial.append(self.initial_state(self.vector(rob, "initial", path, 5), f"{path}.initial"))
             errors.append(self.vector(rob, "param_error", path, 2) if "param_error" in rob else None)
             if errors[-1] is not None and np.any(np.abs(errors[-1]) > 1.0):
                 raise ScenarioError(
@@ -424,7 +436,7 @@ class _Parser:
         edges = self.matrix(tbl, "edges", "formation", 2)
         if np.any(edges != np.round(edges)):
             raise ScenarioError("formation.edges: robot numbers must be whole numbers")
-        offsets = self.matrix(tbl, "offsets", "formation", 2)
+        offsets = self.within(self.matrix(tbl, "offsets", "formation", 2), "formation.offsets", "m")
         if len(offsets) != len(edges):
             raise ScenarioError(f"formation.offsets: one d_ij per edge: {len(edges)} edges, {len(offsets)} offsets")
         try:

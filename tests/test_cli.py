@@ -186,3 +186,35 @@ def test_run_imports_nothing_it_does_not_use(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_a_run_whose_out_goes_away_keeps_its_results(tmp_path, monkeypatch, capsys):
+    """Issue 27: --out made unwritable during a run (here: the folder replaced by a file)
+    lost the whole run with a traceback. Now the results are written to a new folder,
+    named on stderr, and the exit is 2."""
+    import re
+    import shutil
+
+    from formation_sim.cli import main
+    from sim.simulation import Simulation
+
+    out = tmp_path / "out"
+    real = Simulation.run
+
+    def run_then_lose_out(self, duration=None):
+        real(self, duration)
+        shutil.rmtree(out)
+        out.write_text("not a folder any more")
+
+    monkeypatch.setattr(Simulation, "run", run_then_lose_out)
+    assert main(["run", "example1", "--out", str(out), "--duration", "0.5"]) == 2
+    err = capsys.readouterr().err
+    found = re.search(r"cannot write there now .*; the results are in (\S+) instead", err)
+    assert found, err
+    spare = Path(found.group(1))
+    try:
+        info = json.loads((spare / "summary.json").read_text())
+        assert info["metrics"]["simulated_seconds"] == pytest.approx(0.5)
+        assert len(np.load(spare / "log.npz")["t"]) == info["metrics"]["steps"]
+    finally:
+        shutil.rmtree(spare)

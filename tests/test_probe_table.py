@@ -62,6 +62,33 @@ CASES = [
         422,
         "reference.points: numbers must be within",
     ),
+    (
+        "a robot at 1e300",
+        "post",
+        "/api/scenario",
+        {},
+        {"toml": SLALOM.replace("initial = [-1.5, 1.0, 0.0, 0.0, 0.0]", "initial = [1e300, 1.0, 0.0, 0.0, 0.0]")},
+        422,
+        "robots[2].initial: numbers must be within",
+    ),
+    (
+        "a robot at 1e6 m/s",
+        "post",
+        "/api/scenario",
+        {},
+        {"toml": SLALOM.replace("initial = [-1.5, 1.0, 0.0, 0.0, 0.0]", "initial = [-1.5, 1.0, 0.0, 1e6, 0.0]")},
+        422,
+        "robots[2].initial: the speeds",
+    ),
+    (
+        "a formation offset of 1e300",
+        "post",
+        "/api/scenario",
+        {},
+        {"toml": SLALOM.replace("offsets = [[-1.5, 1.0], [-1.5, -1.0]]", "offsets = [[-1.5, 1e300], [-1.5, -1.0]]")},
+        422,
+        "formation.offsets: numbers must be within",
+    ),
     ("a 7000-sided obstacle", "post", "/api/scenario", {}, {"toml": SLALOM + many_sided(7000)}, 422, "got 7000"),
     ("the heavy set-up", "post", "/api/scenario", {}, {"toml": HEAVY}, 422, "cost: the look-ahead checks"),
     ("a link nested deeply", "post", "/api/link", {}, {"setup": deep_token()}, 422, "nested too deeply"),
@@ -144,3 +171,20 @@ def test_a_link_is_previewed_without_loading_it(client):
 def test_no_page_elsewhere_may_frame_ours(client):
     r = client.get("/")
     assert r.headers["x-frame-options"] == "DENY" and "frame-ancestors 'none'" in r.headers["content-security-policy"]
+
+
+def test_summary_json_is_strict_json(client):
+    """summary.json could hold `Infinity` (a robot far enough away summed to it); a strict
+    reader, JavaScript's JSON.parse among them, refuses that. A value that is not finite is
+    written as null, and the download parses strictly."""
+    from sim.log import summary_json
+
+    def strict(text: str) -> object:
+        return json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in summary.json"))
+
+    client.post("/api/step")
+    info = strict(client.get("/api/summary.json").text)
+    info["metrics"]["formation_error"], info["metrics"]["u2_variation"][0] = math.inf, math.nan
+    again = strict(summary_json(info))
+    assert again["metrics"]["formation_error"] is None and again["metrics"]["u2_variation"][0] is None
+    assert again["scenario"] == info["scenario"] and again["metrics"]["steps"] == info["metrics"]["steps"]
