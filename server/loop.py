@@ -171,6 +171,8 @@ class SimulationLoop:
         self._scenario_versions = itertools.count()
         self.max_records = max_records
         self.command_timeout = COMMAND_TIMEOUT
+        self._flags = threading.RLock()
+        """Held while the flags (running, speed, error) are written or published."""
         self._planner = ThreadPoolExecutor(1, thread_name_prefix="planner")
         self._side = ThreadPoolExecutor(1, thread_name_prefix="bands")
         self._planning: tuple[Need, Future, int, float] | None = None
@@ -258,20 +260,39 @@ class SimulationLoop:
         self.formation_choice = (shape, float(spacing))
         return self._publish()
 
+    # Play, pause and the speed may be called from any thread and apply at once: they only
+    # set the loop's flags, so they never wait for a step under way (a step of 50 robots
+    # takes over a second here; that step finishes and is the last before a pause).
     def set_running(self, running: bool) -> Snapshot:
-        if running and not self.running:
-            self._next_step = time.monotonic()
-        self._paces.clear()
-        self.running = running
-        if running:
-            self.error = None
-        return self._publish()
+        with self._flags:
+            if running and not self.running:
+                self._next_step = time.monotonic()
+            self._paces.clear()
+            self.running = running
+            if running:
+                self.error = None
+            return self._flags_shown()
 
     def set_speed(self, speed: float) -> Snapshot:
-        self.speed = check_speed(speed)
-        self._paces.clear()
-        self._next_step = time.monotonic()  # at once, whatever the old pace was
-        return self._publish()
+        checked = check_speed(speed)
+        with self._flags:
+            self.speed = checked
+            self._paces.clear()
+            self._next_step = time.monotonic()  # at once, whatever the old pace was
+            return self._flags_shown()
+
+    def _flags_shown(self) -> Snapshot:
+        """The last snapshot with the loop's flags as they are now: what a command that may
+        run beside a step publishes (it must not read the simulation meanwhile)."""
+        self._snapshot = replace(
+            self._snapshot,
+            version=next(self._versions),
+            running=self.running,
+            speed=self.speed,
+            achieved_speed=self._achieved_speed(),
+            error=self.error,
+        )
+        return self._snapshot
 
     def step_once(self) -> Snapshot:
         """One period while paused; see `step_when_planned`."""
@@ -311,11 +332,14 @@ class SimulationLoop:
         """A new scenario starts paused at 1x, whatever the old one was doing (the status says so).
         If it cannot be built, the old one goes on as it was."""
         old, was = self.sim, (self.running, self.speed)
-        self.running, self.speed = False, 1.0
+        with self._flags:
+            self.running, self.speed = False, 1.0
         try:
             self._load(scenario)
         except Exception:
-            self.running, self.speed = was
+            with self._flags:
+                if (self.running, self.speed) == (False, 1.0):  # unless Play or a speed came meanwhile
+                    self.running, self.speed = was
             raise
         old.close()
         return_memory()
@@ -495,8 +519,9 @@ class SimulationLoop:
                 return False  # the plan due now is not in yet: the simulated clock waits for it
             rec = self.sim.step(plan=plan_inline)
         except Exception as exc:  # never let one bad step end the loop: pause and say why
-            self.running = False
-            self.error = f"step failed at t = {self.sim.t:.2f} s: {exc!r}"
+            with self._flags:
+                self.running = False
+                self.error = f"step failed at t = {self.sim.t:.2f} s: {exc!r}"
             traceback.print_exc()
             self._publish()
             return True
@@ -522,6 +547,10 @@ class SimulationLoop:
         return True
 
     def _publish(self) -> Snapshot:
+        with self._flags:  # a few ms: Play or a speed from another thread waits no longer
+            return self._published()
+
+    def _published(self) -> Snapshot:
         sim = self.sim
         t = sim.t
         look = np.arange(-10.0, 30.0, 0.25)
@@ -614,7 +643,8 @@ class SimulationLoop:
                         continue
                     if not self.finished and self.sim.t >= self.scenario.duration - 1e-9:
                         # The scenario's end: pause there and say so; Play carries on past it.
-                        self.finished, self.running = True, False
+                        with self._flags:
+                            self.finished, self.running = True, False
                         self._publish()
                     period = self.scenario.period / self.speed
                     # Behind schedule (a slow replan): carry on from now, do not race to catch up.

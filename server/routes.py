@@ -266,12 +266,12 @@ def open_link(body: LinkOpen, loop: LoopDep, request: Request) -> StatePublic:
 
 @control_router.post("/play", response_model=StatePublic)
 def play(loop: LoopDep, request: Request) -> StatePublic:
-    return state_of(loop.call(lambda: loop.set_running(True)), request)
+    return state_of(loop.set_running(True), request)
 
 
 @control_router.post("/pause", response_model=StatePublic)
 def pause(loop: LoopDep, request: Request) -> StatePublic:
-    return state_of(loop.call(lambda: loop.set_running(False)), request)
+    return state_of(loop.set_running(False), request)
 
 
 @control_router.post("/step", response_model=StatePublic)
@@ -293,7 +293,7 @@ def reset(loop: LoopDep, request: Request) -> StatePublic:
 
 @control_router.put("/speed", response_model=StatePublic)
 def set_speed(body: SpeedModel, loop: LoopDep, request: Request) -> StatePublic:
-    return state_of(loop.call(lambda: loop.set_speed(body.speed)), request)
+    return state_of(loop.set_speed(body.speed), request)
 
 
 @control_router.post("/view/{preset}", status_code=status.HTTP_204_NO_CONTENT)

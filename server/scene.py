@@ -263,7 +263,7 @@ class SceneView:
             last = self._last_toggle
             running = last[2] if last and now - last[0] < 1.0 and last[1] != tab else not loop.running
             self._last_toggle = (now, tab, running)
-            self._submit(lambda: loop.set_running(running))
+            loop.set_running(running)  # at once, even beside a long step
 
         def single_step(_: object) -> None:
             self._submit(loop.step_once)
@@ -293,7 +293,7 @@ class SceneView:
                 self._put_back = True  # by the next frame: a callback writing the box raced the next message
                 return
             if value != loop.snapshot.speed:
-                self._submit(lambda: loop.set_speed(value))
+                loop.set_speed(value)  # at once, even beside a long step
 
         self.speed.on_update(lambda _: set_speed(lambda: typed_number(self.speed.value, "speed")))
 

@@ -650,3 +650,37 @@ def test_finding_the_weight_bands_never_holds_the_loop(monkeypatch):
         t, found = bands.result(timeout=60.0)
         assert t == pytest.approx(4 * loop.scenario.period) and set(found) == {"q1", "q2", "q3", "r", "gamma"}
         assert found["gamma"] is not None and found["gamma"].holds_now
+
+
+def test_pause_and_speed_answer_at_once_beside_a_long_step(monkeypatch):
+    """Play, pause and the speed went through the loop's queue, behind the step under way:
+    with a large team (a step of 50 robots takes over a second here) a Pause waited for
+    it. Here a step is held until the test lets it go; Pause and a speed answer meanwhile,
+    and the held step is the last one taken."""
+    from sim.simulation import Simulation
+
+    real, let_go, holding = Simulation.step, threading.Event(), threading.Event()
+    held_by_the_test = []
+
+    def step(self, plan=True):
+        if self.t >= 1.0 and not let_go.is_set():
+            holding.set()
+            held_by_the_test.append(let_go.wait(30.0))  # old code: a Pause queued behind this
+        return real(self, plan)
+
+    monkeypatch.setattr(Simulation, "step", step)
+    with local_client(make_app()) as c:
+        loop = c.app.state.loop
+        c.put("/api/speed", json={"speed": 100.0})
+        c.post("/api/play")
+        assert holding.wait(30.0)
+        held_at = loop.snapshot.t
+        paused = c.post("/api/pause").json()
+        assert paused["running"] is False and paused["t"] == held_at
+        assert c.put("/api/speed", json={"speed": 0.5}).json()["speed"] == 0.5
+        let_go.set()
+        assert wait_for(lambda: loop.snapshot.t > held_at, 30.0)
+        assert held_by_the_test == [True]
+        time.sleep(0.3)  # would it take another step? (it must not)
+        snap = loop.snapshot
+        assert snap.t == pytest.approx(held_at + loop.scenario.period) and not snap.running and snap.speed == 0.5
