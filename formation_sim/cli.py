@@ -345,11 +345,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for line in run_bench(quick=args.quick):
         print(line, flush=True)
     try:
-        from formation_sim.web_bench import run_web_bench
+        from formation_sim.web_bench import run_command_bench, run_web_bench
     except ImportError as exc:  # the engine's figures stand on their own
         print(f"Web app: skipped ({exc})")
         return 0
-    for line in run_web_bench(quick=args.quick):
+    for line in [*run_web_bench(quick=args.quick), *run_command_bench(quick=args.quick)]:
         print(line, flush=True)
     return 0
 

@@ -197,3 +197,73 @@ def run_soak(minutes: float = 10.0, max_records: int = 14400) -> Iterator[str]:
     m, mb, _ = np.array(samples[1:]).T
     slope = float(np.polyfit(m, mb, 1)[0]) if len(m) > 1 else float("nan")
     yield f"  growth {slope:+.1f} MB/min (RSS {samples[0][1]:.0f} -> {samples[-1][1]:.0f} MB)"
+
+
+def run_command_bench(quick: bool = False) -> Iterator[str]:
+    """How long a command waits for the loop while it runs at 1x: pause/play and the speed
+    (which apply at once), and a weight change and an obstacle added far away (which wait
+    for the step under way), with 3, 50 and 64 robots (the most a scenario may have); and,
+    paused, how long an edit that needs a plan takes to answer and the plan to be adopted."""
+    from server.loop import SimulationLoop
+    from sim.scenario import find_scenario, load_scenario
+
+    looks = 5 if quick else 15
+    yield f"Commands while the run plays at 1x (medians and max of {looks}; the step's own time for scale)"
+    for label, scenario in (
+        ("3 robots (Example 1)", load_scenario(find_scenario("example1"))),
+        ("50 robots (team50)", load_scenario(find_scenario("team50"))),
+        ("64 robots", team_scenario(64)),
+    ):
+        loop = SimulationLoop(scenario, autoplay=True)
+        loop.start()
+        try:
+            waits = _command_waits(loop, looks)
+            steps = len(loop.sim.records)
+            step_s = loop.log_view()[1] / max(1, steps)
+        finally:
+            loop.stop()
+        figures = ", ".join(f"{k} {np.median(v) * 1e3:.0f} ms (max {np.max(v) * 1e3:.0f})" for k, v in waits.items())
+        yield f"  {label}: {figures}; a step takes {step_s * 1e3:.0f} ms ({steps} steps)"
+    loop = SimulationLoop(load_scenario(find_scenario("example1")), autoplay=False)
+    loop.start()
+    try:
+        lead = loop.snapshot.state[0]
+        box = Obstacle.from_vertices(lead[:2] + np.array([[6.0, -0.6], [7.5, -0.6], [7.5, 0.6], [6.0, 0.6]]))
+        start = time.perf_counter()
+        loop.call(lambda: loop.add_obstacle(box))
+        answered = time.perf_counter() - start
+        while loop.snapshot.plans_made == 0 and time.perf_counter() - start < 60.0:
+            time.sleep(0.002)
+        adopted = time.perf_counter() - start
+    finally:
+        loop.stop()
+    yield (
+        f"  paused, an obstacle put in the way: answered in {answered * 1e3:.0f} ms, "
+        f"its plan adopted after {adopted * 1e3:.0f} ms (made on the planner's thread)"
+    )
+
+
+def _command_waits(loop, looks: int) -> dict[str, list[float]]:
+    """Wall seconds each command took to answer, at different points of a step."""
+    far = Obstacle.from_vertices(np.array([[500.0, 500.0], [501.0, 500.0], [501.0, 501.0]]))
+
+    def added_and_removed() -> None:
+        oid = loop.call(lambda: loop.add_obstacle(far))
+        loop.call(lambda: loop.remove_obstacle(oid))
+
+    commands = {
+        "pause/play": lambda: (loop.set_running(False), loop.set_running(True)),
+        "speed": lambda: loop.set_speed(1.0),
+        "weights": lambda: loop.call(lambda: loop.update_weights(gamma=loop.sim.weights.gamma)),
+        "an obstacle added and removed": added_and_removed,
+    }
+    waits: dict[str, list[float]] = {what: [] for what in commands}
+    while loop.snapshot.t < 3 * loop.scenario.period:
+        time.sleep(0.01)
+    for n in range(looks):
+        time.sleep(0.137 * (1 + n % 3))
+        for what, command in commands.items():
+            start = time.perf_counter()
+            command()
+            waits[what].append(time.perf_counter() - start)
+    return waits
