@@ -142,24 +142,35 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_theorem(args: argparse.Namespace) -> int:
     from sim.scenario import find_scenario, load_scenario
-    from sim.theorem import check_theorem, measured_gain
+    from sim.theorem import altered, check_theorem, measured_gain
 
     scenario = load_scenario(find_scenario(args.scenario))
-    res = check_theorem(scenario, args.steps, args.w_scale, args.seed, random_w=args.random_w)
+    alter = altered(args.shrink_certificate, args.input_gain)
+    res = check_theorem(scenario, args.steps, args.w_scale, args.seed, random_w=args.random_w, alter=alter)
     w_text = f"w uniform in +-{args.w_scale:g}" if args.random_w else f"w = {args.w_scale:g} w* (29)"
     print(f"{w_text}: sum|z|^2 = {res.z_energy:.4f}, gamma^2 r sum|w|^2 = {res.w_energy:.4f}, J*(0) = {res.j0:.4f}")
     print(
-        f"sum|z|^2 - gamma^2 r sum|w|^2 = {res.lhs:.4f} {'<=' if res.holds else '>'} J*(0): "
-        f"Theorem 1 {'holds' if res.holds else 'FAILS'} (ratio {res.ratio:.3f}, "
-        f"fallbacks {res.fallbacks})"
+        f"sum|z|^2 - gamma^2 r sum|w|^2 = {res.lhs:.4f} {'<=' if res.summed else '>'} J*(0) "
+        f"(ratio {res.ratio:.3f}); fallbacks {res.fallbacks}"
     )
+    decrease = "J*(k+1) - J*(k) <= -|z(k)|^2 + gamma^2 r |w(k)|^2"
     if res.failures:
-        decrease = "J*(k+1) - J*(k) <= -|z(k)|^2 + gamma^2 r |w(k)|^2"
-        print(f"per-step decrease {decrease} fails at {len(res.failures)} samples:")
-        for f in res.failures[:10]:
-            print(f"  k = {f.k}: by {100 * f.excess:.1f}% of J*(k): {f.reason}")
+        explained = len(res.failures) - len(res.unexplained)
+        print(
+            f"per-step decrease {decrease} fails at {len(res.failures)} of {res.steps - 1} samples: "
+            f"{explained} explained by the input bound (Remark 5), {len(res.unexplained)} unexplained"
+        )
+        for f in res.failures:
+            mark = "" if f.explained else " (UNEXPLAINED)"
+            print(f"  k = {f.k}: by {100 * f.excess:.1f}% of J*(k): {f.reason}{mark}")
     else:
-        print(f"per-step decrease holds at all {res.steps - 1} samples")
+        print(f"per-step decrease {decrease} holds at all {res.steps - 1} samples")
+    why = [
+        *(["a robot fell back"] if res.fallbacks else []),
+        *(["the summed inequality fails"] if not res.summed else []),
+        *([f"{len(res.unexplained)} unexplained per-step failures"] if res.unexplained else []),
+    ]
+    print(f"Theorem 1 {'holds' if res.holds else 'FAILS: ' + '; '.join(why)}")
     gain, bound = measured_gain(scenario, args.steps)
     print(f"measured L2 gain from w to z (from rest, worst of 4 signals) {gain:.3f}; gamma sqrt(r) = {bound:.3f}")
     return 0 if res.holds else 1
@@ -404,6 +415,16 @@ def build_parser() -> argparse.ArgumentParser:
     th.add_argument("--w-scale", type=float, default=1.0, help="w = SCALE w*, the worst disturbance (29)")
     th.add_argument("--random-w", action="store_true", help="w uniform in +-SCALE instead")
     th.add_argument("--seed", type=_natural, default=0)
+    th.add_argument(
+        "--shrink-certificate",
+        type=_positive,
+        default=None,
+        metavar="C",
+        help="alpha2 and Z of every certificate times C: one the theorem does not give (to see the check fail)",
+    )
+    th.add_argument(
+        "--input-gain", type=float, default=None, metavar="G", help="the SDP's inputs times G (to see the check fail)"
+    )
     th.set_defaults(fn=cmd_theorem)
     sweep = sub.add_parser("sweep", help="Monte Carlo runs and parameter sweeps")
     sweep.add_argument("scenario")

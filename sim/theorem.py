@@ -17,15 +17,17 @@ and that is checked at every sample too, since the sum alone is easily met: a ra
 through the small B1 makes the right side large whatever the controller does. Here the
 disturbance is by default the worst one, w = c w* of (29), each robot's own.
 
-Where (D) fails, the step says why it may: at k = 0 the input bound (27e) of the first move
-can bind (the paper's Remark 5: only the first move is constrained, so the cost-to-go of
-the candidate at k + 1 is not bounded by the same problem), or a robot fell back.
+Where (D) fails, it is explained only if the input bound (27e) binds on that step's first
+move (the paper's Remark 5: only the first move is constrained, so the candidate at k + 1
+that the proof shifts from k need not meet the bound) and the same step, from the same
+error, with the bound lifted, meets (D). Any other failure is unexplained, and the verdict
+fails with it: the check has to be able to fail (a shrunk certificate, scaled inputs).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -40,12 +42,19 @@ DECREASE_TOL = 1e-6
 """Relative slack (of J*(k)) allowed in (D), for the solver's tolerance."""
 
 
+LIFTED_BOUND = 1e6
+"""N m: the torque limit of the check with the input bound (27e) lifted (the SDP's bounds are
+capped far inside it at unit error scale, sim.sdp.BOUND_CAP)."""
+
+
 @dataclass(frozen=True)
 class StepFailure:
     k: int
     excess: float
     """J*(k+1) - J*(k) + |z(k)|^2 - gamma^2 r |w(k)|^2, as a fraction of J*(k)."""
     reason: str
+    explained: bool = False
+    """The input bound binds at k and, lifted, the same step meets (D) (Remark 5)."""
 
 
 @dataclass(frozen=True)
@@ -68,9 +77,19 @@ class TheoremCheck:
         return self.z_energy - self.w_energy
 
     @property
+    def summed(self) -> bool:
+        """The theorem's inequality over the run."""
+        return self.lhs <= self.j0 * (1 + 1e-6) + 1e-9
+
+    @property
+    def unexplained(self) -> tuple[StepFailure, ...]:
+        return tuple(f for f in self.failures if not f.explained)
+
+    @property
     def holds(self) -> bool:
-        """The theorem's inequality over the run (not (D) at every step: see `failures`)."""
-        return self.fallbacks == 0 and self.lhs <= self.j0 * (1 + 1e-6) + 1e-9
+        """The verdict: no fallback, the summed inequality, and (D) at every step but those
+        the input bound explains (Remark 5)."""
+        return self.fallbacks == 0 and self.summed and not self.unexplained
 
     @property
     def ratio(self) -> float:
@@ -89,49 +108,96 @@ class LpvRun:
     notes: list[str]
     fallbacks: int
     final_error: float
+    errors: np.ndarray
+    """e~(k) at every sample, (steps + 1, Na, 5)."""
 
 
 Disturbance = Callable[[int, ControlDecision, TeamController], np.ndarray]
 """w(k) (Na, 2) from the sample, the controller's decision and the controller."""
+Alteration = Callable[[ControlDecision], ControlDecision]
+"""What is done to each decision before it is used: a controller the theorem does not cover
+(scaled inputs, a shrunk certificate), to show that the check fails for it."""
+
+
+@dataclass(frozen=True)
+class LpvStep:
+    """One sample k on the LPV model: the decision and what (D) is made of."""
+
+    decision: ControlDecision
+    j_star: float
+    z2: float
+    w2: float
+    next_error: np.ndarray
+
+
+def lpv_step(
+    scenario: Scenario, ctl: TeamController, k: int, e: np.ndarray, disturbance: Disturbance, alter: Alteration
+) -> LpvStep:
+    """The controller at sample k from shifted errors e (Na, 5), and the model (4) one step on."""
+    sc, f, w = scenario, scenario.formation, scenario.weights
+    times = (k + np.arange(sc.controller.lookahead + 1)) * sc.period
+    ahead, rates = place_states(sc.reference, f.places, times, f.rotate_with_heading)
+    d = alter(ctl.decide(e, ahead, rates[0] / sc.params.beta_nominal, w))
+    u, dist = d.u_tilde, disturbance(k, d, ctl)
+    stacked = stack_eta_sigma(e)
+    nxt = np.empty_like(e)
+    for i in range(sc.n_robots):
+        a = a_matrix(sc.period, ahead[0, i, 3], ahead[0, i, 2], e[i, 2])
+        nxt[i] = a @ e[i] + ctl.b2 @ u[i] + ctl.b1 @ dist[i]
+    return LpvStep(
+        decision=d,
+        j_star=float(sum(r.alpha1 + r.alpha2 for r in d.results if r.ok)),
+        z2=float(stacked @ f.qf(w.q1, w.q2) @ stacked + w.q3 * np.sum(u**2)),
+        w2=float(w.gamma**2 * w.r * np.sum(dist**2)),
+        next_error=nxt,
+    )
+
+
+def _unaltered(d: ControlDecision) -> ControlDecision:
+    return d
+
+
+def altered(shrink: float | None = None, input_gain: float | None = None) -> Alteration:
+    """Each certificate's alpha2 and Z times `shrink` (P = alpha2 Z^-1, hence w*, unchanged;
+    J* smaller than Lemma 1 gives), and the SDP's inputs times `input_gain`: a controller
+    the theorem does not cover unless both are 1 (or None)."""
+
+    def alter(d: ControlDecision) -> ControlDecision:
+        if shrink is not None:
+            d = replace(d, results=[replace(r, alpha2=shrink * r.alpha2, z=shrink * r.z) for r in d.results])
+        if input_gain is not None:
+            d = replace(d, u_tilde=input_gain * d.u_tilde)
+        return d
+
+    return alter
 
 
 def lpv_closed_loop(
-    scenario: Scenario, steps: int, e0: np.ndarray, disturbance: Disturbance, input_gain: float = 1.0
+    scenario: Scenario, steps: int, e0: np.ndarray, disturbance: Disturbance, alter: Alteration = _unaltered
 ) -> LpvRun:
     """The controller on the LPV model (4) for `steps` samples from shifted errors e0 (Na, 5)."""
-    sc, f, w = scenario, scenario.formation, scenario.weights
-    ctl = TeamController(sc.params, f, sc.period, sc.controller)
-    qf = f.qf(w.q1, w.q2)
-    e = np.array(e0, float)
-    z_steps, w_steps, j_star, notes = [], [], [], []
-    fallbacks = 0
+    sc = scenario
+    ctl = TeamController(sc.params, sc.formation, sc.period, sc.controller)
+    errors, taken = [np.array(e0, float)], []
     try:
         for k in range(steps):
-            times = (k + np.arange(sc.controller.lookahead + 1)) * sc.period
-            ahead, rates = place_states(sc.reference, f.places, times, f.rotate_with_heading)
-            d = ctl.decide(e, ahead, rates[0] / sc.params.beta_nominal, w)
-            j_star.append(float(sum(r.alpha1 + r.alpha2 for r in d.results if r.ok)))
-            fallbacks += int(np.sum(d.fallback))
-            u = input_gain * d.u_tilde
-            dist = disturbance(k, d, ctl)
-            stacked = stack_eta_sigma(e)
-            z_steps.append(float(stacked @ qf @ stacked + w.q3 * np.sum(u**2)))
-            w_steps.append(float(w.gamma**2 * w.r * np.sum(dist**2)))
-            notes.append(_why(d, input_gain))
-            nxt = np.empty_like(e)
-            for i in range(sc.n_robots):
-                a = a_matrix(sc.period, ahead[0, i, 3], ahead[0, i, 2], e[i, 2])
-                nxt[i] = a @ e[i] + ctl.b2 @ u[i] + ctl.b1 @ dist[i]
-            e = nxt
+            taken.append(lpv_step(sc, ctl, k, errors[-1], disturbance, alter))
+            errors.append(taken[-1].next_error)
     finally:
         ctl.close()
-    return LpvRun(np.array(j_star), np.array(z_steps), np.array(w_steps), notes, fallbacks, float(np.linalg.norm(e)))
+    return LpvRun(
+        np.array([s.j_star for s in taken]),
+        np.array([s.z2 for s in taken]),
+        np.array([s.w2 for s in taken]),
+        [_binding(s.decision) for s in taken],
+        sum(int(np.sum(s.decision.fallback)) for s in taken),
+        float(np.linalg.norm(errors[-1])),
+        np.array(errors),
+    )
 
 
-def _why(d: ControlDecision, input_gain: float) -> str:
-    """What may make (D) fail at this sample."""
-    if input_gain != 1.0:
-        return "not the SDP's input"
+def _binding(d: ControlDecision) -> str:
+    """What may make (D) fail at this sample: a fallback, the input bound, or nothing."""
     if d.fallback.any():
         return "a robot fell back"
     for r, data in zip(d.results, d.inputs, strict=True):
@@ -139,7 +205,27 @@ def _why(d: ControlDecision, input_gain: float) -> str:
         tol = 1e-5 * max(1.0, float(np.abs(np.concatenate([data.lo, data.hi])).max()))
         if np.any((np.abs(r.u - data.lo) <= tol) | (np.abs(r.u - data.hi) <= tol)):
             return "the input bound (27e) binds on the first move (Remark 5)"
-    return "unexplained"
+    return ""
+
+
+def decrease_excess(j_now: float, j_next: float, z2: float, w2: float) -> float:
+    """(D)'s excess J*(k+1) - J*(k) + |z(k)|^2 - gamma^2 r |w(k)|^2 (> 0: it fails)."""
+    return j_next - j_now + z2 - w2
+
+
+def lifted_excess(
+    scenario: Scenario, k: int, e: np.ndarray, disturbance: Disturbance, alter: Alteration
+) -> tuple[float, float]:
+    """(D) at sample k from the same error e with the input bound (27e) lifted: its excess
+    and J*(k) of that problem (the test of Remark 5's explanation)."""
+    sc = replace(scenario, params=replace(scenario.params, u_max=(LIFTED_BOUND, LIFTED_BOUND)))
+    ctl = TeamController(sc.params, sc.formation, sc.period, sc.controller)
+    try:
+        now = lpv_step(sc, ctl, k, e, disturbance, alter)
+        later = lpv_step(sc, ctl, k + 1, now.next_error, disturbance, alter)
+    finally:
+        ctl.close()
+    return decrease_excess(now.j_star, later.j_star, now.z2, now.w2), now.j_star
 
 
 def worst_case(scale: float, weights: Weights) -> Disturbance:
@@ -163,34 +249,38 @@ def check_theorem(
     seed: int = 0,
     *,
     random_w: bool = False,
-    input_gain: float = 1.0,
+    alter: Alteration = _unaltered,
 ) -> TheoremCheck:
     """Run the controller on the LPV model for `steps` samples from the scenario's initial
     errors, with w = w_scale w* (29) per robot, or (random_w) w uniform in
-    [-w_scale, w_scale]^2. input_gain multiplies the SDP's input before it is applied:
-    anything but 1 is a controller the theorem does not cover (to show the check fails)."""
-    rng = np.random.default_rng(seed)
+    [-w_scale, w_scale]^2, and check (D) at every sample (see the module's docstring).
+    alter changes each decision before it is used: anything but the identity is a
+    controller the theorem does not cover (to show the check fails)."""
     sc, f = scenario, scenario.formation
     places = place_states(sc.reference, f.places, np.zeros(1), f.rotate_with_heading)[0][0]
+    # Drawn at once, so that a step checked again (with the bound lifted) sees the same w.
+    draws = np.random.default_rng(seed).uniform(-w_scale, w_scale, size=(steps + 1, sc.n_robots, 2))
 
     def uniform(k: int, d: ControlDecision, ctl: TeamController) -> np.ndarray:
-        return rng.uniform(-w_scale, w_scale, size=(sc.n_robots, 2))
+        return draws[k]
 
-    run = lpv_closed_loop(
-        sc,
-        steps,
-        shifted_error(sc.initial_states, places),
-        uniform if random_w else worst_case(w_scale, sc.weights),
-        input_gain,
-    )
-    j = run.j_star
-    failures = tuple(
-        StepFailure(k, float(excess / j[k]) if j[k] > 0 else np.inf, run.notes[k])
-        for k in range(len(j) - 1)
-        if (excess := j[k + 1] - j[k] + run.z2[k] - run.w2[k]) > DECREASE_TOL * j[k] + 1e-12
-    )
+    disturbance = uniform if random_w else worst_case(w_scale, sc.weights)
+    run = lpv_closed_loop(sc, steps, shifted_error(sc.initial_states, places), disturbance, alter)
+    j, failures = run.j_star, []
+    for k in range(len(j) - 1):
+        excess = decrease_excess(j[k], j[k + 1], run.z2[k], run.w2[k])
+        if excess <= DECREASE_TOL * j[k] + 1e-12:
+            continue
+        share = float(excess / j[k]) if j[k] > 0 else np.inf
+        reason, explained = run.notes[k], False
+        if "(27e)" in reason:
+            lifted, j_lifted = lifted_excess(sc, k, run.errors[k], disturbance, alter)
+            explained = lifted <= DECREASE_TOL * j_lifted + 1e-12
+            verdict = "holds" if explained else f"still fails by {100 * lifted / max(j_lifted, 1e-300):.1f}% of J*(k)"
+            reason += f"; with the bound lifted, (D) {verdict} at this step"
+        failures.append(StepFailure(k, share, reason or "no bound binds and no robot fell back", explained))
     return TheoremCheck(
-        float(run.z2.sum()), float(run.w2.sum()), float(j[0]), steps, run.fallbacks, run.final_error, failures
+        float(run.z2.sum()), float(run.w2.sum()), float(j[0]), steps, run.fallbacks, run.final_error, tuple(failures)
     )
 
 

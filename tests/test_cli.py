@@ -218,3 +218,17 @@ def test_a_run_whose_out_goes_away_keeps_its_results(tmp_path, monkeypatch, caps
         assert len(np.load(spare / "log.npz")["t"]) == info["metrics"]["steps"]
     finally:
         shutil.rmtree(spare)
+
+
+def test_theorem_lists_its_explained_steps_and_fails_on_a_shrunk_certificate(capsys):
+    """Issue 25: 'Theorem 1 holds' and exit 0 came from the summed bound alone."""
+    from formation_sim.cli import main
+
+    assert main(["theorem", "example1", "--steps", "40"]) == 0
+    out = capsys.readouterr().out
+    assert "fails at 3 of 39 samples: 3 explained by the input bound (Remark 5), 0 unexplained" in out
+    assert "Theorem 1 holds" in out and "UNEXPLAINED" not in out
+    assert main(["theorem", "example1", "--steps", "40", "--shrink-certificate", "0.8"]) == 1
+    out = capsys.readouterr().out
+    assert "2 unexplained" in out and "(UNEXPLAINED)" in out
+    assert "Theorem 1 FAILS: 2 unexplained per-step failures" in out

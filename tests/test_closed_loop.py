@@ -11,7 +11,7 @@ from sim.formation import Formation
 from sim.log import formation_error
 from sim.reference import Circle, WaypointPath
 from sim.simulation import Simulation
-from sim.theorem import check_theorem
+from sim.theorem import altered, check_theorem
 from tests.conftest import run
 
 
@@ -97,19 +97,43 @@ def test_theorem_1_holds_on_the_lpv_model(example1):
         assert res.fallbacks == 0
         assert res.holds, (res.lhs, res.j0)
         assert res.ratio < 1.0
-        assert all(f.k <= 3 and "(27e)" in f.reason for f in res.failures), res.failures
+        assert all(f.k <= 3 and f.explained for f in res.failures), res.failures
     assert check_theorem(example1, 40, 2.0, seed=1, random_w=True).holds
     # Vanishing disturbance: asymptotic stability.
     assert check_theorem(example1, 50, 0.0, seed=1).final_error < 1e-3
 
 
-@pytest.mark.parametrize("gain", [0.0, 2.5])
-def test_the_theorem_check_fails_for_a_controller_it_does_not_cover(example1, gain):
-    """The check can fail: with no feedback, or with the SDP's input scaled by 2.5 (which
-    even meets the summed inequality), the per-step decrease fails at many samples."""
-    res = check_theorem(example1, 40, 1.0, input_gain=gain)
-    late = [f for f in res.failures if f.k > 3]
-    assert len(late) >= 5 and all(f.reason == "not the SDP's input" for f in late)
+@pytest.mark.parametrize(
+    ("what", "alter"),
+    [
+        ("no feedback", altered(input_gain=0.0)),
+        ("inputs x0.7", altered(input_gain=0.7)),
+        ("inputs x2.5", altered(input_gain=2.5)),
+        ("a certificate shrunk x0.8", altered(shrink=0.8)),
+    ],
+)
+def test_the_theorem_check_fails_for_a_controller_it_does_not_cover(example1, what, alter):
+    """Issue 25: the verdict read only the summed inequality, which all of these meet; a
+    shrunk certificate (alpha2 and Z x0.8) or inputs x0.7 / x2.5 were said to satisfy
+    Theorem 1. Now each fails it by per-step failures that the input bound does not explain."""
+    res = check_theorem(example1, 40, 1.0, alter=alter)
+    assert res.fallbacks == 0 or what == "no feedback"
+    assert not res.holds and res.unexplained, res.failures
+    assert all(not f.explained for f in res.unexplained)
+    if what != "no feedback":
+        assert res.summed  # the old verdict: "holds"
+
+
+@pytest.mark.parametrize(("name", "last"), [("example1", 2), ("example2", 3)])
+def test_the_paper_examples_meet_theorem_1_with_each_failure_explained(name, last):
+    """Unmodified, (D) fails only on the first moves, where the input bound binds, and the
+    same steps with the bound lifted meet it (Remark 5): the verdict holds."""
+    from sim.scenario import find_scenario, load_scenario
+
+    res = check_theorem(load_scenario(find_scenario(name)), 40, 1.0)
+    assert res.holds and res.failures and not res.unexplained
+    assert [f.k for f in res.failures] == list(range(last + 1))
+    assert all("(27e)" in f.reason and "lifted, (D) holds" in f.reason for f in res.failures)
 
 
 def test_same_seed_same_log(example1):
