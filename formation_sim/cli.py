@@ -112,6 +112,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"  SDP median {m['sdp_time_median_ms']:.1f} ms, p95 {m['sdp_time_p95_ms']:.1f} ms, "
         f"fallbacks {m['sdp_fallbacks']}"
     )
+    if m["certificate_misses"]:
+        print(
+            f"  {m['certificate_misses']} robot-steps' certificates miss the LMI tolerance "
+            f"(worst eigenvalue {m['certificate_worst']:.2e} at unit error scale)"
+        )
     if m["replan_events"]:
         print(
             f"  replans {m['replans']} (median {m['replan_time_median_ms']:.0f} ms), "

@@ -29,7 +29,7 @@ import numpy as np
 from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation, hbar
 from sim.robot import RobotParams, saturate
-from sim.sdp import WEIGHT_RANGES, SdpInput, SdpResult, Weights, compiled_sdp, solve_sdps
+from sim.sdp import WEIGHT_RANGES, SdpInput, SdpResult, Weights, compiled_sdp, lmi_margins, solve_sdps
 from sim.tracking import tracking_torques
 
 T = TypeVar("T")
@@ -44,7 +44,8 @@ class ControllerSettings:
     proof of Theorem 1 uses: the candidate at k + 1 (the gain found at k) needs A(k + 1)
     in Omega_i(k). More samples enclose more of the future, at more vertices."""
     e3_margin: float = 0.1
-    """rad: Omega_i(k) covers e3 from min(e3, e3 + T e5, 0) - margin to max(...) + margin."""
+    """rad: Omega_i(k) covers e3 now, every e3 the plant can reach at k + 1, and 0, widened
+    by this on each side (`heading_error_range`)."""
     workers: int = 2
     """Cores solving the robots' SDPs concurrently (1: one after another; up to twice as
     many robots get a thread each, see TeamController); with an
@@ -55,6 +56,9 @@ class ControllerSettings:
     keep_apart: bool = True
     """Keep every pair of robots apart, and let a robot with another in its way pass it on
     its right (`sim.separation`)."""
+    input_bound: bool = True
+    """(27e) in the SDP. Only `sim.theorem` lifts it, to test Remark 5's explanation of a
+    per-step failure; the torque limit itself (and Omega's turn bound) stays."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,10 @@ class ControlDecision:
     results: list[SdpResult]
     reasons: tuple[str, ...]
     """Per robot: why its SDP gave no input ('' when it did), see `diagnose`."""
+    certificate_margin: np.ndarray | None = None
+    """Per robot, the least eigenvalue of (27a)-(27d) and slack of (27e) at unit error scale
+    (`sim.sdp.lmi_margins`; NaN on the fallback law): below -LMI_TOLERANCE, the solver's
+    certificate misses the tolerance, and the log says so."""
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -80,6 +88,29 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 def solved(result: SdpResult) -> bool:
     """Whether a solve of (27) gives an input the law (32) can use."""
     return result.ok and bool(np.all(np.isfinite(result.u)))
+
+
+def heading_error_range(
+    e_tilde: np.ndarray, places_ahead: np.ndarray, period: float, params: RobotParams, margin: float
+) -> np.ndarray:
+    """Per robot, the heading errors Omega_i(k) covers, (Na, 2): e3 now, every e3 the plant
+    can reach at k + 1, the model's e3 + T e5, and 0, widened by `margin` on each side.
+
+    Omega_i(k) must hold A(theta(k)) and A(theta(k + 1)) (the proof of Theorem 1 uses
+    both). With the torque held over the period (1), phi(k+1) = phi + T omega + (T^2/2)
+    beta2 u2 exactly, so e3(k+1) = e3 + T (e5 + omega_place) - (phi_place(k+1) - phi_place)
+    + (T^2/2) beta2 u2, and |beta2 u2| <= (beta2 + dbeta2_max) u2_max whatever the SDP
+    chooses. **[reading]** The paper's (4) is an Euler step (e3 + T e5): built from it
+    alone, Omega missed the plant's e3(k+1) (Example 1, k = 0, robot 3: 0.129 rad against
+    a range ending at 0.100)."""
+    e3, e5 = e_tilde[:, 2], e_tilde[:, 4]
+    place_turn = np.unwrap(places_ahead[:2, :, 2], axis=0)
+    drift = period * (e5 + places_ahead[0, :, 4]) - (place_turn[1] - place_turn[0])
+    turn = 0.5 * period**2 * float((params.beta_nominal[1] + params.dbeta_max[1]) * params.u_max_array[1])
+    euler = e3 + period * e5  # the model's own e3(k+1), which the LPV check of Theorem 1 steps
+    lo = np.minimum.reduce([e3, euler, e3 + drift - turn, np.zeros_like(e3)]) - margin
+    hi = np.maximum.reduce([e3, euler, e3 + drift + turn, np.zeros_like(e3)]) + margin
+    return np.stack([lo, hi], axis=1)
 
 
 def shifted_error(state: np.ndarray, place: np.ndarray) -> np.ndarray:
@@ -130,20 +161,15 @@ class TeamController:
         """
         hb = hbar(self.formation, e_tilde, weights.q1, weights.q2)
         u_max = self.params.u_max_array
-        margin = self.settings.e3_margin
+        ranges = heading_error_range(e_tilde, places_ahead, self.period, self.params, self.settings.e3_margin)
         out = []
         for i, e in enumerate(e_tilde):
             now = places_ahead[0, i]
             a = a_matrix(self.period, now[3], now[2], e[2])
-            # Omega_i(k) holds A(theta(k)) and A(theta(k + 1)) (the proof of Theorem 1 needs
-            # both): the heading error now, the one the LPV model gives at k + 1,
-            # e3 + T e5, and zero, widened by the margin.
-            e3_next = e[2] + self.period * e[4]
-            e3_range = (min(e[2], e3_next, 0.0) - margin, max(e[2], e3_next, 0.0) + margin)
+            e3_range = (float(ranges[i, 0]), float(ranges[i, 1]))
             vertices = polytope_vertices(self.period, places_ahead[:, i, 3], np.unwrap(places_ahead[:, i, 2]), e3_range)
-            out.append(
-                SdpInput(hbar=float(hb[i]), ae=a @ e, vertices=vertices, lo=-u_max - u_place[i], hi=u_max - u_place[i])
-            )
+            lo, hi = (-u_max - u_place[i], u_max - u_place[i]) if self.settings.input_bound else (-np.inf, np.inf)
+            out.append(SdpInput(hbar=float(hb[i]), ae=a @ e, vertices=vertices, lo=lo * np.ones(2), hi=hi * np.ones(2)))
         return out
 
     def solves(self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray, weights: Weights) -> bool:
@@ -226,8 +252,17 @@ class TeamController:
             )
             for i, reason in zip(failed, diagnoses, strict=True):
                 reasons[i] = reason
+        margins = np.full(n, np.nan)
+        for i in np.flatnonzero(ok):
+            margins[i] = min(lmi_margins(results[i], inputs[i], self.b1, self.b2, weights, q_i).values())
         return ControlDecision(
-            u=u, u_tilde=u_tilde, fallback=fallback, inputs=inputs, results=results, reasons=tuple(reasons)
+            u=u,
+            u_tilde=u_tilde,
+            fallback=fallback,
+            inputs=inputs,
+            results=results,
+            reasons=tuple(reasons),
+            certificate_margin=margins,
         )
 
     def _map(self, fn: Callable[[int], T], items: Iterable[int]) -> list[T]:

@@ -9,7 +9,9 @@ a14 = T cos(phi_d + e3), a24 = T sin(phi_d + e3).
 B1 = [[0,0],[0,0],[0,0],[T dbeta1,max, 0],[0, T dbeta2,max]] with
 w_j = dbeta_j u_j / dbeta_j,max, so |w_j| <= |u_j|. With true betas, the error of the
 nonlinear model's Euler step is then A e + B2 u_e + B1 w exactly in its last three rows
-and up to terms of second order in e3 in the position rows (tests/test_model.py).
+and up to terms of second order in e3 in the position rows (tests/test_model.py). That is
+the Euler step, not the plant: integrated over the period with the torque held, the robot
+also turns by (T^2/2) beta2 u2 within it (`sim.controller.heading_error_range` covers that).
 
 [reading] The polytope Omega_i(k) of (6) must contain every A the look-ahead can take:
 the reference's (v_d, phi_d) at the coming samples and e3 in an interval that contains

@@ -30,7 +30,7 @@ import numpy as np
 
 from sim.avoidance import Action, ReplanEvent
 from sim.planner import OPTIMAL
-from sim.sdp import worst_disturbance
+from sim.sdp import LMI_TOLERANCE, worst_disturbance
 from sim.simulation import Simulation
 
 
@@ -67,6 +67,7 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "sdp_reason": np.array([r.decision.reasons for r in recs], dtype=str),
         "sdp_time": np.array([[res.solve_time for res in r.decision.results] for r in recs]),
         "solver_time": np.array([[res.solver_time for res in r.decision.results] for r in recs]),
+        "certificate_margin": np.stack([r.decision.certificate_margin for r in recs]),
         "clearance": np.stack([r.clearance for r in recs]),
         "separation": np.stack([r.separation for r in recs]),
         "weights": np.array([[r.weights.q1, r.weights.q2, r.weights.q3, r.weights.r, r.weights.gamma] for r in recs]),
@@ -246,6 +247,10 @@ class Metrics:
     sdp_time_median_ms: float
     sdp_time_p95_ms: float
     solver_time_median_ms: float | None
+    certificate_worst: float | None
+    """The least LMI eigenvalue or (27e) slack of any solved certificate, at unit error scale."""
+    certificate_misses: int
+    """Robot-steps whose certificate misses the tolerance (below -sim.sdp.LMI_TOLERANCE)."""
     wall_seconds: float
     simulated_seconds: float
     real_time_factor: float | None
@@ -270,6 +275,7 @@ def metrics(sim: Simulation, wall_time: float) -> Metrics:
     last_state, last_place = sim.state, sim.places_ahead(sim.t, 0)[0][0]
     times = log["sdp_time"].ravel() * 1e3
     solver = log["solver_time"].ravel() * 1e3
+    margins = log["certificate_margin"]
     return Metrics(
         steps=len(log["t"]),
         min_clearance=clear if np.isfinite(clear) else None,
@@ -290,6 +296,8 @@ def metrics(sim: Simulation, wall_time: float) -> Metrics:
         sdp_time_median_ms=float(np.median(times)),
         sdp_time_p95_ms=float(np.percentile(times, 95)),
         solver_time_median_ms=float(np.nanmedian(solver)) if np.any(np.isfinite(solver)) else None,
+        certificate_worst=float(np.nanmin(margins)) if np.any(np.isfinite(margins)) else None,
+        certificate_misses=int(np.sum(margins < -LMI_TOLERANCE)),
         wall_seconds=wall_time,
         simulated_seconds=sim.t,
         real_time_factor=sim.t / wall_time if wall_time > 0 else None,

@@ -77,9 +77,9 @@ certificate of Example 1 still holds (worst -5.1e-6), and over a grid of extreme
 (each 1e-3, 1, 1e3) more SDPs solve without it than with it (483 against 351 of 1080)."""
 LMI_TOLERANCE = 1e-5
 """What the certificates are checked against: each LMI's least eigenvalue at unit error
-scale (tests/lmi.py) is at least -LMI_TOLERANCE. Measured: -2.1e-7 over Example 1,
--2.4e-6 on the random curved cases of tests/test_sdp.py (Clarabel's 1e-7 is relative to
-its own scaling of the problem, not to these eigenvalues)."""
+scale (tests/lmi.py) is at least -LMI_TOLERANCE. Measured: -5.1e-6 over Example 1,
+-4.4e-6 on team50, -2.4e-6 on the random curved cases of tests/test_sdp.py (Clarabel's
+1e-7 is relative to its own scaling of the problem, not to these eigenvalues)."""
 
 
 WEIGHT_RANGES: dict[str, tuple[float, float]] = {

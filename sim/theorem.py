@@ -42,11 +42,6 @@ DECREASE_TOL = 1e-6
 """Relative slack (of J*(k)) allowed in (D), for the solver's tolerance."""
 
 
-LIFTED_BOUND = 1e6
-"""N m: the torque limit of the check with the input bound (27e) lifted (the SDP's bounds are
-capped far inside it at unit error scale, sim.sdp.BOUND_CAP)."""
-
-
 @dataclass(frozen=True)
 class StepFailure:
     k: int
@@ -218,7 +213,7 @@ def lifted_excess(
 ) -> tuple[float, float]:
     """(D) at sample k from the same error e with the input bound (27e) lifted: its excess
     and J*(k) of that problem (the test of Remark 5's explanation)."""
-    sc = replace(scenario, params=replace(scenario.params, u_max=(LIFTED_BOUND, LIFTED_BOUND)))
+    sc = replace(scenario, controller=replace(scenario.controller, input_bound=False))
     ctl = TeamController(sc.params, sc.formation, sc.period, sc.controller)
     try:
         now = lpv_step(sc, ctl, k, e, disturbance, alter)

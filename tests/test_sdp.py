@@ -1,6 +1,7 @@
 """Lemma 1's SDP: every LMI of the returned solution checked by eigenvalues with numpy,
 the inputs within bounds; infeasible set-ups give a status, and the loop a fallback."""
 
+import itertools
 from dataclasses import replace
 
 import numpy as np
@@ -146,11 +147,12 @@ def in_hull(point: np.ndarray, vertices: np.ndarray) -> bool:
     return res.status == 0
 
 
-def test_the_polytope_holds_this_sample_and_the_next(example1):
+def test_the_polytope_holds_this_sample_and_the_plants_next(example1):
     """Omega_i(k) must contain A(theta(k)) and A(theta(k + 1)) (the proof of Theorem 1 uses
-    both). With a fixed 0.1 rad margin around [e3, 0] it missed A(theta(k + 1)) at robot-steps
-    of Example 1 where e3 moved from -0.075 to -0.341 rad; e3(k + 1) = e3 + T e5 of the LPV
-    model is known at k, and is now inside."""
+    both). Built from the Euler prediction e3 + T e5 alone, it missed the plant's e3(k + 1)
+    at k = 0 for robot 3 of Example 1 (0.129 rad against a range ending at 0.100): the
+    plant also turns within the step by (T^2/2) beta2 u2. Checked here against the next
+    state the plant actually reached, as logged, at every robot-step of 20 s."""
     from dataclasses import replace
 
     from sim.error_model import a_matrix
@@ -162,18 +164,20 @@ def test_the_polytope_holds_this_sample_and_the_next(example1):
         sim.run(20.0)
         records = sim.records
     T = sc.period
+
+    def a_entries(rec, i: int) -> np.ndarray:
+        e3 = (rec.state[i, 2] - rec.place[i, 2] + np.pi) % (2 * np.pi) - np.pi
+        a = a_matrix(T, rec.place[i, 3], rec.place[i, 2], e3)
+        return np.array([a[r, c] for r, c in entries])
+
     checked = 0
-    for rec in records:
+    for rec, nxt in itertools.pairwise(records):
         for i, data in enumerate(rec.decision.inputs):
-            e = rec.state[i] - rec.place[i]
-            e3 = (e[2] + np.pi) % (2 * np.pi) - np.pi
             verts = np.array([[v[r, c] for r, c in entries] for v in data.vertices])
-            now = a_matrix(T, rec.place[i, 3], rec.place[i, 2], e3)
-            assert in_hull(np.array([now[r, c] for r, c in entries]), verts), (rec.t, i)
-            nxt = a_matrix(T, rec.place[i, 3], rec.place[i, 2], e3 + T * e[4])  # straight line: theta_d fixed
-            assert in_hull(np.array([nxt[r, c] for r, c in entries]), verts), (rec.t, i, e3, e3 + T * e[4])
+            assert in_hull(a_entries(rec, i), verts), (rec.t, i)
+            assert in_hull(a_entries(nxt, i), verts), (rec.t, i, "the plant's next heading error is outside")
             checked += 1
-    assert checked == 3 * 40
+    assert checked == 3 * 39
 
 
 def test_direct_clarabel_call_solves_the_modelled_problem():
