@@ -13,7 +13,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -152,6 +152,8 @@ class SceneView:
         """Per open tab (viser client id), its own "Camera follows the team"."""
         self._put_back = False
         """A control's refused value is to be put back by the next frame (_sync_controls)."""
+        self._values_sent = ThreadPoolExecutor(1, thread_name_prefix="gui-values")
+        """Where the values browsers send are handled, one at a time, in order (`_on_sent`)."""
         self._last_toggle: tuple[float, object, bool] | None = None
         """The last Play / pause: when, from which tab, what it set."""
         self._sent: dict[int, SentView] = {}
@@ -187,8 +189,28 @@ class SceneView:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5.0)
+        self._values_sent.shutdown(wait=False, cancel_futures=True)
         self.timeline.close()
         self.server.stop()
+
+    def _on_sent(self, handle: viser.GuiInputHandle, fn: Callable[[object], None]) -> None:
+        """fn(value) for every value a browser sends to `handle`, with the value it sent.
+        viser runs a coroutine callback at once on its event loop, while the handle still
+        holds what arrived; a callback on viser's thread pool read the handle whenever it
+        ran, and a frame that had put the controls back to the simulation's values in
+        between (they follow every snapshot) made a typed value silently lost."""
+
+        async def sent(event: viser.GuiEvent) -> None:
+            if event.client is None:
+                return  # this side's own assignment (the controls following the snapshot)
+            value = handle.value
+            self._values_sent.submit(fn, value).add_done_callback(self._said)
+
+        handle.on_update(sent)
+
+    def _said(self, fut: Future) -> None:
+        if not fut.cancelled() and fut.exception() is not None:
+            self._refuse(f"that value could not be taken: {fut.exception()!r}")
 
     # -- GUI -----------------------------------------------------------------------------
     def _build_gui(self) -> None:
@@ -295,14 +317,14 @@ class SceneView:
             if value != loop.snapshot.speed:
                 loop.set_speed(value)  # at once, even beside a long step
 
-        self.speed.on_update(lambda _: set_speed(lambda: typed_number(self.speed.value, "speed")))
+        self._on_sent(self.speed, lambda text: set_speed(lambda: typed_number(text, "speed")))
 
-        @self.speed_slider.on_update
-        def _(_: object) -> None:
-            value = self.speed_slider.value
+        def slid_speed(value: object) -> None:
             if isinstance(value, int | float) and abs(value - log_of(loop.snapshot.speed)) <= 0.005 + 1e-9:
                 return  # where it is already (the slider follows the speed)
             set_speed(lambda: from_log(value, "speed"))
+
+        self._on_sent(self.speed_slider, slid_speed)
 
         @load.on_click
         def _(_: object) -> None:
@@ -319,8 +341,8 @@ class SceneView:
 
         for name in WEIGHT_RANGES:
             box, slider = self.weight_boxes[name], self.weight_sliders[name]
-            box.on_update(lambda _, name=name, box=box: self._typed_weight(name, box.value))
-            slider.on_update(lambda _, name=name, slider=slider: self._slid(name, slider.value))
+            self._on_sent(box, lambda value, name=name: self._typed_weight(name, value))
+            self._on_sent(slider, lambda value, name=name: self._slid(name, value))
 
         @bands.on_click
         def _(_: object) -> None:

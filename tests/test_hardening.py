@@ -181,18 +181,23 @@ def test_the_gui_obeys_the_api_rules():
         assert wait_for(lambda: refused("no scenario '../../../../tmp/evil'"), 15), list(scene.refusals)
         assert loop.snapshot.scenario_name == name
         assert "/tmp" not in refused("no scenario").split("known:")[1]
-        send(scene.weight_boxes["r"], 1e300)
-        send(scene.weight_sliders["gamma"], float("nan"))
-        send(scene.speed, 0.0)  # once a ZeroDivisionError that ended the loop
-        send(scene.speed, -3.0)
-        send(scene.speed, float("nan"))
-        assert wait_for(lambda: sum("speed must be" in m for m in scene.refusals) == 3, 15), list(scene.refusals)
-        assert wait_for(lambda: refused("weight r must be"), 15), list(scene.refusals)
+
+        def refuses(handle, value, text):
+            # One value at a time, as a person types them: a callback reads the control's
+            # value when it runs, so three values sent at once were read as the last one
+            # (or as the value put back meanwhile) on a loaded machine.
+            before = sum(text in m for m in scene.refusals)
+            send(handle, value)
+            assert wait_for(lambda: sum(text in m for m in scene.refusals) > before, 15), (value, list(scene.refusals))
+
+        refuses(scene.weight_boxes["r"], 1e300, "weight r must be")
+        refuses(scene.weight_sliders["gamma"], float("nan"), "gamma: the slider's log10 value must be")
+        refuses(scene.speed, 0.0, "speed must be")  # once a ZeroDivisionError that ended the loop
+        refuses(scene.speed, -3.0, "speed must be")
+        refuses(scene.speed, float("nan"), "speed must be")
         # A log10 slider at 1e300: once an OverflowError traceback and no message (issue 27).
-        send(scene.weight_sliders["q1"], 1e300)
-        send(scene.speed_slider, 1e300)
-        assert wait_for(lambda: refused("q1: the slider's log10 value must be"), 15), list(scene.refusals)
-        assert wait_for(lambda: refused("speed: the slider's log10 value must be"), 15), list(scene.refusals)
+        refuses(scene.weight_sliders["q1"], 1e300, "q1: the slider's log10 value must be")
+        refuses(scene.speed_slider, 1e300, "speed: the slider's log10 value must be")
         time.sleep(0.3)  # anything wrongly applied would have reached the loop by now
         state = c.get("/api/state").json()
         assert state["weights"]["r"] == 1.0 and state["weights"]["q1"] == 2.0 and state["speed"] == 1.0
@@ -684,3 +689,46 @@ def test_pause_and_speed_answer_at_once_beside_a_long_step(monkeypatch):
         time.sleep(0.3)  # would it take another step? (it must not)
         snap = loop.snapshot
         assert snap.t == pytest.approx(held_at + loop.scenario.period) and not snap.running and snap.speed == 0.5
+
+
+def test_a_value_typed_is_not_lost_to_the_controls_following_the_run(monkeypatch):
+    """The controls follow every snapshot; a value sent from a browser was read from the
+    control when viser's thread pool got to its callback, so a frame that had put the
+    controls back in between made it silently lost (the GUI test flaked under load: no
+    refusal of r = 1e300). Here viser's pool runs nothing until the frame has put the
+    box back; the value sent is still the one refused."""
+    from concurrent.futures import Future
+
+    from viser._messages import GuiUpdateMessage
+
+    from server.scene import shown_number
+
+    class Later:
+        def __init__(self):
+            self.calls = []
+
+        def submit(self, fn, *args):
+            fut = Future()
+            self.calls.append((fn, args, fut))
+            return fut
+
+        def run(self):
+            for fn, args, fut in self.calls:
+                try:
+                    fut.set_result(fn(*args))
+                except Exception as exc:  # as a pool would hold it
+                    fut.set_exception(exc)
+
+    app = make_app(viser=True)
+    with local_client(app):
+        scene = app.state.scene
+        gui = scene.server.gui
+        gui._resolve_client = lambda client_id: object()
+        later = Later()
+        monkeypatch.setattr(gui, "_thread_executor", later)
+        box = scene.weight_boxes["r"]
+        asyncio.run(gui._handle_gui_updates("test-client", GuiUpdateMessage(box._impl.uuid, {"value": "1e300"})))
+        box.value = shown_number(1.0)  # what a frame does: the box says what the simulation has
+        later.run()
+        assert wait_for(lambda: any("weight r must be" in m for m in scene.refusals), 15), list(scene.refusals)
+        assert app.state.loop.snapshot.weights.r == 1.0
