@@ -2,8 +2,9 @@
 
 Everything else (HTTP handlers, viser callbacks, the scene updater) talks to it through
 `submit` / `call`, which queue a function to run on the loop's thread, and reads the
-immutable `Snapshot` it publishes after every change. No other thread touches the
-simulation. Problem 3 is solved on one planner thread from a pure request
+immutable `Snapshot` it publishes after every change; only Play, pause and the speed are
+set directly from any thread (they are the loop's flags, not the simulation's). No other
+thread touches the simulation. Problem 3 is solved on one planner thread from a pure request
 (`sim.avoidance.Need`), so that a replan never stops the stepping (`_plan_ahead`) and,
 paused, never keeps a command waiting (`_plan_paused`): the loop's thread only steps and
 applies commands, so it answers within a step's time whatever was loaded.
@@ -305,7 +306,8 @@ class SimulationLoop:
         loop never waits for a solve: a paused Step on a heavy set-up held every command
         for the plan's whole time limit. With no loop thread (a script driving the loop
         itself), the plan is made inline."""
-        self.running = False
+        with self._flags:
+            self.running = False
         taken: Future[Snapshot] = Future()
         if not self.alive:
             self._step(plan_inline=True)
