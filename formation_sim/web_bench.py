@@ -150,7 +150,7 @@ def _replay_figures(browser, quick: bool) -> Iterator[str]:
         loop, scene = app.state.loop, app.state.scene
         loop.call(lambda: loop.set_running(False))
         for _ in range(80):
-            loop.call(loop.step_once)
+            loop.call(loop.step_when_planned).result(timeout=120)
         waits = []
         for t in np.linspace(1.0, 39.0, 6 if quick else 20):
             scene.timeline.show(float(t))

@@ -31,6 +31,12 @@ if not shutil.which(CHROMIUM) and not os.environ.get("CI"):
     pytest.skip("Debian's chromium is not installed (apt-get install -y chromium)", allow_module_level=True)
 
 
+def step(loop) -> None:
+    """One period, as the Step button takes it: once the plan due first (made off the
+    loop's thread) is in."""
+    loop.call(loop.step_when_planned).result(timeout=120)
+
+
 def wait_for(predicate, timeout: float, what: str):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -151,7 +157,7 @@ def test_scene_slider_and_drag(live, browser):
     )
     assert abs(moved.polygon(0.0).mean(axis=0)[1]) < 1.5  # now across the team's path
     for _ in range(3):
-        loop.call(loop.step_once)
+        step(loop)
     assert loop.snapshot.replans >= 1
     page.screenshot(path=str(ARTIFACTS / "browser-after-drag.png"))
     assert not problems, problems
@@ -284,7 +290,7 @@ def test_controls_plots_and_views_say_what_is_true(live, browser):
     page.wait_for_selector("canvas", timeout=30000)
     client = newest_client(scene, known)
     for _ in range(4):
-        loop.call(loop.step_once)
+        step(loop)
 
     # Plots: closed to a strip at first (the scene comes first); opened, big enough, robots
     # in distinct colours that are not grey, seconds on the x axis.
@@ -388,26 +394,31 @@ def test_timeline_scrubs_the_live_run(browser):
     with serving(app, http_port):
         loop, scene = app.state.loop, app.state.scene
         for _ in range(82):  # 41 s: past Example 1's replan at 36.5 s
-            loop.call(loop.step_once)
+            step(loop)
         page = browser.new_page(viewport={"width": 1600, "height": 1000})
         known = set(scene.server.get_clients())
         page.goto(f"http://127.0.0.1:{viser_port}/")
         page.wait_for_selector("canvas", timeout=90000)
         client = newest_client(scene, known)
-        wait_for(lambda: len(scene.timeline.jump.options) == 2, 20, "the replan among the events")
+        wait_for(
+            lambda: any(o.startswith("36.5 s: replan") for o in scene.timeline.jump.options),
+            20,
+            "the replan among the events",
+        )
+        events = len(scene.timeline.jump.options) - 1  # and any other (the team layer's)
         log = log_arrays(loop.call(loop.log_view)[0])
 
         # The time slider (the one that ends at the run's time), dragged to its start by keys.
         sliders = page.locator("[role=slider]")
         ends = sliders.evaluate_all("ss => ss.map(s => s.getAttribute('aria-valuemax'))")
         time_slider = sliders.nth(ends.index("41"))
-        # The replan is a mark on the slider, at 36.5 s of 41.
-        marks_js = """() => [...document.querySelectorAll('[role=slider]')]
+        # Each event is a mark on the slider, the replan's at 36.5 s of 41.
+        marks_js = """() => [...[...document.querySelectorAll('[role=slider]')]
             .find(s => s.getAttribute('aria-valuemax') === '41').closest('.mantine-Slider-root')
-            .querySelectorAll('.mantine-Slider-markWrapper').length"""
-        page.wait_for_function(f"({marks_js})() === 1", timeout=10000)
-        offset = page.evaluate(marks_js.replace(".length", "[0].style.getPropertyValue('--mark-offset')"))
-        assert float(offset.rstrip("%")) == pytest.approx(100 * 36.5 / 41, abs=0.1)
+            .querySelectorAll('.mantine-Slider-markWrapper')]"""
+        page.wait_for_function(f"({marks_js})().length === {events}", timeout=10000)
+        offsets = page.evaluate(f"({marks_js})().map(m => m.style.getPropertyValue('--mark-offset'))")
+        assert any(float(o.rstrip("%")) == pytest.approx(100 * 36.5 / 41, abs=0.1) for o in offsets), offsets
         loop.call(lambda: loop.set_running(True))  # the run goes on meanwhile
         time_slider.focus()
         page.keyboard.press("Home")
@@ -507,7 +518,7 @@ def test_formation_changed_from_the_page_keeps_robots_apart(browser):
         page.wait_for_selector("canvas", timeout=30000)
         newest_client(scene, known)
         for _ in range(20):
-            loop.call(loop.step_once)
+            step(loop)
         for shape, spacing in (("column", "2"), ("line abreast", "1.8")):
             shape_box = page.locator("xpath=//*[normalize-space(text())='Shape']/following::input[1]")
             shape_box.scroll_into_view_if_needed()
@@ -521,7 +532,7 @@ def test_formation_changed_from_the_page_keeps_robots_apart(browser):
             wait_for(lambda w=wanted: loop.snapshot.formation == w, 20, f"the {shape} to be applied")
             page.wait_for_function(f"document.body.innerText.includes('formation: {shape}')", timeout=10000)
             for _ in range(60):  # 30 s to reconfigure
-                loop.call(loop.step_once)
+                step(loop)
         time.sleep(1.0)
         page.screenshot(path=str(ARTIFACTS / "browser-formation.png"))
         with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/api/log.npz", timeout=60) as response:
