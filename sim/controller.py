@@ -44,8 +44,8 @@ class ControllerSettings:
     proof of Theorem 1 uses: the candidate at k + 1 (the gain found at k) needs A(k + 1)
     in Omega_i(k). More samples enclose more of the future, at more vertices."""
     e3_margin: float = 0.1
-    """rad: Omega_i(k) covers e3 now, every e3 the plant can reach at k + 1, and 0, widened
-    by this on each side (`heading_error_range`)."""
+    """rad: Omega_i(k) covers e3 from min(e3, e3 + T e5, 0) - margin to max(...) + margin
+    (`heading_error_range`)."""
     workers: int = 2
     """Cores solving the robots' SDPs concurrently (1: one after another; up to twice as
     many robots get a thread each, see TeamController); with an
@@ -58,7 +58,7 @@ class ControllerSettings:
     its right (`sim.separation`)."""
     input_bound: bool = True
     """(27e) in the SDP. Only `sim.theorem` lifts it, to test Remark 5's explanation of a
-    per-step failure; the torque limit itself (and Omega's turn bound) stays."""
+    per-step failure."""
 
 
 @dataclass(frozen=True)
@@ -90,26 +90,22 @@ def solved(result: SdpResult) -> bool:
     return result.ok and bool(np.all(np.isfinite(result.u)))
 
 
-def heading_error_range(
-    e_tilde: np.ndarray, places_ahead: np.ndarray, period: float, params: RobotParams, margin: float
-) -> np.ndarray:
-    """Per robot, the heading errors Omega_i(k) covers, (Na, 2): e3 now, every e3 the plant
-    can reach at k + 1, the model's e3 + T e5, and 0, widened by `margin` on each side.
+def heading_error_range(e_tilde: np.ndarray, period: float, margin: float) -> np.ndarray:
+    """Per robot, the heading errors Omega_i(k) covers, (Na, 2): e3 now, the LPV model's
+    e3(k+1) = e3 + T e5, and 0, widened by `margin` on each side (the proof of Theorem 1
+    needs A(theta(k)) and A(theta(k + 1)) in Omega_i(k)).
 
-    Omega_i(k) must hold A(theta(k)) and A(theta(k + 1)) (the proof of Theorem 1 uses
-    both). With the torque held over the period (1), phi(k+1) = phi + T omega + (T^2/2)
-    beta2 u2 exactly, so e3(k+1) = e3 + T (e5 + omega_place) - (phi_place(k+1) - phi_place)
-    + (T^2/2) beta2 u2, and |beta2 u2| <= (beta2 + dbeta2_max) u2_max whatever the SDP
-    chooses. **[reading]** The paper's (4) is an Euler step (e3 + T e5): built from it
-    alone, Omega missed the plant's e3(k+1) (Example 1, k = 0, robot 3: 0.129 rad against
-    a range ending at 0.100)."""
+    **[reading]** The paper's (4) is an Euler step. The plant, with the torque held over
+    the period, also turns within it by (T^2/2) beta2 u2 (up to 0.29 rad at T = 0.5 s), and
+    that is not covered: Example 1 misses the plant's e3(k+1) once (k = 0, robot 3: 0.129
+    rad against a range ending at 0.100; tests/test_sdp.py, expected to fail). Covering it
+    from the torque limit and the parameter box widened Omega enough to change the closed
+    loop (the team layer then acts in Example 1, a turned-round robot converges slower),
+    so it waits for a measured choice (issue 25)."""
     e3, e5 = e_tilde[:, 2], e_tilde[:, 4]
-    place_turn = np.unwrap(places_ahead[:2, :, 2], axis=0)
-    drift = period * (e5 + places_ahead[0, :, 4]) - (place_turn[1] - place_turn[0])
-    turn = 0.5 * period**2 * float((params.beta_nominal[1] + params.dbeta_max[1]) * params.u_max_array[1])
-    euler = e3 + period * e5  # the model's own e3(k+1), which the LPV check of Theorem 1 steps
-    lo = np.minimum.reduce([e3, euler, e3 + drift - turn, np.zeros_like(e3)]) - margin
-    hi = np.maximum.reduce([e3, euler, e3 + drift + turn, np.zeros_like(e3)]) + margin
+    e3_next = e3 + period * e5
+    lo = np.minimum.reduce([e3, e3_next, np.zeros_like(e3)]) - margin
+    hi = np.maximum.reduce([e3, e3_next, np.zeros_like(e3)]) + margin
     return np.stack([lo, hi], axis=1)
 
 
@@ -161,7 +157,7 @@ class TeamController:
         """
         hb = hbar(self.formation, e_tilde, weights.q1, weights.q2)
         u_max = self.params.u_max_array
-        ranges = heading_error_range(e_tilde, places_ahead, self.period, self.params, self.settings.e3_margin)
+        ranges = heading_error_range(e_tilde, self.period, self.settings.e3_margin)
         out = []
         for i, e in enumerate(e_tilde):
             now = places_ahead[0, i]

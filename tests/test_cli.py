@@ -233,7 +233,7 @@ def test_theorem_lists_its_explained_steps_and_fails_on_a_shrunk_certificate(cap
 
     assert main(["theorem", "example1", "--steps", "40"]) == 0
     out = capsys.readouterr().out
-    assert "fails at 4 of 39 samples: 4 explained by the input bound (Remark 5), 0 unexplained" in out
+    assert "fails at 3 of 39 samples: 3 explained by the input bound (Remark 5), 0 unexplained" in out
     assert "Theorem 1 holds" in out and "UNEXPLAINED" not in out
     assert main(["theorem", "example1", "--steps", "40", "--shrink-certificate", "0.6"]) == 1
     out = capsys.readouterr().out

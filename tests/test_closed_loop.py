@@ -109,15 +109,13 @@ def test_theorem_1_holds_on_the_lpv_model(example1):
         ("no feedback", altered(input_gain=0.0)),
         ("inputs x0.5", altered(input_gain=0.5)),
         ("inputs x1.5", altered(input_gain=1.5)),
-        ("a certificate shrunk x0.6", altered(shrink=0.6)),
+        ("a certificate shrunk x0.8", altered(shrink=0.8)),
     ],
 )
 def test_the_theorem_check_fails_for_a_controller_it_does_not_cover(example1, what, alter):
     """Issue 25: the verdict read only the summed inequality, which all but the first meet;
     a shrunk certificate (alpha2 and Z x0.8) or inputs x0.7 / x2.5 were said to satisfy
-    Theorem 1. Now each fails it by per-step failures that the input bound does not explain.
-    (Since Omega(k) covers the plant's within-step turn the certificates have more slack:
-    x0.8 and x0.7 no longer break a step, x0.6 and x0.5 do.)"""
+    Theorem 1. Now each fails it by per-step failures that the input bound does not explain."""
     res = check_theorem(example1, 40, 1.0, alter=alter)
     assert res.fallbacks == 0 or what == "no feedback"
     assert not res.holds and res.unexplained, res.failures
