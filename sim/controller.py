@@ -248,9 +248,13 @@ class TeamController:
             )
             for i, reason in zip(failed, diagnoses, strict=True):
                 reasons[i] = reason
+        # Each certificate checked as it is used (4% of a 50-robot step done serially): on
+        # the robots' pool, beside one another.
         margins = np.full(n, np.nan)
-        for i in np.flatnonzero(ok):
-            margins[i] = min(lmi_margins(results[i], inputs[i], self.b1, self.b2, weights, q_i).values())
+        margins[ok] = self._map(
+            lambda i: min(lmi_margins(results[i], inputs[i], self.b1, self.b2, weights, q_i).values()),
+            np.flatnonzero(ok),
+        )
         return ControlDecision(
             u=u,
             u_tilde=u_tilde,
