@@ -69,8 +69,11 @@ class SweepSpec:
                 raise ScenarioError(
                     f"sweep.weights: unknown weight {name!r}; expected some of {', '.join(WEIGHT_NAMES)}"
                 )
-            if not grid or not all(isinstance(v, float) and math.isfinite(v) and v > 0 for v in grid):
-                raise ScenarioError(f"sweep.weights.{name}: expected a list of numbers > 0, got {list(grid)!r}")
+            lo, hi = WEIGHT_RANGES[name]  # the weights' one range rule, checked before any run starts
+            if not grid or not all(isinstance(v, float) and lo <= v <= hi for v in grid):
+                raise ScenarioError(
+                    f"sweep.weights.{name}: expected a list of numbers from {lo:g} to {hi:g}, got {list(grid)!r}"
+                )
 
     @property
     def grid(self) -> list[dict[str, float]]:
@@ -129,6 +132,8 @@ def parse_spec(table: dict[str, Any], overrides: dict[str, Any] | None = None) -
             obstacle_speed=number("obstacle_speed", data.get("obstacle_speed", 0.0)),
             weights=grids,
         )
+    except ScenarioError:
+        raise
     except (TypeError, ValueError) as exc:
         raise ScenarioError(f"sweep: {exc}") from None
 

@@ -65,9 +65,23 @@ def test_spec_from_table_and_errors():
         ({"gamma": [-1]}, r"sweep.weights.gamma"),
         ({"speed": 1}, "unknown key"),
         ({"initial_position": -1}, "sweep.initial_position"),
+        ({"gamma": [1.2, 5000]}, r"sweep.weights.gamma: .*from 0.001 to 1000.*5000"),
+        ({"weights": {"r": 0.0001}}, r"sweep.weights.r: .*from 0.001 to 1000"),
     ]:
         with pytest.raises(ScenarioError, match=match):
             parse_spec(table)
+
+
+def test_a_weight_out_of_range_is_refused_by_the_command_naming_it(tmp_path):
+    # Was a traceback from sim/sdp.py (Weights) and exit 1, after the sweep had started.
+    proc = subprocess.run(
+        [sys.executable, "-m", "formation_sim", "sweep", "example1", "--vary", "gamma=5000", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "sweep.weights.gamma" in proc.stderr and "5000" in proc.stderr and "Traceback" not in proc.stderr
+    assert not any(tmp_path.iterdir())
 
 
 @pytest.mark.slow
