@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, create_model,
 from server.rules import check_speed
 from sim.formation import SHAPES, FormationChange
 from sim.obstacles import Obstacle
-from sim.scenario import COORDINATE_LIMIT
+from sim.scenario import COORDINATE_LIMIT, MAX_CORNERS
 from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES, Weights
 
 Number = Annotated[float, Field(strict=True)]
@@ -79,9 +79,9 @@ class ObstacleCreate(BaseModel):
     optionally moving at `velocity`, as written at time `at_time` (default: now)."""
 
     model_config = ConfigDict(extra="forbid")
-    vertices: list[Point] | None = Field(None, max_length=64)
-    normals: list[Point] | None = Field(None, max_length=64)
-    offsets: list[Number] | None = Field(None, max_length=64)
+    vertices: list[Point] | None = Field(None, max_length=MAX_CORNERS)
+    normals: list[Point] | None = Field(None, max_length=MAX_CORNERS)
+    offsets: list[Number] | None = Field(None, max_length=MAX_CORNERS)
     velocity: Point = (0.0, 0.0)
     at_time: Number | None = None
 

@@ -12,6 +12,7 @@ import pytest
 from server.app import create_app
 from server.local import free_port
 from server.settings import Settings
+from sim.scenario import MAX_CORNERS
 from tests.client import local_client
 
 
@@ -138,6 +139,14 @@ def test_non_finite_obstacle_velocity_is_422(client):
     body = '{"vertices": [[0, 0], [1, 0], [0, 1]], "velocity": [NaN, 0]}'
     r = client.post("/api/obstacles", content=body, headers={"content-type": "application/json"})
     assert r.status_code == 422, r.text
+
+
+def test_the_api_and_the_scenario_file_share_the_corner_limit(client):
+    ring = [[float(np.cos(a)), float(np.sin(a))] for a in np.linspace(0, 2 * np.pi, MAX_CORNERS + 1)[:-1]]
+    assert client.post("/api/obstacles", json={"vertices": ring}).status_code == 201
+    more = [[float(np.cos(a)), float(np.sin(a))] for a in np.linspace(0, 2 * np.pi, MAX_CORNERS + 2)[:-1]]
+    r = client.post("/api/obstacles", json={"vertices": more})
+    assert r.status_code == 422 and str(MAX_CORNERS) in r.text, r.text
 
 
 def test_a_chunked_body_is_bounded_as_it_streams(client):
