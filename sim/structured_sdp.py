@@ -1,0 +1,336 @@
+"""A primal-dual interior-point solver for the robot SDP's one cone program (issue 26).
+
+The SDP (27) of `sim.sdp` is, in Clarabel's form, min q^T x subject to A x + s = b with s in
+a product of a nonnegative orthant (5 rows) and a few small PSD cones (3, 6, 7, 12 and one
+10 per vertex of Omega). Clarabel solves it as a general sparse problem: it factors a
+347-row KKT system holding a dense block per cone at every iteration, about 0.7 ms each.
+Here the structure is used instead: every PSD block is padded to the largest size (the pad
+is held at the identity in s, so the padded block is PSD iff the original one is), all
+blocks then go through one batched numpy call per operation, and the Newton system is
+reduced to its 44x44 Schur complement, formed directly (Nesterov-Todd scaling,
+Mehrotra's predictor-corrector; Vandenberghe's CVXOPT notes, "The CVXOPT linear and
+quadratic cone program solvers", 2010, sections 3-5, without the homogeneous embedding).
+
+It cannot tell infeasibility from slow progress: it gives up at an iteration cap or on a
+lost Cholesky factor, and the caller hands that instance to Clarabel, which also stands
+behind every solution this solver returns that fails the eigenvalue check.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+MAX_ITERATIONS = 40
+"""Seen: 11-20 iterations on the shipped scenarios; past this, Clarabel solves the instance."""
+TOL_FEAS = 1e-8
+"""Primal and dual residuals, relative to the data's size."""
+TOL_GAP = 1e-7
+"""Duality gap s^T z, absolute or relative to the objective (the problem is solved at unit
+error scale, so the objective is of order 1)."""
+STEP_FRACTION = 0.99
+
+
+@dataclass(frozen=True)
+class ConeLayout:
+    """Where each row of the cone program lies: the first `n_nonneg` rows are the orthant;
+    then each PSD block's svec (Clarabel's: upper triangle by columns, off-diagonal entries
+    times sqrt 2). `rows`, `blocks`, `i`, `j`, `weight` map every svec row to its entry
+    (blocks, i, j) of the padded (n_blocks, size, size) stack."""
+
+    n_nonneg: int
+    n_blocks: int
+    size: int
+    block_sizes: tuple[int, ...]
+    rows: np.ndarray
+    blocks: np.ndarray
+    i: np.ndarray
+    j: np.ndarray
+    weight: np.ndarray
+
+    @property
+    def degree(self) -> int:
+        return self.n_nonneg + self.n_blocks * self.size
+
+
+def cone_layout(n_nonneg: int, block_sizes: tuple[int, ...]) -> ConeLayout:
+    size = max(block_sizes)
+    rows, blocks, ii, jj, weight = [], [], [], [], []
+    row = n_nonneg
+    for b, d in enumerate(block_sizes):
+        for col in range(d):
+            for r in range(col + 1):
+                rows.append(row)
+                blocks.append(b)
+                ii.append(r)
+                jj.append(col)
+                weight.append(1.0 if r == col else 1.0 / np.sqrt(2.0))
+                row += 1
+    return ConeLayout(
+        n_nonneg,
+        len(block_sizes),
+        size,
+        tuple(block_sizes),
+        *(np.array(a, dtype=np.int64) for a in (rows, blocks, ii, jj)),
+        np.array(weight),
+    )
+
+
+@dataclass(frozen=True)
+class StructuredSolution:
+    """x, s (Clarabel's row order) and the iterations; converged False means the caller
+    must not use x."""
+
+    converged: bool
+    x: np.ndarray
+    iterations: int
+    reason: str
+
+
+
+REASONS = ("solved", "iteration cap", "lost positive definiteness", "singular Newton system", "data not finite")
+
+
+def solve_cone_program(
+    layout: ConeLayout, q: np.ndarray, a_values: np.ndarray, a_rows: np.ndarray, a_ptr: np.ndarray, b: np.ndarray
+) -> StructuredSolution:
+    """min q^T x s.t. A x + s = b, s in the layout's cone; A in compressed columns."""
+    x = np.zeros(q.shape[0])
+    if not (np.all(np.isfinite(a_values)) and np.all(np.isfinite(b))):
+        return StructuredSolution(False, x, 0, REASONS[4])
+    code, iterations = _ipm(
+        q, a_values, a_rows, a_ptr, b, layout.n_nonneg, layout.blocks, layout.i, layout.j, layout.weight,
+        np.array(layout.block_sizes, dtype=np.int64), layout.size, x,
+    )  # fmt: skip
+    return StructuredSolution(code == 0, x, int(iterations), REASONS[code])
+
+
+@njit(cache=True, nogil=True)
+def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d, x):  # noqa: ANN001, ANN202
+    """The iteration, in place on x; returns (reason code, iterations). Rows >= p of A and b
+    are svec entries; row r's (row_block, row_i, row_j, row_w) place it in a stack of
+    d x d matrices, block k in its top-left sizes[k] x sizes[k] corner (the rest unused)."""
+    n, rows, nb = q.shape[0], b.shape[0], sizes.shape[0]
+    a = np.zeros((rows, n))
+    for j in range(n):
+        for e in range(a_ptr[j], a_ptr[j + 1]):
+            a[a_row[e], j] = a_val[e]
+    h_m = _mat(b, p, row_block, row_i, row_j, row_w, nb, d)
+    h_nn = b[:p].copy()
+    m_deg = p + np.sum(sizes)
+
+    # Start (CVXOPT's): x least squares in A x ~ b, s = b - A x; z least norm with A^T z = -q;
+    # each moved into the cone's interior by a multiple of the identity.
+    ok, chol = _cholesky(a.T @ a)
+    if not ok:
+        return 3, 0
+    x[:] = _cho_solve(chol, a.T @ b)
+    ax = a @ x
+    s_nn, s_m = h_nn - ax[:p], h_m - _mat(ax, p, row_block, row_i, row_j, row_w, nb, d)
+    ay = a @ _cho_solve(chol, -q)
+    z_nn, z_m = ay[:p].copy(), _mat(ay, p, row_block, row_i, row_j, row_w, nb, d)
+    _into_interior(s_nn, s_m, sizes)
+    _into_interior(z_nn, z_m, sizes)
+
+    h_norm = max(1.0, np.sqrt(np.sum(b * b)))
+    q_norm = max(1.0, np.sqrt(np.sum(q * q)))
+    r_inv = np.zeros((nb, d, d))
+    r_mat = np.zeros((nb, d, d))
+    lam = np.ones((nb, d))
+    t = np.zeros((nb, n, d * d))
+    for it in range(MAX_ITERATIONS):
+        r_x = q + a.T @ _vec(z_nn, z_m, p, row_block, row_i, row_j, rows)
+        ax = a @ x
+        r_nn = ax[:p] + s_nn - h_nn
+        r_m = _mat(ax, p, row_block, row_i, row_j, row_w, nb, d) + s_m - h_m
+        gap = np.sum(s_nn * z_nn) + np.sum(s_m * z_m)
+        p_res = np.sqrt(np.sum(r_nn * r_nn) + np.sum(r_m * r_m)) / h_norm
+        d_res = np.sqrt(np.sum(r_x * r_x)) / q_norm
+        pcost = np.sum(q * x)
+        if p_res < TOL_FEAS and d_res < TOL_FEAS and (gap < TOL_GAP or gap < TOL_GAP * abs(pcost)):
+            return 0, it
+        mu = gap / m_deg
+        # Nesterov-Todd scaling: W z = W^-T s = lambda, R^T Z R = R^-1 S R^-T = Lambda.
+        for blk in range(nb):
+            db = sizes[blk]
+            ok_s, ls = _cholesky(s_m[blk, :db, :db])
+            ok_z, lz = _cholesky(z_m[blk, :db, :db])
+            if not (ok_s and ok_z):
+                return 2, it
+            u, sv, vt = np.linalg.svd(lz.T @ ls)
+            isq = 1.0 / np.sqrt(sv)
+            lam[blk, :db] = sv
+            r_mat[blk, :db, :db] = ls @ np.ascontiguousarray(vt.T) * isq[None, :]
+            r_inv[blk, :db, :db] = isq[:, None] * (np.ascontiguousarray(u.T) @ lz.T)
+        w_nn = np.sqrt(s_nn / z_nn)
+        lam_nn = np.sqrt(s_nn * z_nn)
+        # Schur complement H = G^T (W^T W)^-1 G: column j of block b scaled is
+        # T = R^-1 mat(A_j) R^-T, a sum of outer products over A_j's few nonzero entries.
+        t[:] = 0.0
+        for j in range(n):
+            for e in range(a_ptr[j], a_ptr[j + 1]):
+                r = a_row[e]
+                if r < p or a_val[e] == 0.0:
+                    continue
+                blk, k, l = row_block[r - p], row_i[r - p], row_j[r - p]
+                db = sizes[blk]
+                v = a_val[e] * row_w[r - p]
+                for i1 in range(db):
+                    vk, vl = v * r_inv[blk, i1, k], v * r_inv[blk, i1, l]
+                    for i2 in range(db):
+                        val = vk * r_inv[blk, i2, l]
+                        if k != l:
+                            val += vl * r_inv[blk, i2, k]
+                        t[blk, j, i1 * db + i2] += val
+        a_nn = a[:p]
+        h_mat = (a_nn.T / (w_nn * w_nn)) @ a_nn
+        for blk in range(nb):
+            tb = np.ascontiguousarray(t[blk, :, : sizes[blk] ** 2])
+            h_mat += tb @ tb.T
+        ok, h_chol = _cholesky(h_mat)
+        if not ok:
+            return 3, it
+        args = (a, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_inv, p, row_block, row_i, row_j, row_w, sizes, d)
+        rc_nn = -lam_nn * lam_nn
+        rc_m = np.zeros((nb, d, d))
+        for blk in range(nb):
+            for k in range(sizes[blk]):
+                rc_m[blk, k, k] = -lam[blk, k] ** 2
+        dx, ds_nn, ds_m, dz_nn, dz_m, dst_nn, dst_m, dzt_nn, dzt_m = _newton(rc_nn, rc_m, *args)
+        alpha = _max_step(lam_nn, lam, dst_nn, dst_m, dzt_nn, dzt_m, sizes, 1.0)
+        sigma = (1.0 - alpha) ** 3
+        # Mehrotra's corrector: the affine step's second-order term, and sigma mu e.
+        for blk in range(nb):
+            cross = dst_m[blk] @ dzt_m[blk]
+            rc_m[blk] -= 0.5 * (cross + cross.T)
+            for k in range(sizes[blk]):
+                rc_m[blk, k, k] += sigma * mu
+        rc_nn = rc_nn - dst_nn * dzt_nn + sigma * mu
+        dx, ds_nn, ds_m, dz_nn, dz_m, dst_nn, dst_m, dzt_nn, dzt_m = _newton(rc_nn, rc_m, *args)
+        alpha = min(1.0, STEP_FRACTION * _max_step(lam_nn, lam, dst_nn, dst_m, dzt_nn, dzt_m, sizes, np.inf))
+        x += alpha * dx
+        s_nn, z_nn = s_nn + alpha * ds_nn, z_nn + alpha * dz_nn
+        s_m, z_m = s_m + alpha * ds_m, z_m + alpha * dz_m
+        for blk in range(nb):
+            s_m[blk] = 0.5 * (s_m[blk] + s_m[blk].T)
+            z_m[blk] = 0.5 * (z_m[blk] + z_m[blk].T)
+    return 1, MAX_ITERATIONS
+
+
+@njit(cache=True, nogil=True)
+def _newton(rc_nn, rc_m, a, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_inv, p, row_block, row_i, row_j, row_w, sizes, d):  # noqa: ANN001, ANN202, E501
+    """The direction of lambda o (W dz + W^-T ds) = rc, G dx + ds = -r_z, G^T dz = -r_x,
+    through the Schur complement; with W dz and W^-T ds, which the step length needs."""
+    rows, nb = a.shape[0], sizes.shape[0]
+    t_nn = rc_nn / lam_nn  # lambda \ rc
+    t_m = np.zeros((nb, d, d))
+    winv = np.zeros((nb, d, d))  # (W^T W)^-1 r_z + W^-1 t
+    for blk in range(nb):
+        db = sizes[blk]
+        for k in range(db):
+            for l in range(db):
+                t_m[blk, k, l] = 2.0 * rc_m[blk, k, l] / (lam[blk, k] + lam[blk, l])
+        ri = r_inv[blk]
+        winv[blk] = ri.T @ (ri @ r_m[blk] @ ri.T + t_m[blk]) @ ri
+    rhs = -r_x - a[:p].T @ (r_nn / (w_nn * w_nn) + t_nn / w_nn)
+    rhs -= a.T @ _vec(np.zeros(p), winv, p, row_block, row_i, row_j, rows)
+    dx = _cho_solve(h_chol, rhs)
+    adx = a @ dx
+    gdx_m = _mat(adx, p, row_block, row_i, row_j, row_w, nb, d)
+    dz_nn = (adx[:p] + r_nn) / (w_nn * w_nn) + t_nn / w_nn
+    # ds from the primal equation itself, not as W^T (t - W dz): the primal residual then
+    # falls exactly as (1 - alpha) however ill-conditioned W has become.
+    ds_nn = -r_nn - adx[:p]
+    ds_m = -r_m - gdx_m
+    dz_m = np.empty((nb, d, d))
+    dzt_m = np.empty((nb, d, d))
+    dst_m = np.empty((nb, d, d))
+    for blk in range(nb):
+        ri = r_inv[blk]
+        dz_m[blk] = ri.T @ (ri @ gdx_m[blk] @ ri.T) @ ri + winv[blk]
+        dzt_m[blk] = r_mat[blk].T @ dz_m[blk] @ r_mat[blk]
+        dst_m[blk] = ri @ ds_m[blk] @ ri.T
+    return dx, ds_nn, ds_m, dz_nn, dz_m, ds_nn / w_nn, dst_m, w_nn * dz_nn, dzt_m
+
+
+@njit(cache=True, nogil=True)
+def _max_step(lam_nn, lam, ds_nn, ds_m, dz_nn, dz_m, sizes, cap):  # noqa: ANN001, ANN202
+    """The largest alpha <= cap with lambda + alpha ds~ and lambda + alpha dz~ in the cone
+    (scaled space, Lambda diagonal): by the least eigenvalue of Lambda^-1/2 X Lambda^-1/2."""
+    least = 0.0
+    for k in range(lam_nn.shape[0]):
+        least = min(least, ds_nn[k] / lam_nn[k], dz_nn[k] / lam_nn[k])
+    for blk in range(sizes.shape[0]):
+        db = sizes[blk]
+        isq = 1.0 / np.sqrt(lam[blk, :db])
+        for x in (ds_m[blk, :db, :db], dz_m[blk, :db, :db]):
+            scaled = isq[:, None] * x * isq[None, :]
+            least = min(least, np.linalg.eigvalsh(0.5 * (scaled + scaled.T))[0])
+    return cap if least >= -1.0 / cap else -1.0 / least
+
+
+@njit(cache=True, nogil=True)
+def _mat(v, p, row_block, row_i, row_j, row_w, nb, d):  # noqa: ANN001, ANN202
+    """The padded symmetric matrices of an svec vector's rows >= p (pad zero)."""
+    out = np.zeros((nb, d, d))
+    for r in range(p, v.shape[0]):
+        blk, i, j = row_block[r - p], row_i[r - p], row_j[r - p]
+        val = v[r] * row_w[r - p]
+        out[blk, i, j] = val
+        out[blk, j, i] = val
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _vec(v_nn, v_m, p, row_block, row_i, row_j, rows):  # noqa: ANN001, ANN202
+    """The svec vector of (orthant part, padded matrices): off-diagonal entries times sqrt 2."""
+    out = np.empty(rows)
+    out[:p] = v_nn
+    for r in range(p, rows):
+        blk, i, j = row_block[r - p], row_i[r - p], row_j[r - p]
+        out[r] = v_m[blk, i, j] * (1.0 if i == j else np.sqrt(2.0))
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _into_interior(v_nn, v_m, sizes):  # noqa: ANN001, ANN202
+    least = np.inf
+    for k in range(v_nn.shape[0]):
+        least = min(least, v_nn[k])
+    for blk in range(sizes.shape[0]):
+        least = min(least, np.linalg.eigvalsh(np.ascontiguousarray(v_m[blk, : sizes[blk], : sizes[blk]]))[0])
+    shift = 0.0 if least > 0.0 else 1.0 - least
+    v_nn += shift
+    for blk in range(sizes.shape[0]):
+        for k in range(sizes[blk]):
+            v_m[blk, k, k] += shift
+
+
+@njit(cache=True, nogil=True)
+def _cholesky(m):  # noqa: ANN001, ANN202
+    """Lower Cholesky factor of m, and False instead of an exception when m is not
+    positive definite (numba cannot catch LAPACK's)."""
+    n = m.shape[0]
+    chol = np.zeros((n, n))
+    for j in range(n):
+        acc = m[j, j] - np.sum(chol[j, :j] ** 2)
+        if not acc > 0.0:
+            return False, chol
+        chol[j, j] = np.sqrt(acc)
+        for i in range(j + 1, n):
+            chol[i, j] = (m[i, j] - np.sum(chol[i, :j] * chol[j, :j])) / chol[j, j]
+    return True, chol
+
+
+@njit(cache=True, nogil=True)
+def _cho_solve(chol, rhs):  # noqa: ANN001, ANN202
+    n = rhs.shape[0]
+    y = np.empty(n)
+    for i in range(n):
+        y[i] = (rhs[i] - np.sum(chol[i, :i] * y[:i])) / chol[i, i]
+    x = np.empty(n)
+    for i in range(n - 1, -1, -1):
+        x[i] = (y[i] - np.sum(chol[i + 1 :, i] * x[i + 1 :])) / chol[i, i]
+    return x
