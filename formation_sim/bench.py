@@ -35,7 +35,7 @@ from sim.obstacles import Obstacle
 from sim.planner import replan
 from sim.reference import StraightLine
 from sim.scenario import BUNDLED_SCENARIOS, Scenario, load_scenario, request_for
-from sim.sdp import LMI_TOLERANCE, compiled_sdp, lmi_margins
+from sim.sdp import LMI_TOLERANCE, SOLVERS, compiled_sdp, lmi_margins
 from sim.simulation import Simulation
 
 SCENARIOS = BUNDLED_SCENARIOS
@@ -101,20 +101,31 @@ def run_sdp_bench(quick: bool = False) -> Iterator[str]:
         f"Per-robot SDP (27), Example 1's {len(inputs)} of {duration:.0f} s, one at a time "
         "(targets: median <= 5 ms, p95 <= 10 ms, every certificate valid)"
     )
-    results = [compiled_sdp(b1, b2, d.vertices.shape[0]).solve(d, ex1.weights, q_i) for d in inputs]
-    whole = np.array([r.solve_time for r in results]) * 1e3
-    own = np.array([r.solver_time for r in results]) * 1e3
-    margins = [lmi_margins(r, d, b1, b2, ex1.weights, q_i) for r, d in zip(results, inputs, strict=True) if r.ok]
-    valid = sum(min(m.values()) >= -LMI_TOLERANCE and m["27c"] > 0 for m in margins)
-    yield f"  {_percentiles(whole)}; Clarabel's own {np.median(own):.1f} ms"
-    for n_vertices in sorted({d.vertices.shape[0] for d in inputs}):
-        ms = np.array([w for w, d in zip(whole, inputs, strict=True) if d.vertices.shape[0] == n_vertices])
-        yield f"  {n_vertices} vertices: {len(ms)} solves, {_percentiles(ms)}"
-    worst = min(min(m.values()) for m in margins)
-    yield (
-        f"  certificates valid by eigenvalues of (27a)-(27e), (27d) in its 17x17 form: {valid}/{len(results)} "
-        f"(least eigenvalue {worst:.1e}, tolerance {LMI_TOLERANCE:g})"
-    )
+    # Each instance solved by both, one after the other, so that the machine's drift moves
+    # both alike: the speed-up is the median of the pairs' ratios.
+    pairs = [
+        tuple(compiled_sdp(b1, b2, d.vertices.shape[0]).solve(d, ex1.weights, q_i, solver) for solver in SOLVERS)
+        for d in inputs
+    ]
+    for k, name in enumerate(SOLVERS):
+        results = [pair[k] for pair in pairs]
+        whole = np.array([r.solve_time for r in results]) * 1e3
+        own = np.array([r.solver_time for r in results]) * 1e3
+        margins = [lmi_margins(r, d, b1, b2, ex1.weights, q_i) for r, d in zip(results, inputs, strict=True) if r.ok]
+        valid = sum(min(m.values()) >= -LMI_TOLERANCE and m["27c"] > 0 for m in margins)
+        worst = min(min(m.values()) for m in margins)
+        by = sum(r.solver == name for r in results)
+        yield (
+            f"  {name}: {_percentiles(whole)}; the solver's own {np.median(own):.1f} ms; answered by it "
+            f"{by}/{len(results)}; certificates valid by eigenvalues of (27a)-(27e), (27d) in its 17x17 form: "
+            f"{valid}/{len(results)} (least eigenvalue {worst:.1e}, tolerance {LMI_TOLERANCE:g})"
+        )
+        for n_vertices in sorted({d.vertices.shape[0] for d in inputs}):
+            ms = np.array([w for w, d in zip(whole, inputs, strict=True) if d.vertices.shape[0] == n_vertices])
+            yield f"    {n_vertices} vertices: {len(ms)} solves, {_percentiles(ms)}"
+    ratio = np.median([a.solve_time / b.solve_time for a, b in pairs])
+    du = max(float(np.max(np.abs(a.u - b.u))) for a, b in pairs if a.ok and b.ok)
+    yield f"  structured / clarabel, median of the paired times: {ratio:.2f}; inputs differ by at most {du:.1e} N m"
 
 
 def run_team_bench(quick: bool = False) -> Iterator[str]:

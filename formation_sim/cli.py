@@ -14,6 +14,7 @@ import contextlib
 import signal
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import Executor
 from dataclasses import replace
@@ -475,13 +476,49 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--soak-records", type=lambda s: max(10, _natural(s)), default=14400, help="its record cap")
     bench.set_defaults(fn=cmd_bench)
+    warm = sub.add_parser("warm", help="compile the structured SDP solver now (the Dockerfile and CI do)")
+    warm.set_defaults(fn=cmd_warm)
     return p
+
+
+SOLVING = {"run", "theorem", "sweep", "serve", "bench", "warm"}
+"""The commands that solve SDPs: the structured solver is made ready before they start."""
+
+
+def warm_solver(announce_after: float = 2.0) -> float:
+    """Load the structured SDP solver from numba's cache, or compile it once (about a
+    minute, said on stderr when it takes longer than `announce_after` s); seconds taken."""
+    from sim import structured_sdp
+
+    note = threading.Timer(
+        announce_after,
+        lambda: print(
+            "formation-sim: compiling the structured SDP solver, once per install (about a minute; "
+            "numba caches it in sim/__pycache__, or NUMBA_CACHE_DIR when set)",
+            file=sys.stderr,
+            flush=True,
+        ),
+    )
+    start = time.perf_counter()
+    note.start()
+    try:
+        structured_sdp.warm()
+    finally:
+        note.cancel()
+    return time.perf_counter() - start
+
+
+def cmd_warm(args: argparse.Namespace) -> int:
+    print(f"structured SDP solver ready ({warm_solver():.1f} s)")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     quiet_solvers()
     try:
+        if args.command in SOLVING and args.command != "warm":
+            warm_solver()
         return args.fn(args)
     except (ScenarioError, UsageError) as exc:
         print(f"formation-sim: error: {exc}", file=sys.stderr)

@@ -29,7 +29,7 @@ import numpy as np
 from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation, hbar
 from sim.robot import RobotParams, saturate
-from sim.sdp import WEIGHT_RANGES, SdpInput, SdpResult, Weights, compiled_sdp, lmi_margins, solve_sdps
+from sim.sdp import WEIGHT_RANGES, SdpInput, SdpResult, Weights, compiled_sdp, solve_sdps
 from sim.tracking import tracking_torques
 
 T = TypeVar("T")
@@ -56,6 +56,9 @@ class ControllerSettings:
     keep_apart: bool = True
     """Keep every pair of robots apart, and let a robot with another in its way pass it on
     its right (`sim.separation`)."""
+    solver: str = "structured"
+    """Who solves the SDPs: "structured" (`sim.structured_sdp`, Clarabel behind it) or
+    "clarabel" (`sim.sdp.SOLVERS`)."""
     input_bound: bool = True
     """(27e) in the SDP. Only `sim.theorem` lifts it, to test Remark 5's explanation of a
     per-step failure."""
@@ -175,19 +178,22 @@ class TeamController:
         return all(solved(res) for res in self._solve_all(inputs, weights, q_i))
 
     def _solve(self, data: SdpInput, weights: Weights, q_i: float) -> SdpResult:
-        return compiled_sdp(self.b1, self.b2, data.vertices.shape[0]).solve(data, weights, q_i)
+        return compiled_sdp(self.b1, self.b2, data.vertices.shape[0]).solve(data, weights, q_i, self.settings.solver)
 
     def _solve_all(self, inputs: list[SdpInput], weights: Weights, q_i: float) -> list[SdpResult]:
         if self._executor is None:
             # Built here, once, not by two threads at a time.
             sdps = {n: compiled_sdp(self.b1, self.b2, n) for n in {d.vertices.shape[0] for d in inputs}}
             return self._map(
-                lambda i: sdps[inputs[i].vertices.shape[0]].solve(inputs[i], weights, q_i), range(len(inputs))
+                lambda i: sdps[inputs[i].vertices.shape[0]].solve(inputs[i], weights, q_i, self.settings.solver),
+                range(len(inputs)),
             )
         batches = [list(b) for b in np.array_split(np.arange(len(inputs)), min(self.settings.workers, len(inputs)))]
         k = len(batches)
         work = [[inputs[i] for i in b] for b in batches]
-        tasks = self._executor.map(solve_sdps, [self.b1] * k, [self.b2] * k, work, [weights] * k, [q_i] * k)
+        tasks = self._executor.map(
+            solve_sdps, [self.b1] * k, [self.b2] * k, work, [weights] * k, [q_i] * k, [self.settings.solver] * k
+        )
         return [res for batch in tasks for res in batch]
 
     def diagnose(
@@ -248,13 +254,8 @@ class TeamController:
             )
             for i, reason in zip(failed, diagnoses, strict=True):
                 reasons[i] = reason
-        # Each certificate checked as it is used (4% of a 50-robot step done serially): on
-        # the robots' pool, beside one another.
-        margins = np.full(n, np.nan)
-        margins[ok] = self._map(
-            lambda i: min(lmi_margins(results[i], inputs[i], self.b1, self.b2, weights, q_i).values()),
-            np.flatnonzero(ok),
-        )
+        # Each certificate was checked as it was solved (`RobotSdp.solve`), on the robots' pool.
+        margins = np.array([res.certificate_margin if solved(res) else np.nan for res in results])
         return ControlDecision(
             u=u,
             u_tilde=u_tilde,

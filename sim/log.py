@@ -67,6 +67,7 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "sdp_reason": np.array([r.decision.reasons for r in recs], dtype=str),
         "sdp_time": np.array([[res.solve_time for res in r.decision.results] for r in recs]),
         "solver_time": np.array([[res.solver_time for res in r.decision.results] for r in recs]),
+        "sdp_solver": np.array([[res.solver for res in r.decision.results] for r in recs], dtype=str),
         "certificate_margin": np.stack([r.decision.certificate_margin for r in recs]),
         "clearance": np.stack([r.clearance for r in recs]),
         "separation": np.stack([r.separation for r in recs]),
@@ -247,6 +248,8 @@ class Metrics:
     sdp_time_median_ms: float
     sdp_time_p95_ms: float
     solver_time_median_ms: float | None
+    sdp_solvers: dict[str, int]
+    """Robot-steps by the solver that produced the SDP's answer ("structured", "clarabel")."""
     certificate_worst: float | None
     """The least LMI eigenvalue or (27e) slack of any solved certificate, at unit error scale."""
     certificate_misses: int
@@ -296,6 +299,7 @@ def metrics(sim: Simulation, wall_time: float) -> Metrics:
         sdp_time_median_ms=float(np.median(times)),
         sdp_time_p95_ms=float(np.percentile(times, 95)),
         solver_time_median_ms=float(np.nanmedian(solver)) if np.any(np.isfinite(solver)) else None,
+        sdp_solvers=dict(sorted(Counter(str(x) for x in log["sdp_solver"].ravel()).items())),
         certificate_worst=float(np.nanmin(margins)) if np.any(np.isfinite(margins)) else None,
         certificate_misses=int(np.sum(margins < -LMI_TOLERANCE)),
         wall_seconds=wall_time,

@@ -22,7 +22,7 @@ from sim.obstacles import Obstacle, ObstacleError
 from sim.planner import PlanRequest
 from sim.reference import Circle, Reference, StraightLine, WaypointPath
 from sim.robot import RobotParams
-from sim.sdp import WEIGHT_RANGES, Weights
+from sim.sdp import SOLVERS, WEIGHT_RANGES, Weights
 
 BUNDLED_SCENARIOS = Path(__file__).resolve().parent / "scenarios"
 """The scenarios shipped with the package: the paper's examples and a few more."""
@@ -505,12 +505,16 @@ class _Parser:
     def controller(self, tbl: dict[str, Any]) -> ControllerSettings:
         self.keys(tbl, "[controller]", settable(ControllerSettings))
         d = ControllerSettings()
+        solver = tbl.get("solver", d.solver)
+        if solver not in SOLVERS:
+            raise ScenarioError(f"controller.solver: expected {' or '.join(map(repr, SOLVERS))}, got {solver!r}")
         return ControllerSettings(
             lookahead=self.integer(tbl, "lookahead", "controller", d.lookahead, 0, 200),
             e3_margin=self.number(tbl, "e3_margin", "controller", d.e3_margin, lo=0.0, hi=1.0),
             workers=self.integer(tbl, "workers", "controller", d.workers, 1, 64),
             safety_filter=self.boolean(tbl, "safety_filter", "controller", d.safety_filter),
             keep_apart=self.boolean(tbl, "keep_apart", "controller", d.keep_apart),
+            solver=solver,
         )
 
     def planner(self, tbl: dict[str, Any]) -> AvoidanceSettings:
@@ -597,6 +601,7 @@ def scenario_toml(sc: Scenario) -> str:
             "workers": sc.controller.workers,
             "safety_filter": sc.controller.safety_filter,
             "keep_apart": sc.controller.keep_apart,
+            "solver": sc.controller.solver,
         },
         # Every planner setting a scenario file has (all but the internal min_steps).
         "planner": {f.name: getattr(sc.planner, f.name) for f in fields(sc.planner) if f.name != "min_steps"},

@@ -18,7 +18,10 @@ Each problem is modelled once per vertex count in cvxpy, with the data, the weig
 the vertices as one parameter vector (DPP), and its Clarabel data read once as an
 affine map of that vector (`_compile`); a solve is a matrix product, the data replaced in
 the thread's Clarabel solver, and one call of Clarabel, which releases the GIL.
-Retuning needs no rebuild.
+Retuning needs no rebuild. By default the same data go first to `structured_sdp`, an
+interior-point method for this one cone program (numba, also without the GIL); its answer
+is used only after the eigenvalue check of (27a)-(27e), and Clarabel solves whatever it
+does not finish or whose certificate fails (`RobotSdp.solve`, `SdpResult.solver`).
 
 Numerics (docs/method.md 2): as the error vanishes alpha2 and Z go to zero and the SDP degenerates.
 The SDP is homogeneous in the error: replacing e by e/s and the bounds by lo/s, hi/s
@@ -40,7 +43,7 @@ from __future__ import annotations
 import functools
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import clarabel
 import cvxpy as cp
@@ -49,6 +52,8 @@ from cvxpy.lin_ops.lin_op import CONSTANT_ID
 from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
 from cvxpy.reductions.solvers.conic_solvers.conic_solver import ConicSolver
 from scipy import sparse
+
+from sim import structured_sdp
 
 ALPHA2_MIN = 1e-2
 STRICT_EPS = 1e-7
@@ -80,6 +85,12 @@ LMI_TOLERANCE = 1e-5
 scale (tests/lmi.py) is at least -LMI_TOLERANCE. Measured: -5.1e-6 over Example 1,
 -4.4e-6 on team50, -2.4e-6 on the random curved cases of tests/test_sdp.py (Clarabel's
 1e-7 is relative to its own scaling of the problem, not to these eigenvalues)."""
+
+
+SOLVERS = ("structured", "clarabel")
+"""`[controller] solver`: "structured" (`sim.structured_sdp`, with Clarabel behind every
+solve it does not finish or whose certificate fails the eigenvalue check) or "clarabel"
+alone."""
 
 
 WEIGHT_RANGES: dict[str, tuple[float, float]] = {
@@ -148,7 +159,12 @@ class SdpResult:
     solve_time: float
     """Wall time of the whole solve call (s)."""
     solver_time: float
-    """Clarabel's own reported time (s)."""
+    """The solver's own time (s): Clarabel's report, or the structured solver's call."""
+    solver: str = "clarabel"
+    """Which solver produced it: "structured" or "clarabel" (see SOLVERS)."""
+    certificate_margin: float = np.nan
+    """The least of `lmi_margins` (NaN when the solve failed): at least -LMI_TOLERANCE, with
+    (27c) > 0, for every structured solution returned (it is checked before it is used)."""
 
     @property
     def p(self) -> np.ndarray:
@@ -178,7 +194,8 @@ def lmi_margins(
 ) -> dict[str, float]:
     """The least eigenvalue of each LMI (27a)-(27d), (27d) in the paper's 17x17 form at
     every vertex, and the least slack of (27e), at unit error scale (see Numerics): a
-    certificate holds when all are >= -LMI_TOLERANCE and (27c) > 0. For the benchmark;
+    certificate holds when all are >= -LMI_TOLERANCE and (27c) > 0. Every solve's own check
+    (`RobotSdp.solve`) and the benchmark's;
     tests/lmi.py is the tests' own, independent check."""
     s = error_scale(data)
     z, y, a1, a2 = res.z / s**2, res.y / s**2, res.alpha1 / s**2, res.alpha2 / s**2
@@ -242,6 +259,8 @@ class _ConeProgram:
     a_shape: tuple[int, int]
     b_values: np.ndarray
     cones: list
+    layout: structured_sdp.ConeLayout | None
+    """The cones' shape for `structured_sdp`; None if cvxpy ever made other cones."""
 
 
 def _compile(problem: cp.Problem, theta: cp.Parameter) -> _ConeProgram:
@@ -285,6 +304,7 @@ def _compile(problem: cp.Problem, theta: cp.Parameter) -> _ConeProgram:
         a_shape=(rows, n_var),
         b_values=b_values,
         cones=cones,
+        layout=None if dims.zero or dims.soc else structured_sdp.cone_layout(int(dims.nonneg), tuple(dims.psd)),
     )
 
 
@@ -381,41 +401,50 @@ class RobotSdp:
         )
         return theta, scale
 
-    def solve(self, data: SdpInput, weights: Weights, q_i: float) -> SdpResult:
-        """Solve (27) for one robot at one sample; q_i is the scalar of Q_i = q_i I."""
+    def solve(self, data: SdpInput, weights: Weights, q_i: float, solver: str = "structured") -> SdpResult:
+        """Solve (27) for one robot at one sample; q_i is the scalar of Q_i = q_i I.
+
+        solver "structured": `structured_sdp` first, its solution used only when its
+        certificate passes the eigenvalue check (`lmi_margins`: every LMI's least eigenvalue
+        >= -LMI_TOLERANCE, (27c) > 0); otherwise, or when it does not converge, Clarabel
+        solves the same instance. "clarabel": Clarabel alone."""
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
         theta, scale = self.parameters(data, weights, q_i)
         prog = self._program
         ones = np.append(theta, 1.0)
         start = time.perf_counter()
+        a_values, b = prog.a_values @ ones, prog.b_values @ ones
+        if solver == "structured" and prog.layout is not None:
+            found = structured_sdp.solve_cone_program(prog.layout, prog.q, a_values, prog.a_indices, prog.a_indptr, b)
+            if found.converged:
+                status = cp.OPTIMAL if found.reason == "solved" else cp.OPTIMAL_INACCURATE
+                res = self._result(status, found.x, scale, start, time.perf_counter() - start, "structured")
+                res, holds = self._checked(res, data, weights, q_i)
+                if holds:
+                    return res
         try:
-            a_values, b = prog.a_values @ ones, prog.b_values @ ones
-            solver = getattr(self._solvers, "solver", None)
-            if solver is None:
+            clarabel_solver = getattr(self._solvers, "solver", None)
+            if clarabel_solver is None:
                 a = sparse.csc_matrix((a_values, prog.a_indices, prog.a_indptr), shape=prog.a_shape)
-                solver = clarabel.DefaultSolver(self._no_quadratic, prog.q, a, b, prog.cones, self._settings)
-                self._solvers.solver = solver
+                clarabel_solver = clarabel.DefaultSolver(self._no_quadratic, prog.q, a, b, prog.cones, self._settings)
+                self._solvers.solver = clarabel_solver
             else:  # same pattern, new values: the same as a new solver (SOLVER_OPTS), without its set-up
-                solver.update(A=a_values, b=b)
-            solution = solver.solve()
+                clarabel_solver.update(A=a_values, b=b)
+            solution = clarabel_solver.solve()
             status = CLARABEL.STATUS_MAP.get(str(solution.status), cp.SOLVER_ERROR)
             solver_time = float(solution.solve_time)
         except (RuntimeError, ValueError) as exc:  # Clarabel's own errors
             self._solvers.solver = None  # the next solve starts from a new solver
             status, solver_time = f"solver_error: {exc}", np.nan
-        elapsed = time.perf_counter() - start
         if status not in OK_STATUSES:
-            return SdpResult(
-                status,
-                False,
-                np.full(2, np.nan),
-                np.nan,
-                np.nan,
-                np.full((5, 5), np.nan),
-                np.full((2, 5), np.nan),
-                elapsed,
-                solver_time,
-            )
-        x = np.asarray(solution.x)
+            nan = np.full(self._size, np.nan)
+            return replace(self._result(status, nan, scale, start, solver_time, "clarabel"), ok=False)
+        res = self._result(status, np.asarray(solution.x), scale, start, solver_time, "clarabel")
+        return self._checked(res, data, weights, q_i)[0]
+
+    def _result(self, status: str, x: np.ndarray, scale: float, start: float, own: float, solver: str) -> SdpResult:
+        """The SdpResult of a solution x of the normalised problem, scaled back."""
         n = self.b2.shape[0]
         u_part, z_part, y_part = (x[sl] for sl in self._slices)
         z = np.zeros((n, n))
@@ -430,9 +459,16 @@ class RobotSdp:
             alpha2=s2 * float(x[1]),
             z=s2 * z,
             y=s2 * y_part.reshape(self.b2.shape[1], n, order="F"),
-            solve_time=elapsed,
-            solver_time=solver_time,
+            solve_time=time.perf_counter() - start,
+            solver_time=own,
+            solver=solver,
         )
+
+    def _checked(self, res: SdpResult, data: SdpInput, weights: Weights, q_i: float) -> tuple[SdpResult, bool]:
+        """res with its certificate margin, and whether the certificate holds."""
+        margins = lmi_margins(res, data, self.b1, self.b2, weights, q_i)
+        least = min(margins.values())
+        return replace(res, certificate_margin=least), least >= -LMI_TOLERANCE and margins["27c"] > 0
 
 
 def compiled_sdp(b1: np.ndarray, b2: np.ndarray, n_vertices: int) -> RobotSdp:
@@ -447,6 +483,8 @@ def _compiled(b1: bytes, b1_shape: tuple, b2: bytes, b2_shape: tuple, n_vertices
     return RobotSdp(np.frombuffer(b1).reshape(b1_shape), np.frombuffer(b2).reshape(b2_shape), n_vertices)
 
 
-def solve_sdps(b1: np.ndarray, b2: np.ndarray, batch: list[SdpInput], weights: Weights, q_i: float) -> list[SdpResult]:
+def solve_sdps(
+    b1: np.ndarray, b2: np.ndarray, batch: list[SdpInput], weights: Weights, q_i: float, solver: str = "structured"
+) -> list[SdpResult]:
     """Several robots' SDPs, one after another: the task a process pool or a cluster runs."""
-    return [compiled_sdp(b1, b2, data.vertices.shape[0]).solve(data, weights, q_i) for data in batch]
+    return [compiled_sdp(b1, b2, data.vertices.shape[0]).solve(data, weights, q_i, solver) for data in batch]

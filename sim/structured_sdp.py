@@ -89,8 +89,19 @@ class StructuredSolution:
     reason: str
 
 
-
-REASONS = ("solved", "iteration cap", "lost positive definiteness", "singular Newton system", "data not finite")
+REASONS = (
+    "solved",
+    "iteration cap",
+    "lost positive definiteness",
+    "singular Newton system",
+    "data not finite",
+    "almost solved",
+)
+"""Why the iteration stopped, by the kernel's code. "almost solved": it stopped (any of codes
+1-3) after an iterate within ALMOST times every tolerance, which is returned: Clarabel's
+AlmostSolved, cvxpy's optimal_inaccurate. Near the optimum the scaling's conditioning is
+what ends the iteration, a few times in a hundred on the shipped scenarios."""
+ALMOST = 10.0
 
 
 def solve_cone_program(
@@ -104,11 +115,21 @@ def solve_cone_program(
         q, a_values, a_rows, a_ptr, b, layout.n_nonneg, layout.blocks, layout.i, layout.j, layout.weight,
         np.array(layout.block_sizes, dtype=np.int64), layout.size, x,
     )  # fmt: skip
-    return StructuredSolution(code == 0, x, int(iterations), REASONS[code])
+    return StructuredSolution(code in (0, 5), x, int(iterations), REASONS[code])
+
+
+def warm() -> StructuredSolution:
+    """Compile the kernel (numba's first compile takes about a minute) or load it from
+    numba's cache (`sim/__pycache__` beside this file, or NUMBA_CACHE_DIR when set), by
+    solving min x s.t. x >= 1 in both kinds of cone."""
+    layout = cone_layout(1, (1,))
+    return solve_cone_program(
+        layout, np.ones(1), np.array([-1.0, -1.0]), np.array([0, 1]), np.array([0, 2]), np.array([-1.0, -1.0])
+    )
 
 
 @njit(cache=True, nogil=True)
-def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d, x):  # noqa: ANN001, ANN202
+def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d, x):
     """The iteration, in place on x; returns (reason code, iterations). Rows >= p of A and b
     are svec entries; row r's (row_block, row_i, row_j, row_w) place it in a stack of
     d x d matrices, block k in its top-left sizes[k] x sizes[k] corner (the rest unused)."""
@@ -120,6 +141,28 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
     h_m = _mat(b, p, row_block, row_i, row_j, row_w, nb, d)
     h_nn = b[:p].copy()
     m_deg = p + np.sum(sizes)
+    # A's nonzero entries in the PSD blocks, block by block: (column, k, l, v) with
+    # mat(A_j) = sum v (E_kl + E_lk) (a diagonal entry's v halved). About half of the
+    # pattern's entries are zero in every instance (the vertices' constant entries).
+    e_count = np.zeros(nb + 1, np.int64)
+    for e in range(a_val.shape[0]):
+        if a_row[e] >= p and a_val[e] != 0.0:
+            e_count[row_block[a_row[e] - p] + 1] += 1
+    e_start = np.cumsum(e_count)
+    fill = e_start[:-1].copy()
+    total = e_start[-1]
+    e_col, e_k, e_l = np.empty(total, np.int64), np.empty(total, np.int64), np.empty(total, np.int64)
+    e_v = np.empty(total)
+    for j in range(n):
+        for e in range(a_ptr[j], a_ptr[j + 1]):
+            r = a_row[e]
+            if r < p or a_val[e] == 0.0:
+                continue
+            blk = row_block[r - p]
+            at = fill[blk]
+            fill[blk] += 1
+            e_col[at], e_k[at], e_l[at] = j, row_i[r - p], row_j[r - p]
+            e_v[at] = a_val[e] * row_w[r - p] * (0.5 if row_i[r - p] == row_j[r - p] else 1.0)
 
     # Start (CVXOPT's): x least squares in A x ~ b, s = b - A x; z least norm with A^T z = -q;
     # each moved into the cone's interior by a multiple of the identity.
@@ -139,7 +182,7 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
     r_inv = np.zeros((nb, d, d))
     r_mat = np.zeros((nb, d, d))
     lam = np.ones((nb, d))
-    t = np.zeros((nb, n, d * d))
+    x_almost = np.full(n, np.nan)
     for it in range(MAX_ITERATIONS):
         r_x = q + a.T @ _vec(z_nn, z_m, p, row_block, row_i, row_j, rows)
         ax = a @ x
@@ -151,6 +194,9 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
         pcost = np.sum(q * x)
         if p_res < TOL_FEAS and d_res < TOL_FEAS and (gap < TOL_GAP or gap < TOL_GAP * abs(pcost)):
             return 0, it
+        tol_p, tol_g = ALMOST * TOL_FEAS, ALMOST * TOL_GAP
+        if p_res < tol_p and d_res < tol_p and (gap < tol_g or gap < tol_g * abs(pcost)):
+            x_almost[:] = x
         mu = gap / m_deg
         # Nesterov-Todd scaling: W z = W^-T s = lambda, R^T Z R = R^-1 S R^-T = Lambda.
         for blk in range(nb):
@@ -158,7 +204,7 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
             ok_s, ls = _cholesky(s_m[blk, :db, :db])
             ok_z, lz = _cholesky(z_m[blk, :db, :db])
             if not (ok_s and ok_z):
-                return 2, it
+                return _stopped(2, it, x, x_almost)
             u, sv, vt = np.linalg.svd(lz.T @ ls)
             isq = 1.0 / np.sqrt(sv)
             lam[blk, :db] = sv
@@ -166,40 +212,36 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
             r_inv[blk, :db, :db] = isq[:, None] * (np.ascontiguousarray(u.T) @ lz.T)
         w_nn = np.sqrt(s_nn / z_nn)
         lam_nn = np.sqrt(s_nn * z_nn)
-        # Schur complement H = G^T (W^T W)^-1 G: column j of block b scaled is
-        # T = R^-1 mat(A_j) R^-T, a sum of outer products over A_j's few nonzero entries.
-        t[:] = 0.0
-        for j in range(n):
-            for e in range(a_ptr[j], a_ptr[j + 1]):
-                r = a_row[e]
-                if r < p or a_val[e] == 0.0:
-                    continue
-                blk, k, l = row_block[r - p], row_i[r - p], row_j[r - p]
-                db = sizes[blk]
-                v = a_val[e] * row_w[r - p]
-                for i1 in range(db):
-                    vk, vl = v * r_inv[blk, i1, k], v * r_inv[blk, i1, l]
-                    for i2 in range(db):
-                        val = vk * r_inv[blk, i2, l]
-                        if k != l:
-                            val += vl * r_inv[blk, i2, k]
-                        t[blk, j, i1 * db + i2] += val
+        # Schur complement H = G^T (W^T W)^-1 G, H_ij = sum over blocks of tr(A_i Q A_j Q),
+        # Q = R^-T R^-1, from the entries of A alone: with A_i = sum v (E_kl + E_lk),
+        # tr((E_ab + E_ba) Q (E_cd + E_dc) Q) = 2 (Q_bc Q_ad + Q_bd Q_ac).
         a_nn = a[:p]
         h_mat = (a_nn.T / (w_nn * w_nn)) @ a_nn
         for blk in range(nb):
-            tb = np.ascontiguousarray(t[blk, :, : sizes[blk] ** 2])
-            h_mat += tb @ tb.T
+            db = sizes[blk]
+            ri = np.ascontiguousarray(r_inv[blk, :db, :db])
+            qm = ri.T @ ri
+            for e in range(e_start[blk], e_start[blk + 1]):
+                ce, ke, le, ve = e_col[e], e_k[e], e_l[e], 2.0 * e_v[e]
+                for f in range(e, e_start[blk + 1]):
+                    cf, kf, lf = e_col[f], e_k[f], e_l[f]
+                    term = ve * e_v[f] * (qm[le, kf] * qm[ke, lf] + qm[le, lf] * qm[ke, kf])
+                    h_mat[ce, cf] += term
+                    if e != f:
+                        h_mat[cf, ce] += term
         ok, h_chol = _cholesky(h_mat)
         if not ok:
-            return 3, it
+            return _stopped(3, it, x, x_almost)
         args = (a, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_inv, p, row_block, row_i, row_j, row_w, sizes, d)
         rc_nn = -lam_nn * lam_nn
         rc_m = np.zeros((nb, d, d))
         for blk in range(nb):
             for k in range(sizes[blk]):
-                rc_m[blk, k, k] = -lam[blk, k] ** 2
+                rc_m[blk, k, k] = -(lam[blk, k] ** 2)
         dx, ds_nn, ds_m, dz_nn, dz_m, dst_nn, dst_m, dzt_nn, dzt_m = _newton(rc_nn, rc_m, *args)
-        alpha = _max_step(lam_nn, lam, dst_nn, dst_m, dzt_nn, dzt_m, sizes, 1.0)
+        alpha = min(
+            _max_step(lam_nn, lam, dst_nn, dst_m, sizes, 1.0), _max_step(lam_nn, lam, dzt_nn, dzt_m, sizes, 1.0)
+        )
         sigma = (1.0 - alpha) ** 3
         # Mehrotra's corrector: the affine step's second-order term, and sigma mu e.
         for blk in range(nb):
@@ -209,18 +251,33 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
                 rc_m[blk, k, k] += sigma * mu
         rc_nn = rc_nn - dst_nn * dzt_nn + sigma * mu
         dx, ds_nn, ds_m, dz_nn, dz_m, dst_nn, dst_m, dzt_nn, dzt_m = _newton(rc_nn, rc_m, *args)
-        alpha = min(1.0, STEP_FRACTION * _max_step(lam_nn, lam, dst_nn, dst_m, dzt_nn, dzt_m, sizes, np.inf))
+        alpha = min(
+            1.0,
+            STEP_FRACTION * _max_step(lam_nn, lam, dst_nn, dst_m, sizes, np.inf),
+            STEP_FRACTION * _max_step(lam_nn, lam, dzt_nn, dzt_m, sizes, np.inf),
+        )
         x += alpha * dx
         s_nn, z_nn = s_nn + alpha * ds_nn, z_nn + alpha * dz_nn
         s_m, z_m = s_m + alpha * ds_m, z_m + alpha * dz_m
         for blk in range(nb):
             s_m[blk] = 0.5 * (s_m[blk] + s_m[blk].T)
             z_m[blk] = 0.5 * (z_m[blk] + z_m[blk].T)
-    return 1, MAX_ITERATIONS
+    return _stopped(1, MAX_ITERATIONS, x, x_almost)
 
 
 @njit(cache=True, nogil=True)
-def _newton(rc_nn, rc_m, a, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_inv, p, row_block, row_i, row_j, row_w, sizes, d):  # noqa: ANN001, ANN202, E501
+def _stopped(code, it, x, x_almost):
+    """code, or 5 (almost solved) with the last iterate near enough kept in x."""
+    if np.isnan(x_almost[0]):
+        return code, it
+    x[:] = x_almost
+    return 5, it
+
+
+@njit(cache=True, nogil=True)
+def _newton(
+    rc_nn, rc_m, a, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_inv, p, row_block, row_i, row_j, row_w, sizes, d
+):
     """The direction of lambda o (W dz + W^-T ds) = rc, G dx + ds = -r_z, G^T dz = -r_x,
     through the Schur complement; with W dz and W^-T ds, which the step length needs."""
     rows, nb = a.shape[0], sizes.shape[0]
@@ -230,8 +287,8 @@ def _newton(rc_nn, rc_m, a, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_
     for blk in range(nb):
         db = sizes[blk]
         for k in range(db):
-            for l in range(db):
-                t_m[blk, k, l] = 2.0 * rc_m[blk, k, l] / (lam[blk, k] + lam[blk, l])
+            for c in range(db):
+                t_m[blk, k, c] = 2.0 * rc_m[blk, k, c] / (lam[blk, k] + lam[blk, c])
         ri = r_inv[blk]
         winv[blk] = ri.T @ (ri @ r_m[blk] @ ri.T + t_m[blk]) @ ri
     rhs = -r_x - a[:p].T @ (r_nn / (w_nn * w_nn) + t_nn / w_nn)
@@ -256,23 +313,22 @@ def _newton(rc_nn, rc_m, a, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_
 
 
 @njit(cache=True, nogil=True)
-def _max_step(lam_nn, lam, ds_nn, ds_m, dz_nn, dz_m, sizes, cap):  # noqa: ANN001, ANN202
-    """The largest alpha <= cap with lambda + alpha ds~ and lambda + alpha dz~ in the cone
-    (scaled space, Lambda diagonal): by the least eigenvalue of Lambda^-1/2 X Lambda^-1/2."""
+def _max_step(lam_nn, lam, d_nn, d_m, sizes, cap):
+    """The largest alpha <= cap with lambda + alpha d in the cone (scaled space, Lambda
+    diagonal): by the least eigenvalue of Lambda^-1/2 d Lambda^-1/2."""
     least = 0.0
     for k in range(lam_nn.shape[0]):
-        least = min(least, ds_nn[k] / lam_nn[k], dz_nn[k] / lam_nn[k])
+        least = min(least, d_nn[k] / lam_nn[k])
     for blk in range(sizes.shape[0]):
         db = sizes[blk]
         isq = 1.0 / np.sqrt(lam[blk, :db])
-        for x in (ds_m[blk, :db, :db], dz_m[blk, :db, :db]):
-            scaled = isq[:, None] * x * isq[None, :]
-            least = min(least, np.linalg.eigvalsh(0.5 * (scaled + scaled.T))[0])
+        scaled = isq[:, None] * d_m[blk, :db, :db] * isq[None, :]
+        least = min(least, np.linalg.eigvalsh(0.5 * (scaled + scaled.T))[0])
     return cap if least >= -1.0 / cap else -1.0 / least
 
 
 @njit(cache=True, nogil=True)
-def _mat(v, p, row_block, row_i, row_j, row_w, nb, d):  # noqa: ANN001, ANN202
+def _mat(v, p, row_block, row_i, row_j, row_w, nb, d):
     """The padded symmetric matrices of an svec vector's rows >= p (pad zero)."""
     out = np.zeros((nb, d, d))
     for r in range(p, v.shape[0]):
@@ -284,7 +340,7 @@ def _mat(v, p, row_block, row_i, row_j, row_w, nb, d):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, nogil=True)
-def _vec(v_nn, v_m, p, row_block, row_i, row_j, rows):  # noqa: ANN001, ANN202
+def _vec(v_nn, v_m, p, row_block, row_i, row_j, rows):
     """The svec vector of (orthant part, padded matrices): off-diagonal entries times sqrt 2."""
     out = np.empty(rows)
     out[:p] = v_nn
@@ -295,7 +351,7 @@ def _vec(v_nn, v_m, p, row_block, row_i, row_j, rows):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, nogil=True)
-def _into_interior(v_nn, v_m, sizes):  # noqa: ANN001, ANN202
+def _into_interior(v_nn, v_m, sizes):
     least = np.inf
     for k in range(v_nn.shape[0]):
         least = min(least, v_nn[k])
@@ -309,7 +365,7 @@ def _into_interior(v_nn, v_m, sizes):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, nogil=True)
-def _cholesky(m):  # noqa: ANN001, ANN202
+def _cholesky(m):
     """Lower Cholesky factor of m, and False instead of an exception when m is not
     positive definite (numba cannot catch LAPACK's)."""
     n = m.shape[0]
@@ -325,7 +381,7 @@ def _cholesky(m):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, nogil=True)
-def _cho_solve(chol, rhs):  # noqa: ANN001, ANN202
+def _cho_solve(chol, rhs):
     n = rhs.shape[0]
     y = np.empty(n)
     for i in range(n):

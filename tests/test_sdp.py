@@ -2,17 +2,28 @@
 the inputs within bounds; infeasible set-ups give a status, and the loop a fallback."""
 
 import itertools
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
 import numpy as np
 import pytest
 from scipy.optimize import linprog
 
+from sim import structured_sdp
 from sim.controller import ControllerSettings, TeamController
 from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation
 from sim.robot import RobotParams
-from sim.sdp import LMI_TOLERANCE, RobotSdp, SdpInput, Weights, lmi_margins, worst_disturbance
+from sim.sdp import (
+    LMI_TOLERANCE,
+    SOLVERS,
+    RobotSdp,
+    SdpInput,
+    Weights,
+    error_scale,
+    lmi_margins,
+    worst_disturbance,
+)
 from tests.lmi import lmi_min_eigs
 
 P = RobotParams()
@@ -190,7 +201,7 @@ def test_direct_clarabel_call_solves_the_modelled_problem():
         data = random_case(rng, curved)
         sdp = RobotSdp(B1, B2, len(data.vertices))
         weights = Weights(q1=3.0, q3=0.5, r=2.0, gamma=1.5)
-        res = sdp.solve(data, weights, Q_I)
+        res = sdp.solve(data, weights, Q_I, "clarabel")
         theta, scale = sdp.parameters(data, weights, Q_I)
         sdp.theta.value = theta
         sdp.problem.solve(solver="CLARABEL", tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
@@ -231,7 +242,8 @@ def test_the_benchmarks_certificate_check_agrees_with_the_tests():
     assert min(lmi_margins(bad, data, B1, B2, weights, Q_I).values()) < -LMI_TOLERANCE
 
 
-def test_a_solve_depends_on_its_input_alone():
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_a_solve_depends_on_its_input_alone(solver):
     # Each thread's Clarabel solver is reused, its data replaced (RobotSdp.solve): after any
     # other solves, infeasible ones among them, a result must be the one a new solver gives.
     rng = np.random.default_rng(8)
@@ -240,9 +252,90 @@ def test_a_solve_depends_on_its_input_alone():
         for w, g in [(0.5, 1.5), (1e3, 1e-3), (1.0, 1.2), (1e-3, 1e3), (2.0, 0.9)]
     ]
     used = RobotSdp(B1, B2, 3)
-    again = [used.solve(data, weights, Q_I) for data, weights in cases]
+    again = [used.solve(data, weights, Q_I, solver) for data, weights in cases]
     assert sum(r.ok for r in again) >= 3 and not all(r.ok for r in again)
     for (data, weights), res in zip(cases, again, strict=True):
-        fresh = RobotSdp(B1, B2, 3).solve(data, weights, Q_I)
-        assert res.status == fresh.status
+        fresh = RobotSdp(B1, B2, 3).solve(data, weights, Q_I, solver)
+        assert res.status == fresh.status and res.solver == fresh.solver
         assert np.array_equal(res.u, fresh.u, equal_nan=True) and np.array_equal(res.z, fresh.z, equal_nan=True)
+
+
+def tight_solution(sdp: RobotSdp, data: SdpInput, weights: Weights) -> tuple[np.ndarray, float]:
+    """u and alpha1 + alpha2 of (27) solved through cvxpy's own Clarabel path, tolerances 1e-10."""
+    theta, scale = sdp.parameters(data, weights, Q_I)
+    sdp.theta.value = theta
+    sdp.problem.solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    assert sdp.problem.status == "optimal"
+    x = sdp.x.value
+    return scale * x[2:4], scale**2 * (x[0] + x[1])
+
+
+def test_the_structured_solver_agrees_with_clarabel_and_where_they_differ_is_the_nearer():
+    rng = np.random.default_rng(31)
+    sdps: dict[int, RobotSdp] = {}
+    differ, structured = 0, 0
+    for k in range(16):
+        data = random_case(rng, curved=k % 2 == 1)
+        weights = Weights(q1=float(rng.uniform(0.5, 4)), gamma=float(rng.uniform(1.0, 3.0)))
+        sdp = sdps.setdefault(len(data.vertices), RobotSdp(B1, B2, len(data.vertices)))
+        ours, theirs = sdp.solve(data, weights, Q_I, "structured"), sdp.solve(data, weights, Q_I, "clarabel")
+        assert theirs.solver == "clarabel"
+        if ours.solver != "structured":  # it did not converge: Clarabel answered, as theirs
+            assert ours.status == theirs.status and np.array_equal(ours.u, theirs.u, equal_nan=True)
+            continue
+        structured += 1
+        eigs = certificate_eigs(ours, data, weights)  # tests/lmi.py's own check, not the solver's
+        assert min(eigs.values()) > -LMI_TOLERANCE and eigs["27c"] > 0, eigs
+        s2 = error_scale(data) ** 2
+        assert ours.alpha1 + ours.alpha2 == pytest.approx(theirs.alpha1 + theirs.alpha2, rel=2e-3, abs=1e-4 * s2)
+        # The optimum is flat in u (sdp.SOLVER_OPTS): the inputs agree to 1% of the error
+        # scale, and where they differ by more than 1e-4 of it, the structured one is the
+        # nearer to a solve at tolerances 1e-10.
+        du = np.linalg.norm(ours.u - theirs.u) / np.sqrt(s2)
+        assert du < 1e-2, du
+        if du > 1e-4:
+            differ += 1
+            u_tight, _ = tight_solution(sdp, data, weights)
+            assert np.linalg.norm(ours.u - u_tight) <= np.linalg.norm(theirs.u - u_tight)
+    # Measured: 13 of these 16 (curved 12-vertex cases reach the iteration cap; on one of
+    # them Clarabel fails too).
+    assert structured >= 12 and differ >= 1  # and the comparison with the tight solve is exercised
+
+
+def test_clarabel_answers_what_the_structured_solver_cannot(monkeypatch):
+    rng = np.random.default_rng(8)
+    data = random_case(rng, False)
+    sdp = RobotSdp(B1, B2, len(data.vertices))
+    # Infeasible (gamma far too small): the structured solver stops unconverged, Clarabel
+    # says why.
+    res = sdp.solve(data, Weights(gamma=1e-3), Q_I, "structured")
+    assert not res.ok and res.solver == "clarabel" and "infeasible" in res.status
+    # A structured answer whose certificate fails the eigenvalue check is never used.
+    good = sdp.solve(data, Weights(), Q_I, "structured")
+    assert good.solver == "structured"
+    solve = structured_sdp.solve_cone_program
+
+    def shrunk(*args):
+        found = solve(*args)
+        x = found.x.copy()
+        x[1:] *= 0.5  # alpha2, u, Z, Y, S halved: (27b)-(27d) fail
+        return replace(found, x=x)
+
+    monkeypatch.setattr(structured_sdp, "solve_cone_program", shrunk)
+    res = sdp.solve(data, Weights(), Q_I, "structured")
+    assert res.ok and res.solver == "clarabel"
+    assert res.certificate_margin >= -LMI_TOLERANCE
+    assert res.u == pytest.approx(sdp.solve(data, Weights(), Q_I, "clarabel").u)
+
+
+def test_structured_solves_on_two_threads_are_the_serial_ones():
+    rng = np.random.default_rng(9)
+    cases = [random_case(rng, curved=k % 2 == 1) for k in range(8)]
+    sdps = {n: RobotSdp(B1, B2, n) for n in {len(c.vertices) for c in cases}}
+    serial = [sdps[len(c.vertices)].solve(c, Weights(), Q_I) for c in cases]
+    with ThreadPoolExecutor(2) as pool:
+        threaded = list(pool.map(lambda c: sdps[len(c.vertices)].solve(c, Weights(), Q_I), cases))
+    assert sum(r.solver == "structured" for r in serial) >= 6
+    for a, b in zip(serial, threaded, strict=True):
+        assert np.array_equal(a.u, b.u, equal_nan=True) and np.array_equal(a.z, b.z, equal_nan=True)
+        assert a.solver == b.solver
