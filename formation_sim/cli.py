@@ -16,6 +16,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import replace
 from pathlib import Path
@@ -485,20 +486,19 @@ SOLVING = {"run", "theorem", "sweep", "serve", "bench", "warm"}
 """The commands that solve SDPs: the structured solver is made ready before they start."""
 
 
-def warm_solver(announce_after: float = 2.0) -> float:
+SLOW_LOAD_NOTE = (
+    "formation-sim: compiling the structured SDP solver, once per install (about a minute; "
+    "numba caches it in sim/__pycache__, or NUMBA_CACHE_DIR when set)"
+)
+
+
+def warm_solver(announce_after: float = 2.0, say: Callable[[str], None] | None = None) -> float:
     """Load the structured SDP solver from numba's cache, or compile it once (about a
     minute, said on stderr when it takes longer than `announce_after` s); seconds taken."""
     from sim import structured_sdp
 
-    note = threading.Timer(
-        announce_after,
-        lambda: print(
-            "formation-sim: compiling the structured SDP solver, once per install (about a minute; "
-            "numba caches it in sim/__pycache__, or NUMBA_CACHE_DIR when set)",
-            file=sys.stderr,
-            flush=True,
-        ),
-    )
+    say = say or (lambda text: print(text, file=sys.stderr, flush=True))
+    note = threading.Timer(announce_after, say, (SLOW_LOAD_NOTE,))
     start = time.perf_counter()
     note.start()
     try:

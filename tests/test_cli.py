@@ -4,6 +4,7 @@ certificates let an independent check of (27a)-(27e) pass at every sample."""
 import json
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -239,3 +240,16 @@ def test_theorem_lists_its_explained_steps_and_fails_on_a_shrunk_certificate(cap
     out = capsys.readouterr().out
     assert "8 unexplained" in out and "(UNEXPLAINED)" in out
     assert "Theorem 1 FAILS: 8 unexplained per-step failures" in out
+
+
+def test_a_slow_first_solver_load_says_what_it_is(monkeypatch):
+    from formation_sim import cli
+    from sim import structured_sdp
+
+    said: list[str] = []
+    cli.warm_solver(announce_after=10.0, say=said.append)  # loaded from the cache: no word
+    assert said == []
+    heard = threading.Event()
+    monkeypatch.setattr(structured_sdp, "warm", lambda: heard.wait(30))  # a compile, as long as it takes
+    cli.warm_solver(announce_after=0.01, say=lambda text: (said.append(text), heard.set()))
+    assert said == [cli.SLOW_LOAD_NOTE] and "once per install" in said[0]
