@@ -10,7 +10,7 @@ import pytest
 
 from sim.obstacles import Obstacle, ObstacleError
 from sim.reference import StraightLine
-from sim.scenario import ScenarioError, parse_scenario
+from sim.scenario import ScenarioError, parse_scenario, scenario_toml
 
 GOOD = """
 [[robots]]
@@ -91,6 +91,8 @@ BAD = [
         r"obstacles\[1\]\.velocity: .*within 100000 m/s",
     ),
     (GOOD + "[controller]\nworkers = 0\n", r"controller\.workers: must be between 1 and 64"),
+    (GOOD + '[controller]\nsolver = "gurobi"\n', r"controller\.solver: expected 'structured' or .*, got 'gurobi'"),
+    (GOOD + "[controller]\nsolver = 1\n", r"controller\.solver: expected 'structured' or 'clarabel', got 1"),
     (GOOD + "[planner]\nmax_steps = 1.5\n", r"planner\.max_steps: expected a whole number"),
 ]
 
@@ -153,3 +155,10 @@ def test_an_obstacle_round_trips_through_its_one_serialisation():
         np.testing.assert_allclose(again.offsets_at(t), moving.offsets_at(t))
     with pytest.raises(ValueError, match="give vertices"):
         Obstacle.described(normals=[[1.0, 0.0]])
+
+
+def test_the_sdp_solver_is_chosen_in_the_file_and_written_back():
+    sc = parse_scenario(GOOD + '[controller]\nsolver = "clarabel"\n')
+    assert sc.controller.solver == "clarabel"
+    assert parse_scenario(scenario_toml(sc)).controller.solver == "clarabel"
+    assert parse_scenario(GOOD).controller.solver == "structured"
