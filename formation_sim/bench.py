@@ -123,8 +123,9 @@ def run_sdp_bench(quick: bool = False) -> Iterator[str]:
         for n_vertices in sorted({d.vertices.shape[0] for d in inputs}):
             ms = np.array([w for w, d in zip(whole, inputs, strict=True) if d.vertices.shape[0] == n_vertices])
             yield f"    {n_vertices} vertices: {len(ms)} solves, {_percentiles(ms)}"
-    ratio = np.median([a.solve_time / b.solve_time for a, b in pairs])
-    du = max(float(np.max(np.abs(a.u - b.u))) for a, b in pairs if a.ok and b.ok)
+    ours, theirs = SOLVERS.index("structured"), SOLVERS.index("clarabel")
+    ratio = np.median([pair[ours].solve_time / pair[theirs].solve_time for pair in pairs])
+    du = max(float(np.max(np.abs(p[ours].u - p[theirs].u))) for p in pairs if p[ours].ok and p[theirs].ok)
     yield f"  structured / clarabel, median of the paired times: {ratio:.2f}; inputs differ by at most {du:.1e} N m"
 
 

@@ -67,6 +67,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from sim.simulation import Simulation
 
     scenario = load_scenario(find_scenario(args.scenario))
+    ready_for(scenario)
     out = writable_dir(args.out)  # before the simulation, so that no result is lost
     with contextlib.ExitStack() as stack:
         executor = None
@@ -152,6 +153,7 @@ def cmd_theorem(args: argparse.Namespace) -> int:
     from sim.theorem import altered, check_theorem, measured_gain
 
     scenario = load_scenario(find_scenario(args.scenario))
+    ready_for(scenario)
     alter = altered(args.shrink_certificate, args.input_gain)
     res = check_theorem(scenario, args.steps, args.w_scale, args.seed, random_w=args.random_w, alter=alter)
     w_text = f"w uniform in +-{args.w_scale:g}" if args.random_w else f"w = {args.w_scale:g} w* (29)"
@@ -209,6 +211,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     # SIGTERM ends a sweep as Ctrl-C does: its workers are stopped, what finished is kept.
     signal.signal(signal.SIGTERM, _interrupt)
     base = load_scenario(find_scenario(args.scenario))
+    ready_for(base)
     overrides = _vary(args.vary)
     if args.runs is not None:
         overrides["runs"] = args.runs
@@ -243,7 +246,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     try:
         import uvicorn
 
-        from server.app import create_app
+        from server.app import create_app, initial_scenario
         from server.settings import Settings
     except ImportError as exc:
         print(f"formation-sim: error: the web app needs {exc.name}: pip install -e .", file=sys.stderr)
@@ -259,7 +262,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         if v is not None
     }
     settings = Settings(**overrides)
-    app = create_app(settings)
+    scenario = initial_scenario(settings)
+    ready_for(scenario)
+    app = create_app(settings, scenario)
     link = f"http://{settings.host}:{settings.port}/" + (f"?token={settings.token}" if settings.token else "")
     print(f"formation-sim: open {link} (3D scene on port {settings.viser_port}, API docs at /docs)", flush=True)
     if settings.host not in ("127.0.0.1", "localhost", "::1") and not settings.token:
@@ -352,6 +357,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    warm_solver()  # the SDP bench compares both solvers
     if args.soak is not None:
         from formation_sim.web_bench import run_soak
 
@@ -482,10 +488,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-SOLVING = {"run", "theorem", "sweep", "serve", "bench", "warm"}
-"""The commands that solve SDPs: the structured solver is made ready before they start."""
-
-
 SLOW_LOAD_NOTE = (
     "formation-sim: compiling the structured SDP solver, once per install (about a minute; "
     "numba caches it in sim/__pycache__, or NUMBA_CACHE_DIR when set)"
@@ -508,6 +510,12 @@ def warm_solver(announce_after: float = 2.0, say: Callable[[str], None] | None =
     return time.perf_counter() - start
 
 
+def ready_for(scenario: Scenario) -> None:
+    """The structured solver made ready, said if slow, before a run that uses it starts."""
+    if scenario.controller.solver == "structured":
+        warm_solver()
+
+
 def cmd_warm(args: argparse.Namespace) -> int:
     print(f"structured SDP solver ready ({warm_solver():.1f} s)")
     return 0
@@ -517,8 +525,6 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     quiet_solvers()
     try:
-        if args.command in SOLVING and args.command != "warm":
-            warm_solver()
         return args.fn(args)
     except (ScenarioError, UsageError) as exc:
         print(f"formation-sim: error: {exc}", file=sys.stderr)

@@ -56,9 +56,11 @@ class ControllerSettings:
     keep_apart: bool = True
     """Keep every pair of robots apart, and let a robot with another in its way pass it on
     its right (`sim.separation`)."""
-    solver: str = "structured"
-    """Who solves the SDPs: "structured" (`sim.structured_sdp`, Clarabel behind it) or
-    "clarabel" (`sim.sdp.SOLVERS`)."""
+    solver: str = "clarabel"
+    """Who solves the SDPs: "clarabel", or "structured" (`sim.structured_sdp`, Clarabel
+    behind it; `sim.sdp.SOLVERS`). Not yet the default: its slightly different inputs
+    leave one of the random set-ups' robots short of its place (seed 7, 3.7 m), where
+    Clarabel's arrive, a liveness fragility of the team layer (issue 22) it exposes."""
     input_bound: bool = True
     """(27e) in the SDP. Only `sim.theorem` lifts it, to test Remark 5's explanation of a
     per-step failure."""

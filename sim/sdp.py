@@ -18,7 +18,7 @@ Each problem is modelled once per vertex count in cvxpy, with the data, the weig
 the vertices as one parameter vector (DPP), and its Clarabel data read once as an
 affine map of that vector (`_compile`); a solve is a matrix product, the data replaced in
 the thread's Clarabel solver, and one call of Clarabel, which releases the GIL.
-Retuning needs no rebuild. By default the same data go first to `structured_sdp`, an
+Retuning needs no rebuild. With solver "structured" the same data go first to `structured_sdp`, an
 interior-point method for this one cone program (numba, also without the GIL); its answer
 is used only after the eigenvalue check of (27a)-(27e), and Clarabel solves whatever it
 does not finish or whose certificate fails (`RobotSdp.solve`, `SdpResult.solver`).
@@ -87,10 +87,10 @@ scale (tests/lmi.py) is at least -LMI_TOLERANCE. Measured: -5.1e-6 over Example 
 1e-7 is relative to its own scaling of the problem, not to these eigenvalues)."""
 
 
-SOLVERS = ("structured", "clarabel")
-"""`[controller] solver`: "structured" (`sim.structured_sdp`, with Clarabel behind every
-solve it does not finish or whose certificate fails the eigenvalue check) or "clarabel"
-alone."""
+SOLVERS = ("clarabel", "structured")
+"""`[controller] solver`: "clarabel" alone (the default), or "structured"
+(`sim.structured_sdp`, with Clarabel behind every solve it does not finish or whose
+certificate fails the eigenvalue check)."""
 
 
 WEIGHT_RANGES: dict[str, tuple[float, float]] = {
@@ -401,7 +401,7 @@ class RobotSdp:
         )
         return theta, scale
 
-    def solve(self, data: SdpInput, weights: Weights, q_i: float, solver: str = "structured") -> SdpResult:
+    def solve(self, data: SdpInput, weights: Weights, q_i: float, solver: str = "clarabel") -> SdpResult:
         """Solve (27) for one robot at one sample; q_i is the scalar of Q_i = q_i I.
 
         solver "structured": `structured_sdp` first, its solution used only when its
@@ -484,7 +484,7 @@ def _compiled(b1: bytes, b1_shape: tuple, b2: bytes, b2_shape: tuple, n_vertices
 
 
 def solve_sdps(
-    b1: np.ndarray, b2: np.ndarray, batch: list[SdpInput], weights: Weights, q_i: float, solver: str = "structured"
+    b1: np.ndarray, b2: np.ndarray, batch: list[SdpInput], weights: Weights, q_i: float, solver: str = "clarabel"
 ) -> list[SdpResult]:
     """Several robots' SDPs, one after another: the task a process pool or a cluster runs."""
     return [compiled_sdp(b1, b2, data.vertices.shape[0]).solve(data, weights, q_i, solver) for data in batch]

@@ -91,8 +91,8 @@ BAD = [
         r"obstacles\[1\]\.velocity: .*within 100000 m/s",
     ),
     (GOOD + "[controller]\nworkers = 0\n", r"controller\.workers: must be between 1 and 64"),
-    (GOOD + '[controller]\nsolver = "gurobi"\n', r"controller\.solver: expected 'structured' or .*, got 'gurobi'"),
-    (GOOD + "[controller]\nsolver = 1\n", r"controller\.solver: expected 'structured' or 'clarabel', got 1"),
+    (GOOD + '[controller]\nsolver = "gurobi"\n', r"controller\.solver: expected 'clarabel' or .*, got 'gurobi'"),
+    (GOOD + "[controller]\nsolver = 1\n", r"controller\.solver: expected 'clarabel' or 'structured', got 1"),
     (GOOD + "[planner]\nmax_steps = 1.5\n", r"planner\.max_steps: expected a whole number"),
 ]
 
@@ -158,7 +158,7 @@ def test_an_obstacle_round_trips_through_its_one_serialisation():
 
 
 def test_the_sdp_solver_is_chosen_in_the_file_and_written_back():
-    sc = parse_scenario(GOOD + '[controller]\nsolver = "clarabel"\n')
-    assert sc.controller.solver == "clarabel"
-    assert parse_scenario(scenario_toml(sc)).controller.solver == "clarabel"
-    assert parse_scenario(GOOD).controller.solver == "structured"
+    sc = parse_scenario(GOOD + '[controller]\nsolver = "structured"\n')
+    assert sc.controller.solver == "structured"
+    assert parse_scenario(scenario_toml(sc)).controller.solver == "structured"
+    assert parse_scenario(GOOD).controller.solver == "clarabel"

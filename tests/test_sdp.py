@@ -332,10 +332,28 @@ def test_structured_solves_on_two_threads_are_the_serial_ones():
     rng = np.random.default_rng(9)
     cases = [random_case(rng, curved=k % 2 == 1) for k in range(8)]
     sdps = {n: RobotSdp(B1, B2, n) for n in {len(c.vertices) for c in cases}}
-    serial = [sdps[len(c.vertices)].solve(c, Weights(), Q_I) for c in cases]
+    serial = [sdps[len(c.vertices)].solve(c, Weights(), Q_I, "structured") for c in cases]
     with ThreadPoolExecutor(2) as pool:
-        threaded = list(pool.map(lambda c: sdps[len(c.vertices)].solve(c, Weights(), Q_I), cases))
+        threaded = list(pool.map(lambda c: sdps[len(c.vertices)].solve(c, Weights(), Q_I, "structured"), cases))
     assert sum(r.solver == "structured" for r in serial) >= 6
     for a, b in zip(serial, threaded, strict=True):
         assert np.array_equal(a.u, b.u, equal_nan=True) and np.array_equal(a.z, b.z, equal_nan=True)
         assert a.solver == b.solver
+
+
+def test_a_closed_loop_on_the_structured_solver(example1):
+    from sim.log import log_arrays
+    from sim.simulation import Simulation
+
+    runs = {}
+    for solver in SOLVERS:
+        sc = replace(example1, controller=replace(example1.controller, solver=solver))
+        with Simulation(sc) as sim:
+            sim.run(5.0)
+            runs[solver] = log_arrays(sim)
+    ours = runs["structured"]
+    assert set(ours["sdp_solver"].ravel()) == {"structured"} and not ours["fallback"].any()
+    assert np.nanmin(ours["certificate_margin"]) >= -LMI_TOLERANCE
+    assert set(runs["clarabel"]["sdp_solver"].ravel()) == {"clarabel"}
+    # The same first sample, the same torques to the solvers' agreement.
+    assert np.abs(ours["input"][0] - runs["clarabel"]["input"][0]).max() < 1e-2
