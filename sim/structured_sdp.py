@@ -2,14 +2,13 @@
 
 The SDP (27) of `sim.sdp` is, in Clarabel's form, min q^T x subject to A x + s = b with s in
 a product of a nonnegative orthant (5 rows) and a few small PSD cones (3, 6, 7, 12 and one
-10 per vertex of Omega). Clarabel solves it as a general sparse problem: it factors a
-347-row KKT system holding a dense block per cone at every iteration, about 0.7 ms each.
-Here the structure is used instead: every PSD block is padded to the largest size (the pad
-is held at the identity in s, so the padded block is PSD iff the original one is), all
-blocks then go through one batched numpy call per operation, and the Newton system is
-reduced to its 44x44 Schur complement, formed directly (Nesterov-Todd scaling,
-Mehrotra's predictor-corrector; Vandenberghe's CVXOPT notes, "The CVXOPT linear and
-quadratic cone program solvers", 2010, sections 3-5, without the homogeneous embedding).
+10 per vertex of Omega), x of 44 entries. Clarabel solves it as a general sparse problem:
+it factors a 347-row KKT system holding a dense block per cone at every iteration. Here
+the Newton system is reduced to its 44x44 Schur complement instead, formed directly from
+A's nonzero entries (about half of cvxpy's pattern is zero in every instance), with
+Nesterov-Todd scaling and Mehrotra's predictor-corrector (L. Vandenberghe, "The CVXOPT
+linear and quadratic cone program solvers", 2010, sections 3-5, without the homogeneous
+embedding), compiled with numba (`nogil`: robots' solves run on threads side by side).
 
 It cannot tell infeasibility from slow progress: it gives up at an iteration cap or on a
 lost Cholesky factor, and the caller hands that instance to Clarabel, which also stands
@@ -24,7 +23,8 @@ import numpy as np
 from numba import njit
 
 MAX_ITERATIONS = 40
-"""Seen: 11-20 iterations on the shipped scenarios; past this, Clarabel solves the instance."""
+"""Seen: 16-24 iterations on Example 1 (median 20), up to 36 on curved 12-vertex random
+cases; past this, Clarabel solves the instance."""
 TOL_FEAS = 1e-8
 """Primal and dual residuals, relative to the data's size."""
 TOL_GAP = 1e-7
@@ -37,51 +37,41 @@ STEP_FRACTION = 0.99
 class ConeLayout:
     """Where each row of the cone program lies: the first `n_nonneg` rows are the orthant;
     then each PSD block's svec (Clarabel's: upper triangle by columns, off-diagonal entries
-    times sqrt 2). `rows`, `blocks`, `i`, `j`, `weight` map every svec row to its entry
-    (blocks, i, j) of the padded (n_blocks, size, size) stack."""
+    times sqrt 2). PSD row r (counted from n_nonneg) is entry (i[r], j[r]) of block
+    blocks[r], held in a stack of size x size matrices (block k in its top-left
+    block_sizes[k] corner), its matrix entry the svec entry times weight[r]."""
 
     n_nonneg: int
-    n_blocks: int
     size: int
     block_sizes: tuple[int, ...]
-    rows: np.ndarray
     blocks: np.ndarray
     i: np.ndarray
     j: np.ndarray
     weight: np.ndarray
 
-    @property
-    def degree(self) -> int:
-        return self.n_nonneg + self.n_blocks * self.size
-
 
 def cone_layout(n_nonneg: int, block_sizes: tuple[int, ...]) -> ConeLayout:
-    size = max(block_sizes)
-    rows, blocks, ii, jj, weight = [], [], [], [], []
-    row = n_nonneg
+    blocks, ii, jj, weight = [], [], [], []
     for b, d in enumerate(block_sizes):
         for col in range(d):
             for r in range(col + 1):
-                rows.append(row)
                 blocks.append(b)
                 ii.append(r)
                 jj.append(col)
                 weight.append(1.0 if r == col else 1.0 / np.sqrt(2.0))
-                row += 1
     return ConeLayout(
         n_nonneg,
-        len(block_sizes),
-        size,
-        tuple(block_sizes),
-        *(np.array(a, dtype=np.int64) for a in (rows, blocks, ii, jj)),
+        max(block_sizes),
+        tuple(int(d) for d in block_sizes),
+        *(np.array(a, dtype=np.int64) for a in (blocks, ii, jj)),
         np.array(weight),
     )
 
 
 @dataclass(frozen=True)
 class StructuredSolution:
-    """x, s (Clarabel's row order) and the iterations; converged False means the caller
-    must not use x."""
+    """x (Clarabel's variable order), the iterations and why they stopped; converged
+    False means the caller must not use x."""
 
     converged: bool
     x: np.ndarray
