@@ -179,9 +179,6 @@ class TeamController:
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
         return all(solved(res) for res in self._solve_all(inputs, weights, q_i))
 
-    def _solve(self, data: SdpInput, weights: Weights, q_i: float) -> SdpResult:
-        return compiled_sdp(self.b1, self.b2, data.vertices.shape[0]).solve(data, weights, q_i, self.settings.solver)
-
     def _solve_all(self, inputs: list[SdpInput], weights: Weights, q_i: float) -> list[SdpResult]:
         if self._executor is None:
             # Built here, once, not by two threads at a time.
@@ -211,7 +208,11 @@ class TeamController:
         if np.any(data.lo > data.hi):
             return "(27e): the place's feedforward torque is beyond the limit"
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
-        relaxed = self._solve(data, replace(weights, gamma=GAMMA_LARGE), q_i)
+        # Only feasibility is asked: Clarabel, which tells infeasibility apart (the structured
+        # solver would spend its whole iteration cap on an infeasible instance first).
+        relaxed = compiled_sdp(self.b1, self.b2, data.vertices.shape[0]).solve(
+            data, replace(weights, gamma=GAMMA_LARGE), q_i, "clarabel"
+        )
         if relaxed.ok:
             # The state as much as the weights: at the default weights a robot knocked far off
             # its place (a box dropped on the team) lands here, and "for these weights" alone
