@@ -238,7 +238,13 @@ def test_follow_translates_and_a_late_page_sees_the_team(live, browser):
         return np.asarray(client.camera.position).copy(), direction / np.linalg.norm(direction)
 
     direction = TOP_DOWN / np.linalg.norm(TOP_DOWN)
-    wait_for(lambda: view()[1] @ direction > np.cos(np.radians(0.5)), 30, "the page to look straight down")
+    # The whole pose sent, not its direction only: on a loaded machine the page once sat
+    # looking straight down from the opening view's 22 m for over 0.5 s on its way to the
+    # top view's 28 m, and that halfway report was taken for the start ("follow changed
+    # the zoom" by 6.3 m when the page got there during the run).
+    sent = scene._sent[client.client_id].offset
+    wait_for(lambda: np.allclose(client.camera.position - client.camera.look_at, sent, atol=0.05), 30, "the page to take the top view")
+    assert view()[1] @ direction > np.cos(np.radians(0.5)), "the top view should look straight down"
     settled(client)
     start_distance = np.linalg.norm(np.asarray(client.camera.look_at) - np.asarray(client.camera.position))
     loop.call(lambda: loop.set_speed(5.0))
