@@ -33,6 +33,9 @@ from sim.sdp import WEIGHT_RANGES, SdpInput, SdpResult, Weights, compiled_sdp, s
 from sim.tracking import tracking_torques
 
 T = TypeVar("T")
+COVER_ROUNDS = 3
+"""Solves at most, after the first, that widen a robot's Omega_i(k) to the plant's next
+heading error (`TeamController.decide`); one was enough in every case measured."""
 GAMMA_LARGE = WEIGHT_RANGES["gamma"][1]
 """The diagnosis's gamma -> inf: at 1e3 the disturbance terms of (27c)-(27d) are ~1e-6."""
 
@@ -96,22 +99,36 @@ def solved(result: SdpResult) -> bool:
 
 
 def heading_error_range(e_tilde: np.ndarray, period: float, margin: float) -> np.ndarray:
-    """Per robot, the heading errors Omega_i(k) covers, (Na, 2): e3 now, the LPV model's
+    """Per robot, the heading errors Omega_i(k) covers first, (Na, 2): e3 now, the LPV model's
     e3(k+1) = e3 + T e5, and 0, widened by `margin` on each side (the proof of Theorem 1
-    needs A(theta(k)) and A(theta(k + 1)) in Omega_i(k)).
-
-    **[reading]** The paper's (4) is an Euler step. The plant, with the torque held over
-    the period, also turns within it by (T^2/2) beta2 u2 (up to 0.29 rad at T = 0.5 s), and
-    that is not covered: Example 1 misses the plant's e3(k+1) once (k = 0, robot 3: 0.129
-    rad against a range ending at 0.100; tests/test_sdp.py, expected to fail). Covering it
-    from the torque limit and the parameter box widened Omega enough to change the closed
-    loop (the team layer then acts in Example 1, a turned-round robot converges slower),
-    so it waits for a measured choice (issue 25)."""
+    needs A(theta(k)) and A(theta(k + 1)) in Omega_i(k)). The plant's own e3(k+1) is covered
+    afterwards, with the input solved for (`TeamController.decide`, `next_heading_errors`)."""
     e3, e5 = e_tilde[:, 2], e_tilde[:, 4]
     e3_next = e3 + period * e5
     lo = np.minimum.reduce([e3, e3_next, np.zeros_like(e3)]) - margin
     hi = np.maximum.reduce([e3, e3_next, np.zeros_like(e3)]) + margin
     return np.stack([lo, hi], axis=1)
+
+
+def next_heading_errors(
+    e_tilde: np.ndarray, places_ahead: np.ndarray, u2: np.ndarray, period: float, beta2_box: tuple[float, float]
+) -> np.ndarray:
+    """Per robot, the interval of e3(k + 1) the plant (1) reaches with the torque u2 (Na,)
+    held over the period, for every beta2 in its box (3), (Na, 2):
+    phi + T omega + (T^2/2) beta2 u2 - phi_place(k + 1), exactly (omega' = beta2 u2).
+
+    **[reading]** The paper's (4) is an Euler step, which leaves out the turn
+    (T^2/2) beta2 u2 within the step (up to 0.29 rad at T = 0.5 s). Omega_i(k) built from
+    the Euler prediction alone missed the plant's e3(k+1) once in Example 1 (k = 0,
+    robot 3: 0.129 rad against a range ending at 0.100). Widening every Omega by the
+    worst turn the torque limit allows changed the closed loop everywhere (a turned-round
+    robot converged slower), so only a robot whose solved input would leave its Omega is
+    solved again, over the range that covers it (`TeamController.decide`)."""
+    place_now, place_next = places_ahead[0], places_ahead[1]
+    e3, e5 = e_tilde[:, 2], e_tilde[:, 4]
+    euler = e3 + period * (place_now[:, 4] + e5) - wrap_angle(place_next[:, 2] - place_now[:, 2])
+    turns = 0.5 * period**2 * np.outer(u2, beta2_box)
+    return np.stack([euler + turns.min(axis=1), euler + turns.max(axis=1)], axis=1)
 
 
 def shifted_error(state: np.ndarray, place: np.ndarray) -> np.ndarray:
@@ -153,16 +170,23 @@ class TeamController:
             self._pool = None
 
     def sdp_inputs(
-        self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray, weights: Weights
+        self,
+        e_tilde: np.ndarray,
+        places_ahead: np.ndarray,
+        u_place: np.ndarray,
+        weights: Weights,
+        ranges: np.ndarray | None = None,
     ) -> list[SdpInput]:
         """What each robot's SDP needs at this sample.
 
         e_tilde (Na, 5); places_ahead (H + 1, Na, 5), the places from now on at the
-        sample times; u_place (Na, 2), the places' nominal torques now.
+        sample times; u_place (Na, 2), the places' nominal torques now; ranges (Na, 2),
+        the heading errors each Omega_i(k) covers (default `heading_error_range`).
         """
         hb = hbar(self.formation, e_tilde, weights.q1, weights.q2)
         u_max = self.params.u_max_array
-        ranges = heading_error_range(e_tilde, self.period, self.settings.e3_margin)
+        if ranges is None:
+            ranges = heading_error_range(e_tilde, self.period, self.settings.e3_margin)
         out = []
         for i, e in enumerate(e_tilde):
             now = places_ahead[0, i]
@@ -233,16 +257,38 @@ class TeamController:
         self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray, weights: Weights
     ) -> ControlDecision:
         """Solve every robot's SDP and apply the law (32), with the fallback above."""
-        inputs = self.sdp_inputs(e_tilde, places_ahead, u_place, weights)
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
+        ranges = heading_error_range(e_tilde, self.period, self.settings.e3_margin)
+        inputs = self.sdp_inputs(e_tilde, places_ahead, u_place, weights, ranges)
         n = len(inputs)
         results = self._solve_all(inputs, weights, q_i)
+        beta2 = self.params.beta_nominal[1]
+        beta2_box = (beta2 - self.params.dbeta_max[1], beta2 + self.params.dbeta_max[1])
+        kept = np.zeros(n, dtype=bool)
+        for _ in range(COVER_ROUNDS):
+            # The plant's next heading error in Omega_i(k) too (see next_heading_errors):
+            # a robot whose input would leave it is solved again over a range that covers it.
+            # A widened SDP that fails keeps the solution it had (and is not widened again).
+            u, _ = self._law(inputs, results, u_place)
+            reach = next_heading_errors(e_tilde, places_ahead, u[:, 1], self.period, beta2_box)
+            ok = np.array([solved(res) for res in results])
+            outside = ok & ~kept & ((reach[:, 0] < ranges[:, 0]) | (reach[:, 1] > ranges[:, 1]))
+            if not outside.any():
+                break
+            wider = ranges.copy()
+            wider[outside, 0] = np.minimum(ranges[outside, 0], reach[outside, 0] - self.settings.e3_margin)
+            wider[outside, 1] = np.maximum(ranges[outside, 1], reach[outside, 1] + self.settings.e3_margin)
+            again = np.flatnonzero(outside)
+            widened = self.sdp_inputs(e_tilde, places_ahead, u_place, weights, wider)
+            retried = self._solve_all([widened[i] for i in again], weights, q_i)
+            for i, res in zip(again, retried, strict=True):
+                if solved(res):
+                    inputs[i], results[i], ranges[i] = widened[i], res, wider[i]
+                else:
+                    kept[i] = True
         ok = np.array([solved(res) for res in results])
         fallback = ~ok
-        u_tilde = np.zeros((n, 2))
-        for i in np.flatnonzero(ok):
-            u_tilde[i] = np.clip(results[i].u, inputs[i].lo, inputs[i].hi)
-        u = saturate(u_place + u_tilde, self.params.u_max_array)
+        u, u_tilde = self._law(inputs, results, u_place)
         reasons = [""] * n
         if fallback.any():
             beta, u_max = self.params.beta_nominal, self.params.u_max_array
@@ -268,6 +314,17 @@ class TeamController:
             reasons=tuple(reasons),
             certificate_margin=margins,
         )
+
+    def _law(
+        self, inputs: list[SdpInput], results: list[SdpResult], u_place: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The law (32) where an SDP solved: u = u_place + u~_e within the limits, and u~_e,
+        each (Na, 2); a robot whose SDP failed has u~_e = 0 here (the fallback replaces it)."""
+        u_tilde = np.zeros((len(inputs), 2))
+        for i, (data, res) in enumerate(zip(inputs, results, strict=True)):
+            if solved(res):
+                u_tilde[i] = np.clip(res.u, data.lo, data.hi)
+        return saturate(u_place + u_tilde, self.params.u_max_array), u_tilde
 
     def _map(self, fn: Callable[[int], T], items: Iterable[int]) -> list[T]:
         """fn over the robots, on the pool when there is one."""

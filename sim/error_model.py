@@ -11,7 +11,7 @@ w_j = dbeta_j u_j / dbeta_j,max, so |w_j| <= |u_j|. With true betas, the error o
 nonlinear model's Euler step is then A e + B2 u_e + B1 w exactly in its last three rows
 and up to terms of second order in e3 in the position rows (tests/test_model.py). That is
 the Euler step, not the plant: integrated over the period with the torque held, the robot
-also turns by (T^2/2) beta2 u2 within it (`sim.controller.heading_error_range` does not cover that yet).
+also turns by (T^2/2) beta2 u2 within it (covered by `sim.controller.TeamController.decide`).
 
 [reading] The polytope Omega_i(k) of (6) must contain every A the look-ahead can take:
 the reference's (v_d, phi_d) at the coming samples and e3 in an interval that contains

@@ -243,7 +243,11 @@ def test_follow_translates_and_a_late_page_sees_the_team(live, browser):
     # top view's 28 m, and that halfway report was taken for the start ("follow changed
     # the zoom" by 6.3 m when the page got there during the run).
     sent = scene._sent[client.client_id].offset
-    wait_for(lambda: np.allclose(client.camera.position - client.camera.look_at, sent, atol=0.05), 30, "the page to take the top view")
+    wait_for(
+        lambda: np.allclose(client.camera.position - client.camera.look_at, sent, atol=0.05),
+        30,
+        "the page to take the top view",
+    )
     assert view()[1] @ direction > np.cos(np.radians(0.5)), "the top view should look straight down"
     settled(client)
     start_distance = np.linalg.norm(np.asarray(client.camera.look_at) - np.asarray(client.camera.position))

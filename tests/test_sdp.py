@@ -158,14 +158,12 @@ def in_hull(point: np.ndarray, vertices: np.ndarray) -> bool:
     return res.status == 0
 
 
-@pytest.mark.xfail(strict=True, reason="issue 25: Omega(k) does not cover the plant's within-step turn yet")
 def test_the_polytope_holds_this_sample_and_the_plants_next(example1):
     """Omega_i(k) must contain A(theta(k)) and A(theta(k + 1)) (the proof of Theorem 1 uses
     both). Built from the Euler prediction e3 + T e5 alone, it missed the plant's e3(k + 1)
     at k = 0 for robot 3 of Example 1 (0.129 rad against a range ending at 0.100): the
     plant also turns within the step by (T^2/2) beta2 u2. Checked here against the next
-    state the plant actually reached, as logged, at every robot-step of 20 s: it still
-    fails there (covering the turn changed the closed loop; see heading_error_range)."""
+    state the plant actually reached, as logged, at every robot-step of 20 s."""
     from dataclasses import replace
 
     from sim.error_model import a_matrix
