@@ -64,6 +64,8 @@ class ControllerSettings:
     behind it; `sim.sdp.SOLVERS`). Not yet the default: its slightly different inputs
     leave one of the random set-ups' robots short of its place (seed 7, 3.7 m), where
     Clarabel's arrive, a liveness fragility of the team layer (issue 22) it exposes."""
+    model: str = "euler"
+    """The error model of the SDP: the paper's (4), or "hold" (`sim.error_model.CONTROLLER_MODELS`)."""
     input_bound: bool = True
     """(27e) in the SDP. Only `sim.theorem` lifts it, to test Remark 5's explanation of a
     per-step failure."""
@@ -153,8 +155,8 @@ class TeamController:
         cluster's `Client.get_executor()`): the robots are sent in `settings.workers`
         batches to `sdp.solve_sdps`, and each worker keeps its compiled problems."""
         self.params, self.formation, self.period, self.settings = params, formation, period, settings
-        self.b1 = b1_matrix(period, params.dbeta_max)
-        self.b2 = b2_matrix(period, params.beta_nominal)
+        self.b1 = b1_matrix(period, params.dbeta_max, settings.model)
+        self.b2 = b2_matrix(period, params.beta_nominal, settings.model)
         self._executor = executor
         n = formation.n_robots
         # One thread per robot when there are at most twice as many robots as workers: the

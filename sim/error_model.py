@@ -40,16 +40,29 @@ def a_matrix(period: float, v_d: float, phi_d: float, e3: float) -> np.ndarray:
     return a
 
 
-def b2_matrix(period: float, beta_nominal: np.ndarray) -> np.ndarray:
-    """B2 of (4) with the nominal betas, shape (5, 2)."""
+CONTROLLER_MODELS = ("euler", "hold")
+"""The error model the SDP uses (`[controller] model`): "euler", the paper's (4); "hold",
+(4) with the heading row of the torque held over the period, e3(k+1) = e3 + T e5 +
+(T^2/2) beta2 u2 (`b2_matrix`)."""
+
+
+def b2_matrix(period: float, beta_nominal: np.ndarray, model: str = "euler") -> np.ndarray:
+    """B2 of (4) with the nominal betas, shape (5, 2).
+
+    **[reading]** With model "hold" the heading row also gets the turn the held torque
+    makes within the period, (T^2/2) beta2: the paper's Euler step leaves it out, and
+    against the continuous plant that makes u2 alternate sign at almost every sample
+    (README, "u2 alternates sign"). Not the paper's (4): an option, off by default."""
     b = np.zeros((5, 2))
     b[3, 0], b[4, 1] = period * beta_nominal[0], period * beta_nominal[1]
+    if model == "hold":
+        b[2, 1] = 0.5 * period**2 * beta_nominal[1]
     return b
 
 
-def b1_matrix(period: float, dbeta_max: np.ndarray) -> np.ndarray:
-    """B1 of (4), 5x2 (see the module's [reading]), shape (5, 2)."""
-    return b2_matrix(period, dbeta_max)
+def b1_matrix(period: float, dbeta_max: np.ndarray, model: str = "euler") -> np.ndarray:
+    """B1 of (4), 5x2 (see the module's [reading]), shape (5, 2): the uncertain part of B2."""
+    return b2_matrix(period, dbeta_max, model)
 
 
 def _arc_polygon(angle_lo: float, angle_hi: float) -> np.ndarray:

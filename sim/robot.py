@@ -101,6 +101,22 @@ def rk4_integrate(
     return out
 
 
+def euler_integrate(state: np.ndarray, u: np.ndarray, beta: np.ndarray, period: float, substeps: int) -> np.ndarray:
+    """One step of the paper's discrete model (4) with the true parameters: x(k+1) =
+    x + T f(x, u), u held. Returns the states at every substep end (substeps, ..., 5), on the
+    straight line the step makes (its positions move along the heading at k at the speed at
+    k, so that line is the path, and collision checks on it are exact)."""
+    step = period * dynamics(state, u, beta)
+    fraction = (np.arange(1, substeps + 1) / substeps).reshape(-1, *([1] * step.ndim))
+    return state + fraction * step
+
+
+PLANTS = ("continuous", "euler")
+"""How the robots move over a period (`[simulation] plant`): "continuous", the model (1)
+integrated with RK4 (`rk4_integrate`); "euler", the paper's discrete model (4) itself
+(`euler_integrate`), which is what the paper's figures show (its u2 does not chatter)."""
+
+
 def saturate(u: np.ndarray, u_max: np.ndarray) -> np.ndarray:
     """Clip torques to the limits (2); the last guard before an input is applied."""
     return np.clip(u, -u_max, u_max)

@@ -17,11 +17,12 @@ import numpy as np
 
 from sim.avoidance import AvoidanceSettings, plan_request
 from sim.controller import ControllerSettings
+from sim.error_model import CONTROLLER_MODELS
 from sim.formation import SHAPES, Formation, FormationChange, FormationError, check_spacing
 from sim.obstacles import Obstacle, ObstacleError
 from sim.planner import PlanRequest
 from sim.reference import Circle, Reference, StraightLine, WaypointPath
-from sim.robot import RobotParams
+from sim.robot import PLANTS, RobotParams
 from sim.sdp import SOLVERS, WEIGHT_RANGES, Weights
 
 BUNDLED_SCENARIOS = Path(__file__).resolve().parent / "scenarios"
@@ -102,6 +103,8 @@ class Scenario:
     duration: float = 60.0
     seed: int = 0
     substeps: int = 10
+    plant: str = "continuous"
+    """How the robots move over a period: `sim.robot.PLANTS`."""
     controller: ControllerSettings = ControllerSettings()
     planner: AvoidanceSettings = AvoidanceSettings()
     description: str = ""
@@ -318,11 +321,14 @@ class _Parser:
             raise ScenarioError("name and description must be strings")
 
         simt = self.table(data, "simulation")
-        self.keys(simt, "[simulation]", {"period", "duration", "seed", "substeps"})
+        self.keys(simt, "[simulation]", {"period", "duration", "seed", "substeps", "plant"})
         period = self.number(simt, "period", "simulation", 0.5, lo=0.01, hi=10.0)
         duration = self.number(simt, "duration", "simulation", 60.0, lo=0.0, hi=1e5, lo_open=True)
         seed = self.integer(simt, "seed", "simulation", 0, 0, 2**63 - 1)
         substeps = self.integer(simt, "substeps", "simulation", 10, 1, 1000)
+        plant = simt.get("plant", "continuous")
+        if plant not in PLANTS:
+            raise ScenarioError(f"simulation.plant: expected {' or '.join(map(repr, PLANTS))}, got {plant!r}")
 
         params = self.robot(self.table(data, "robot"))
         robots = data.get("robots")
@@ -364,6 +370,7 @@ class _Parser:
             duration=duration,
             seed=seed,
             substeps=substeps,
+            plant=plant,
             controller=self.controller(self.table(data, "controller")),
             planner=self.planner(self.table(data, "planner")),
             sweep=self.table(data, "sweep"),
@@ -503,8 +510,14 @@ class _Parser:
         return Weights(**vals)
 
     def controller(self, tbl: dict[str, Any]) -> ControllerSettings:
-        self.keys(tbl, "[controller]", settable(ControllerSettings))
+        # input_bound is the theorem check's own switch (Remark 5), not a scenario's.
+        self.keys(tbl, "[controller]", settable(ControllerSettings) - {"input_bound"})
         d = ControllerSettings()
+        model = tbl.get("model", d.model)
+        if model not in CONTROLLER_MODELS:
+            raise ScenarioError(
+                f"controller.model: expected {' or '.join(map(repr, CONTROLLER_MODELS))}, got {model!r}"
+            )
         solver = tbl.get("solver", d.solver)
         if solver not in SOLVERS:
             raise ScenarioError(f"controller.solver: expected {' or '.join(map(repr, SOLVERS))}, got {solver!r}")
@@ -515,6 +528,7 @@ class _Parser:
             safety_filter=self.boolean(tbl, "safety_filter", "controller", d.safety_filter),
             keep_apart=self.boolean(tbl, "keep_apart", "controller", d.keep_apart),
             solver=solver,
+            model=model,
         )
 
     def planner(self, tbl: dict[str, Any]) -> AvoidanceSettings:
@@ -577,7 +591,13 @@ def scenario_toml(sc: Scenario) -> str:
     data: dict[str, Any] = {
         "name": sc.name,
         "description": sc.description,
-        "simulation": {"period": sc.period, "duration": sc.duration, "seed": sc.seed, "substeps": sc.substeps},
+        "simulation": {
+            "period": sc.period,
+            "duration": sc.duration,
+            "seed": sc.seed,
+            "substeps": sc.substeps,
+            "plant": sc.plant,
+        },
         "robot": {
             "mass": p.mass,
             "inertia": p.inertia,
@@ -602,6 +622,7 @@ def scenario_toml(sc: Scenario) -> str:
             "safety_filter": sc.controller.safety_filter,
             "keep_apart": sc.controller.keep_apart,
             "solver": sc.controller.solver,
+            "model": sc.controller.model,
         },
         # Every planner setting a scenario file has (all but the internal min_steps).
         "planner": {f.name: getattr(sc.planner, f.name) for f in fields(sc.planner) if f.name != "min_steps"},

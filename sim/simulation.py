@@ -24,7 +24,7 @@ from sim.formation import reshaped
 from sim.obstacles import Obstacle, point_segment_distance, swept_clearance
 from sim.planner import Plan
 from sim.reference import Reference, place_states
-from sim.robot import Team, rk4_integrate
+from sim.robot import Team, euler_integrate, rk4_integrate
 from sim.safety import filter_inputs
 from sim.scenario import Scenario
 from sim.sdp import WEIGHT_RANGES, Weights
@@ -210,7 +210,10 @@ class Simulation:
             u = apart.u
             self._steering, self._engaged, self._braked = steering, apart.conflicted | apart.held, intervened
         layer += time.perf_counter() - tick
-        dense = rk4_integrate(self.state, u, self.team.beta_true, sc.period, sc.substeps)
+        # [reading] "euler" is the paper's model (4) as the plant; the safety layers still
+        # predict on (1), which it follows to O(T^2): its collisions are counted all the same.
+        integrate = euler_integrate if sc.plant == "euler" else rk4_integrate
+        dense = integrate(self.state, u, self.team.beta_true, sc.period, sc.substeps)
         dense_t = t + sc.period * np.arange(1, sc.substeps + 1) / sc.substeps
         positions = np.concatenate([self.state[None, :, :2], dense[:, :, :2]])
         times = np.concatenate([[t], dense_t])

@@ -163,3 +163,31 @@ def test_the_measured_l2_gain_is_within_gamma(example1):
     gain, bound = measured_gain(example1, 30)
     assert bound == pytest.approx(1.2)
     assert 0.05 < gain < bound
+
+
+def sign_changes(u2: np.ndarray, dead_band: float = 1e-3) -> list[int]:
+    """Per robot, how often u2 (K, Na) changes sign between values beyond `dead_band` N m
+    (below it, past convergence, the sign is the solvers' rounding: they agree to ~1e-3)."""
+    signs = np.where(np.abs(u2) > dead_band, np.sign(u2), 0.0)
+    return [int(np.sum(np.diff(s[s != 0]) != 0)) for s in signs.T]
+
+
+@pytest.mark.parametrize(
+    "plant, model, most",
+    [("continuous", "euler", None), ("euler", "euler", 8), ("continuous", "hold", 8)],
+)
+def test_u2_chatters_only_where_the_plant_outruns_the_model(example1, plant, model, most):
+    """Issue 25 item 3: with the paper's Euler model (4) against the continuous plant, u2
+    changes sign at almost every one of the first 30 samples (27-29 per robot); with the
+    plant the model describes ("euler", as the paper's figures show) or the model with the
+    held torque's turn ("hold"), at most 8, and u2 stays inside its limit after the first move."""
+    sc = replace(example1, plant=plant, controller=replace(example1.controller, model=model))
+    _, _, log = run(sc, 15.0)
+    u2 = log["input"][:30, :, 1]
+    flips = sign_changes(u2)
+    assert_within_limits(sc, log)
+    if most is None:
+        assert min(flips) >= 25, flips
+    else:
+        assert max(flips) <= most, flips
+        assert np.abs(u2[1:]).max() < sc.params.u_max_array[1] - 1e-3

@@ -7,7 +7,7 @@ from scipy.optimize import minimize
 
 from sim.error_model import a_matrix, b1_matrix, b2_matrix
 from sim.formation import Formation, FormationError, hbar, stack_eta_sigma
-from sim.robot import RobotParams, rk4_integrate
+from sim.robot import RobotParams, euler_integrate, rk4_integrate
 from sim.sdp import Weights, worst_disturbance
 
 P = RobotParams()
@@ -78,6 +78,35 @@ def test_euler_error_step_is_the_lpv_model():
     # A linearises only cos/sin(phi_d + e3) v_d: the remaining gap is second order in e.
     assert np.max(np.abs(e_next - lpv)) < 0.02
     np.testing.assert_allclose(e_next[2:], lpv[2:], atol=1e-14)
+
+
+def test_the_euler_plant_is_the_models_step_and_the_hold_model_has_the_plants_heading():
+    """Issue 25 item 3. plant = "euler" moves by one step of (4) itself (here written out by
+    hand), on the straight line it makes; the controller model "hold" predicts the
+    continuous plant's next heading error exactly, where the paper's Euler row misses it
+    by the turn within the step, (T^2/2) beta2 u~2."""
+    T = 0.5
+    ref = np.array([0.3, -0.2, 0.4, 0.8, 0.05])
+    e = np.array([0.1, -0.2, 0.05, 0.1, -0.02])
+    u_d, u = np.array([0.2, -0.1]), np.array([0.5, 0.3])
+    dbeta = np.array([0.7, -0.4]) * P.dbeta_max
+    beta = P.beta_nominal + dbeta
+    xi = ref + e
+    by_hand = xi + T * np.array([xi[3] * np.cos(xi[2]), xi[3] * np.sin(xi[2]), xi[4], beta[0] * u[0], beta[1] * u[1]])
+    dense = euler_integrate(xi, u, beta, T, 4)
+    np.testing.assert_allclose(dense[-1], by_hand, atol=1e-15)
+    np.testing.assert_allclose(dense[1], xi + 0.5 * (by_hand - xi), atol=1e-15)  # halfway along the line
+
+    w = dbeta * u / P.dbeta_max
+    e_next = rk4_integrate(xi, u, beta, T, 50)[-1] - rk4_integrate(ref, u_d, P.beta_nominal, T, 50)[-1]
+    for model, gap in (("hold", 1e-12), ("euler", None)):
+        b2, b1 = b2_matrix(T, P.beta_nominal, model), b1_matrix(T, P.dbeta_max, model)
+        heading = (a_matrix(T, ref[3], ref[2], e[2]) @ e + b2 @ (u - u_d) + b1 @ w)[2]
+        if gap is not None:
+            assert heading == pytest.approx(e_next[2], abs=gap)
+        else:  # the Euler row misses exactly the within-step turn
+            turn = 0.5 * T**2 * (beta[1] * u[1] - P.beta_nominal[1] * u_d[1])
+            assert e_next[2] - heading == pytest.approx(turn, abs=1e-12) and abs(turn) > 0.05
 
 
 def example_formation():

@@ -162,3 +162,20 @@ def test_the_sdp_solver_is_chosen_in_the_file_and_written_back():
     assert sc.controller.solver == "structured"
     assert parse_scenario(scenario_toml(sc)).controller.solver == "structured"
     assert parse_scenario(GOOD).controller.solver == "clarabel"
+
+
+def test_the_plant_and_the_controllers_model_are_chosen_in_the_file_and_written_back():
+    """Issue 25 item 3: [simulation] plant and [controller] model, refused in words when
+    unknown; input_bound, the theorem check's own switch, was taken and silently ignored."""
+    sc = parse_scenario(GOOD + '[simulation]\nplant = "euler"\n[controller]\nmodel = "hold"\n')
+    assert (sc.plant, sc.controller.model) == ("euler", "hold")
+    again = parse_scenario(scenario_toml(sc))
+    assert (again.plant, again.controller.model) == ("euler", "hold")
+    plain = parse_scenario(GOOD)
+    assert (plain.plant, plain.controller.model) == ("continuous", "euler")
+    with pytest.raises(ScenarioError, match=r"simulation\.plant: expected 'continuous' or 'euler', got 'rk45'"):
+        parse_scenario(GOOD + '[simulation]\nplant = "rk45"\n')
+    with pytest.raises(ScenarioError, match=r"controller\.model: expected 'euler' or 'hold', got 3"):
+        parse_scenario(GOOD + "[controller]\nmodel = 3\n")
+    with pytest.raises(ScenarioError, match="input_bound"):
+        parse_scenario(GOOD + "[controller]\ninput_bound = false\n")
