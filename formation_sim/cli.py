@@ -5,6 +5,7 @@ formation-sim theorem SCENARIO [--steps N] [--w-scale C] [--random-w] [--seed S]
 formation-sim export RUN [--html FILE] [--mp4 FILE] [--gif FILE] [--fps N] [--speed X]
 formation-sim replay RUN [--host H] [--port P]
 formation-sim bench [--quick]
+formation-sim figures --out DIR [--duration S]
 """
 
 from __future__ import annotations
@@ -483,6 +484,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--soak-records", type=lambda s: max(10, _natural(s)), default=14400, help="its record cap")
     bench.set_defaults(fn=cmd_bench)
+    figures = sub.add_parser("figures", help="the paper's Figures 1-4 from our runs, with a page beside the paper's")
+    figures.add_argument("--out", required=True, help="output directory")
+    figures.add_argument("--duration", type=_positive, default=None, help="simulated seconds (default: each example's)")
+    figures.set_defaults(fn=cmd_figures)
     warm = sub.add_parser("warm", help="compile the structured SDP solver now (the Dockerfile and CI do)")
     warm.set_defaults(fn=cmd_warm)
     return p
@@ -514,6 +519,15 @@ def ready_for(scenario: Scenario) -> None:
     """The structured solver made ready, said if slow, before a run that uses it starts."""
     if scenario.controller.solver == "structured":
         warm_solver()
+
+
+def cmd_figures(args: argparse.Namespace) -> int:
+    from formation_sim.figures import paper_runs, write_figures
+
+    out = writable_dir(args.out)
+    for path in write_figures(paper_runs(args.duration), out):
+        print(path)
+    return 0
 
 
 def cmd_warm(args: argparse.Namespace) -> int:

@@ -377,3 +377,10 @@ def summary(sim: Simulation, wall_time: float) -> dict[str, Any]:
         "obstacles": [o.as_dict() for o in sim.obstacles],
         "metrics": metrics(sim, wall_time).as_dict() if sim.records else {"steps": 0},
     }
+
+
+def sign_changes(u2: np.ndarray, dead_band: float = 1e-3) -> list[int]:
+    """Per robot, how often u2 (K, Na) changes sign between values beyond `dead_band` N m
+    (below it, past convergence, the sign is the solvers' rounding: they agree to ~1e-3)."""
+    signs = np.where(np.abs(u2) > dead_band, np.sign(u2), 0.0)
+    return [int(np.sum(np.diff(s[s != 0]) != 0)) for s in signs.T]

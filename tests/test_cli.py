@@ -253,3 +253,38 @@ def test_a_slow_first_solver_load_says_what_it_is(monkeypatch):
     monkeypatch.setattr(structured_sdp, "warm", lambda: heard.wait(30))  # a compile, as long as it takes
     cli.warm_solver(announce_after=0.01, say=lambda text: (said.append(text), heard.set()))
     assert said == [cli.SLOW_LOAD_NOTE] and "once per install" in said[0]
+
+
+def test_figures_draws_the_papers_four_and_says_what_differs(tmp_path, capsys):
+    """Issue 25 item 3: `formation-sim figures` writes Figures 1-4 from the Euler-plant runs
+    and a page whose numbers are the runs' own (recomputed here from the logs)."""
+    import html
+    import re
+
+    from matplotlib.image import imread
+
+    from formation_sim import figures
+    from formation_sim.cli import main
+
+    assert main(["figures", "--out", str(tmp_path), "--duration", "16"]) == 0
+    names = {Path(line).name for line in capsys.readouterr().out.split()}
+    assert names == {"fig1.png", "fig2.png", "fig3.png", "fig4.png", "figures.html"}
+    for name in ("fig1.png", "fig3.png", "fig4.png"):
+        pixels = imread(tmp_path / name)
+        assert pixels.shape[0] > 300 and np.ptp(pixels[..., :3]) > 0.5  # drawn, not blank
+
+    runs = figures.paper_runs(16.0)
+    ex1 = runs["example1"][0]
+    u2 = ex1["input"][:30, :, 1]
+    by_hand = []
+    for j in range(u2.shape[1]):
+        s = np.sign(u2[:, j][np.abs(u2[:, j]) > 1e-3])
+        by_hand.append(int(np.sum(s[1:] != s[:-1])))
+    assert max(by_hand) <= 8  # the Euler plant: no sample-by-sample alternation
+    page = (tmp_path / "figures.html").read_text()
+    cells = [html.unescape(c) for c in re.findall(r"<td>(.*?)</td>", page)]
+    assert len(cells) == 9 and cells[0] == "1, 2" and cells[6] == "4"
+    assert f"first 30 samples (beyond 1e-3 N m): {by_hand}" in cells[5]
+    assert f"|u2| {np.abs(ex1['input'][..., 1]).max():.2f} N m" in cells[5]
+    assert f"Lowest robot y {ex1['dense_state'][..., 1].min():.2f} m" in cells[2]
+    assert figures.sign_changes(u2) == by_hand

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sim.formation import Formation
-from sim.log import formation_error
+from sim.log import formation_error, sign_changes
 from sim.reference import Circle, WaypointPath
 from sim.simulation import Simulation
 from sim.theorem import altered, check_theorem
@@ -163,13 +163,6 @@ def test_the_measured_l2_gain_is_within_gamma(example1):
     gain, bound = measured_gain(example1, 30)
     assert bound == pytest.approx(1.2)
     assert 0.05 < gain < bound
-
-
-def sign_changes(u2: np.ndarray, dead_band: float = 1e-3) -> list[int]:
-    """Per robot, how often u2 (K, Na) changes sign between values beyond `dead_band` N m
-    (below it, past convergence, the sign is the solvers' rounding: they agree to ~1e-3)."""
-    signs = np.where(np.abs(u2) > dead_band, np.sign(u2), 0.0)
-    return [int(np.sum(np.diff(s[s != 0]) != 0)) for s in signs.T]
 
 
 @pytest.mark.parametrize(
