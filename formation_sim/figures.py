@@ -4,6 +4,10 @@ and a page that sets what the paper's text and tick labels say beside what ours 
 
 Both examples run with `plant = "euler"`: the paper's figures show its discrete model (4)
 (its u2 does not alternate sign at every sample, as it does against the continuous plant).
+And without the team layer (`keep_apart`), which the paper does not have: it predicts on
+the continuous model (1), and against the Euler plant it once held Example 2's robot 3 back
+into a swing that left it 3 m off its place at 14 s (0.03 m without it). The page gives the
+least separation of the robots, so a run where they touch would show it.
 """
 
 from __future__ import annotations
@@ -32,7 +36,8 @@ def paper_runs(duration: float | None = None) -> dict[str, tuple[dict[str, np.nd
 
     out = {}
     for name in ("example1", "example2_paper"):
-        sc = replace(load_scenario(find_scenario(name)), plant="euler")
+        sc = load_scenario(find_scenario(name))
+        sc = replace(sc, plant="euler", controller=replace(sc.controller, keep_apart=False))
         with Simulation(sc) as sim:
             sim.run(duration)
             out[name] = (log_arrays(sim), list(sim.obstacles))
@@ -53,7 +58,8 @@ def comparison(runs: dict[str, tuple[dict[str, np.ndarray], list[Obstacle]]]) ->
             "The team dips below y = 0 to pass the strip -1.5 <= x <= 1, y >= 0, keeps its "
             "formation and rejoins the line; plotted over y in [-2.5, 2] (its x axis, [-10, 60], "
             "cannot hold x_d = t - 50 over the 80 s: that spans [-50, 30]).",
-            f"Lowest robot y {y1.min():.2f} m; least clearance {ex1['clearance'].min():.3f} m; "
+            f"Lowest robot y {y1.min():.2f} m; least clearance {ex1['clearance'].min():.3f} m; least separation "
+            f"of two robots {ex1['separation'].min():.3f} m; "
             f"at t = {ex1['t'][-1]:.0f} s the formation error is "
             f"{shape_error:.3f} m "
             f"and x spans [{ex1['dense_state'][..., 0].min():.1f}, {ex1['dense_state'][..., 0].max():.1f}] m.",
@@ -88,7 +94,8 @@ def comparison(runs: dict[str, tuple[dict[str, np.ndarray], list[Obstacle]]]) ->
             "to let it pass, and carry on; the figure's y range is [-2, 2].",
             f"A robot reverses {backing}; robot 1 passes x = 0.5 at "
             f"{passes}; robot y within "
-            f"[{y2.min():.2f}, {y2.max():.2f}] m; least clearance {ex2['clearance'].min():.3f} m; "
+            f"[{y2.min():.2f}, {y2.max():.2f}] m; least clearance {ex2['clearance'].min():.3f} m; least "
+            f"separation {ex2['separation'].min():.3f} m; "
             f"{fallback} of {ex2['fallback'].size} robot-steps on the fallback law.",
         )
     )
@@ -180,7 +187,8 @@ def write_figures(runs: dict[str, tuple[dict[str, np.ndarray], list[Obstacle]]],
         "<style>body{font-family:sans-serif;max-width:70em;margin:auto}td{vertical-align:top;"
         "padding:.3em;border-top:1px solid #ccc}img{max-width:100%}</style>"
         "<h1>The paper's figures, and ours</h1><p>Both examples on the Euler plant (the paper's "
-        "model (4)); Example 2 in the reading of <code>example2_paper.toml</code>.</p>"
+        "model (4)) and without the team layer, as the paper has them; Example 2 in the reading "
+        "of <code>example2_paper.toml</code>.</p>"
         f"<table><tr><th>Figure</th><th>The paper</th><th>Ours</th></tr>{rows}</table>{images}",
         encoding="utf-8",
     )
