@@ -353,6 +353,7 @@ class _Parser:
                 "robots: give param_error for every robot or for none (none: drawn from simulation.seed)"
             )
         param_error = None if errors[0] is None else np.stack(errors)
+        self.apart_at_start(np.stack(initial)[:, :2], np.asarray(radii))
 
         return Scenario(
             name=name,
@@ -502,6 +503,20 @@ class _Parser:
             except ObstacleError as exc:
                 raise ScenarioError(f"{path}: {exc}") from None
         return tuple(out)
+
+    @staticmethod
+    def apart_at_start(positions: np.ndarray, radii: np.ndarray) -> None:
+        """Two robots whose discs overlap at t = 0 would be a collision from the first
+        instant, which no controller can avoid: refused, naming them."""
+        gap = np.linalg.norm(positions[:, None] - positions[None], axis=2) - (radii[:, None] + radii[None])
+        i, j = np.triu_indices(len(positions), 1)
+        touching = np.flatnonzero(gap[i, j] < 0.0)
+        if len(touching):
+            a, b = int(i[touching[0]]), int(j[touching[0]])
+            raise ScenarioError(
+                f"robots[{a + 1}] and robots[{b + 1}]: their discs overlap at the start by "
+                f"{-gap[a, b]:.3g} m (radii {radii[a]:g} and {radii[b]:g} m): start them further apart"
+            )
 
     def weights(self, tbl: dict[str, Any]) -> Weights:
         self.keys(tbl, "[weights]", set(WEIGHT_RANGES))

@@ -230,7 +230,9 @@ ONE = "[[robots]]\ninitial = [0, 0, 0, 0, 0]\n"
         ("[simulation]\nperiod = 1e-6\n" + ONE, r"simulation\.period: must be >= 0\.01"),
         (ONE + "".join(box_toml(5 + 2 * k, 0) for k in range(51)), "obstacles: at most 50"),
         (
-            "[simulation]\nsubsteps = 1000\n" + ONE * 3 + "[formation]\nedges = [[1, 2], [1, 3]]\n"
+            "[simulation]\nsubsteps = 1000\n"
+            + "".join(ONE.replace("[0, 0,", f"[{-k}, 0,") for k in range(3))
+            + "[formation]\nedges = [[1, 2], [1, 3]]\n"
             "offsets = [[-1, 0], [-2, 0]]\n"
             + "".join(box_toml(5 + 2 * k, 0, "velocity = [0.1, 0]\n") for k in range(20)),
             "cost: one step is 3 robots x 1000 substeps",

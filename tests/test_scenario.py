@@ -179,3 +179,11 @@ def test_the_plant_and_the_controllers_model_are_chosen_in_the_file_and_written_
         parse_scenario(GOOD + "[controller]\nmodel = 3\n")
     with pytest.raises(ScenarioError, match="input_bound"):
         parse_scenario(GOOD + "[controller]\ninput_bound = false\n")
+
+
+def test_robots_overlapping_at_the_start_are_refused_by_name():
+    """A stranger's run: two robots started on top of each other were taken, a collision
+    from the first instant that no controller can avoid."""
+    assert parse_scenario(GOOD.replace("initial = [-1, 0,", "initial = [-0.61, 0,")).n_robots == 2  # 1 cm apart
+    with pytest.raises(ScenarioError, match=r"robots\[1\] and robots\[2\]: their discs overlap at the start by 0\.1 m"):
+        parse_scenario(GOOD.replace("initial = [-1, 0,", "initial = [-0.5, 0,"))
