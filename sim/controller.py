@@ -64,6 +64,11 @@ class ControllerSettings:
     behind it; `sim.sdp.SOLVERS`). Not yet the default: its slightly different inputs
     leave one of the random set-ups' robots short of its place (seed 7, 3.7 m), where
     Clarabel's arrive, a liveness fragility of the team layer (issue 22) it exposes."""
+    cover_plant_turn: bool = False
+    """Solve a robot's SDP again, over a wider Omega_i(k), where its input would turn it out
+    of its Omega within the step (`next_heading_errors`). Off by default until its effect
+    on every random set-up is measured (it changes the motion where it acts: about 1% more
+    solves there)."""
     model: str = "euler"
     """The error model of the SDP: the paper's (4), or "hold" (`sim.error_model.CONTROLLER_MODELS`)."""
     input_bound: bool = True
@@ -267,7 +272,7 @@ class TeamController:
         beta2 = self.params.beta_nominal[1]
         beta2_box = (beta2 - self.params.dbeta_max[1], beta2 + self.params.dbeta_max[1])
         kept = np.zeros(n, dtype=bool)
-        for _ in range(COVER_ROUNDS):
+        for _ in range(COVER_ROUNDS if self.settings.cover_plant_turn else 0):
             # The plant's next heading error in Omega_i(k) too (see next_heading_errors):
             # a robot whose input would leave it is solved again over a range that covers it.
             # A widened SDP that fails keeps the solution it had (and is not widened again).

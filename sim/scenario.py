@@ -542,6 +542,7 @@ class _Parser:
             workers=self.integer(tbl, "workers", "controller", d.workers, 1, 64),
             safety_filter=self.boolean(tbl, "safety_filter", "controller", d.safety_filter),
             keep_apart=self.boolean(tbl, "keep_apart", "controller", d.keep_apart),
+            cover_plant_turn=self.boolean(tbl, "cover_plant_turn", "controller", d.cover_plant_turn),
             solver=solver,
             model=model,
         )
@@ -636,6 +637,7 @@ def scenario_toml(sc: Scenario) -> str:
             "workers": sc.controller.workers,
             "safety_filter": sc.controller.safety_filter,
             "keep_apart": sc.controller.keep_apart,
+            "cover_plant_turn": sc.controller.cover_plant_turn,
             "solver": sc.controller.solver,
             "model": sc.controller.model,
         },

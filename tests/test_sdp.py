@@ -169,7 +169,7 @@ def test_the_polytope_holds_this_sample_and_the_plants_next(example1):
     from sim.error_model import a_matrix
     from sim.simulation import Simulation
 
-    sc = replace(example1, obstacles=())
+    sc = replace(example1, obstacles=(), controller=replace(example1.controller, cover_plant_turn=True))
     entries = [(0, 2), (1, 2), (0, 3), (1, 3)]
     with Simulation(sc) as sim:
         sim.run(20.0)
