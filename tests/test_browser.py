@@ -437,7 +437,8 @@ def test_timeline_scrubs_the_live_run(browser):
         assert np.allclose(shown, log["dense_state"][0, :, :2], atol=2e-3)
         assert np.ptp(scene._plan.points[..., :2]) == 0  # no plan yet at 0 s (an empty line is one point)
         wait_for(lambda: "Showing t = 0.00 s" in scene.status.content, 5, "the status to say what is shown")
-        assert scene.plots.u1.data[0][-1] == 0.0  # the plots end at the time shown
+        # The plots end at the time shown (redrawn on the scene's own beat: waited for).
+        wait_for(lambda: scene.plots.u1.data[0][-1] == 0.0, 10, "the plots to end at 0 s")
         # A preset aims at the team shown (it once aimed at the live team, off the screen).
         scene._follow_boxes[client.client_id].value = False
         page.get_by_role("button", name="Fit team").click()
@@ -462,9 +463,12 @@ def test_timeline_scrubs_the_live_run(browser):
         # Live: the robots where the run is now.
         page.get_by_role("button", name="Live").click()
         wait_for(lambda: scene.timeline.shown is None and scene._drawn_time is None, 10, "Live")
-        time.sleep(0.5)
-        shown = np.array([robot.position[:2] for robot in scene._robots])
-        assert np.linalg.norm(shown - loop.snapshot.state[:, :2], axis=1).max() < 1.0
+
+        def off_now() -> float:  # the robots drawn against where the run is (it goes on)
+            shown = np.array([robot.position[:2] for robot in scene._robots])
+            return float(np.linalg.norm(shown - loop.snapshot.state[:, :2], axis=1).max())
+
+        wait_for(lambda: off_now() < 1.0, 10, "the robots drawn where the run is now")
         assert scene._recorded_obstacles == []
         page.close()
 
