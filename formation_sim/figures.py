@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from formation_sim.plots import COLOURS, MARKERS, _draw_obstacle
+from formation_sim.plots import COLOURS, MARKERS, _draw_obstacle, draw_snapshot
 from sim.log import formation_error, sign_changes
 from sim.obstacles import Obstacle
 
@@ -165,12 +165,7 @@ def write_figures(runs: dict[str, tuple[dict[str, np.ndarray], list[Obstacle]]],
     fig, axes = plt.subplots(2, 4, figsize=(13, 5.5), sharex=True, sharey=True)
     for ax, tt in zip(axes.ravel(), times, strict=True):
         k = int(np.argmin(np.abs(t - tt)))
-        for o in obstacles:
-            _draw_obstacle(ax, o, float(t[k]), 0.6)
-        for i in range(n):
-            c = COLOURS[i % len(COLOURS)]
-            ax.plot(state[: k + 1, i, 0], state[: k + 1, i, 1], color=c, lw=0.8)
-            ax.plot(state[k, i, 0], state[k, i, 1], MARKERS[i % len(MARKERS)], color=c, ms=6)
+        draw_snapshot(ax, state, t, k, obstacles, 6)
         ax.set(title=f"t = {t[k]:.1f} s", xlim=(-8.0, 8.0), ylim=(-2.0, 2.0))
         ax.grid(alpha=0.3)
     fig.suptitle("Figure 4: the robots and the moving obstacle")

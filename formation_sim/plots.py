@@ -35,6 +35,16 @@ def _draw_obstacle(ax, obstacle: Obstacle, t: float, alpha: float = 0.35, edge: 
     ax.add_patch(Polygon(poly, closed=True, facecolor="0.4", edgecolor=edge, alpha=alpha, lw=0.8))
 
 
+def draw_snapshot(ax, state: np.ndarray, t: np.ndarray, k: int, obstacles: list[Obstacle], ms: float) -> None:
+    """One panel of a Figure 4: the obstacles and each robot (its track so far) at sample k."""
+    for o in obstacles:
+        _draw_obstacle(ax, o, float(t[k]), 0.6)
+    for i in range(state.shape[1]):
+        c = COLOURS[i % len(COLOURS)]
+        ax.plot(state[: k + 1, i, 0], state[: k + 1, i, 1], color=c, lw=0.8)
+        ax.plot(state[k, i, 0], state[k, i, 1], MARKERS[i % len(MARKERS)], color=c, ms=ms)
+
+
 def obstacle_times(obstacle: Obstacle, t: np.ndarray, t_close: float) -> list[tuple[float, float]]:
     """When to draw an obstacle on a whole-run figure, as (time, opacity): a static one once;
     a moving one faintly along its path (its swept region) and solidly at t_close, the
@@ -176,12 +186,7 @@ def write_plots(
         centre_x = float(state[k_close, 0, 0])
         fig, axes = plt.subplots(2, 4, figsize=(14, 6.5), sharex=True, sharey=True)
         for ax, k in zip(axes.ravel(), snaps, strict=True):
-            for o in obstacles:
-                _draw_obstacle(ax, o, float(t[k]), 0.6)
-            for i in range(n):
-                c = COLOURS[i % len(COLOURS)]
-                ax.plot(state[: k + 1, i, 0], state[: k + 1, i, 1], color=c, lw=0.8)
-                ax.plot(state[k, i, 0], state[k, i, 1], MARKERS[i % len(MARKERS)], color=c, ms=7)
+            draw_snapshot(ax, state, t, k, obstacles, 7)
             ax.set_title(f"t = {t[k]:.1f} s", fontsize=9)
             ax.set_aspect("equal")
             ax.grid(alpha=0.3)
