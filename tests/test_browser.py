@@ -7,6 +7,7 @@ import json
 import os
 import re
 import shutil
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -72,6 +73,14 @@ def project(camera, canvas: dict, point: np.ndarray) -> tuple[float, float]:
     pc = r.T @ (np.asarray(point, float) - camera.position)
     f = 0.5 * canvas["height"] / np.tan(camera.fov / 2)
     return canvas["x"] + canvas["width"] / 2 + f * pc[0] / pc[2], canvas["y"] + canvas["height"] / 2 + f * pc[1] / pc[2]
+
+
+def drawn_radius(camera, canvas: dict, point: np.ndarray, radius: float) -> float:
+    """How many pixels a disc of `radius` m at a world point spans (its radius) through the
+    camera: far off along the view, a robot is a speck, on the canvas but not seen."""
+    r = tf.SO3(np.asarray(camera.wxyz)).as_matrix()
+    depth = (r.T @ (np.asarray(point, float) - camera.position))[2]
+    return 0.5 * canvas["height"] / np.tan(camera.fov / 2) * radius / depth if depth > 0 else 0.0
 
 
 def test_scene_slider_and_drag(live, browser):
@@ -568,38 +577,87 @@ def scene_in(page, http: str):
     return next(f for f in page.frames if f.url.startswith(page.evaluate("document.getElementById('scene').src")))
 
 
-def unseen_robots(frame, client, scene, offset=(0.0, 0.0)) -> list[str]:
-    """The robots a person cannot see: each robot as drawn, projected through the camera
-    the page reports, must land on the canvas and on nothing laid over it (the element at
-    that pixel is the canvas itself). offset: where the frame sits in the page."""
+def unseen_robots(
+    frame, client, scene, offset=(0.0, 0.0), drawn: np.ndarray | None = None, least_px: float = 0.0
+) -> list[str]:
+    """The robots a person cannot see: each robot as drawn (x, y; by default where the scene
+    has it now), projected through the camera the page reports, must land on the canvas and
+    on nothing laid over it (the element at that pixel is the canvas itself), and be drawn
+    at least `least_px` pixels in radius. offset: where the frame sits in the page."""
     canvas = frame.locator("canvas").first.bounding_box()
-    points = [project(client.camera, canvas, np.r_[robot.position[:2], 0.12]) for robot in list(scene._robots)]
+    drawn = np.array([robot.position[:2] for robot in list(scene._robots)]) if drawn is None else drawn
+    points = [project(client.camera, canvas, np.r_[xy, 0.12]) for xy in drawn]
+    radii = scene.loop.snapshot.radii
+    sizes = [drawn_radius(client.camera, canvas, np.r_[xy, 0.12], r) for xy, r in zip(drawn, radii, strict=True)]
     local = [[x - offset[0], y - offset[1]] for x, y in points]
     tags = frame.evaluate(
         "(pts) => pts.map(([x, y]) => { const e = document.elementFromPoint(x, y); return e ? e.tagName : 'none'; })",
         local,
     )
     problems = []
-    for i, ((x, y), tag) in enumerate(zip(points, tags, strict=True)):
+    for i, ((x, y), tag, size) in enumerate(zip(points, tags, sizes, strict=True)):
         inside = canvas["x"] < x < canvas["x"] + canvas["width"] and canvas["y"] < y < canvas["y"] + canvas["height"]
-        if not inside or tag != "CANVAS":
-            where = "off the canvas" if not inside else f"under {tag}"
+        if not inside or tag != "CANVAS" or size < least_px:
+            where = "off the canvas" if not inside else f"under {tag}" if tag != "CANVAS" else f"{size:.1f} px, a speck"
             problems.append(f"robot {i + 1} at ({x:.0f}, {y:.0f}) {where}")
     return problems
 
 
-def team_seen(frame, client, scene, offset, what: str, timeout: float = 20.0) -> None:
+def smallest_drawn(frame, client, scene) -> float:
+    """The radius (pixels) of the robot drawn smallest, where the scene has them now."""
+    canvas = frame.locator("canvas").first.bounding_box()
+    drawn = [np.r_[robot.position[:2], 0.12] for robot in list(scene._robots)]
+    return min(drawn_radius(client.camera, canvas, p, a) for p, a in zip(drawn, scene.loop.snapshot.radii, strict=True))
+
+
+def team_seen(frame, client, scene, offset, what: str, timeout: float = 20.0, least_px: float = 0.0) -> None:
     last: list[str] = []
 
     def seen() -> bool:
         nonlocal last
-        last = unseen_robots(frame, client, scene, offset)
+        last = unseen_robots(frame, client, scene, offset, least_px=least_px)
         return not last
 
     try:
         wait_for(seen, timeout, what)
     except AssertionError:
         raise AssertionError(f"{what}: {last}") from None
+
+
+LAG = 10.0
+"""How far (s) a page's camera report may lag the scene while it plays; paused, it must
+catch up (team_seen)."""
+
+
+class TeamDrawn:
+    """Where the scene drew the team, sampled 20 times a second. A page draws the team as
+    it was when it made its camera report, and on a loaded machine that report lagged the
+    scene by seconds: at 10x speed the team had moved 10-20 m on, and a look that put the
+    team of now through the camera of then found it off the canvas (a CI run failed so)."""
+
+    def __init__(self, scene) -> None:
+        self.samples: list[tuple[float, np.ndarray]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, args=(scene,), daemon=True)
+        self._thread.start()
+
+    def _sample(self, scene) -> None:
+        while not self._stop.wait(0.05):
+            self.samples.append((time.monotonic(), np.array([r.position[:2] for r in list(scene._robots)])))
+
+    def when_looked_at(self, look_at: np.ndarray, within: float) -> np.ndarray | None:
+        """The team as drawn when its middle was at `look_at` (where a following camera
+        puts it), in the last `within` s; None if it was not there (within 1 m)."""
+        now = time.monotonic()
+        recent = [team for at, team in self.samples if now - at <= within and len(team)]
+        if not recent:
+            return None
+        miss = [float(np.linalg.norm(team.mean(axis=0) - np.asarray(look_at)[:2])) for team in recent]
+        return recent[int(np.argmin(miss))] if min(miss) < 1.0 else None
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 def frame_offset(page) -> tuple[float, float]:
@@ -660,7 +718,12 @@ def test_every_robot_is_seen_through_a_whole_run(browser, name):
         client = newest_client(scene, known)
         offset = frame_offset(page)
         team_seen(frame, client, scene, offset, f"{name} opened")
+        # The follow moves the view and keeps its zoom: a team left behind drove off towards
+        # the horizon, where each robot is on the canvas but a speck (example1 without the
+        # follow ended 100 m off, drawn 1.3 px where it opened at 5.8 px).
+        least = 0.5 * smallest_drawn(frame, client, scene)
         loop.call(lambda: loop.set_speed(10.0))
+        drawn = TeamDrawn(scene)
         # The run is looked at while it plays, and it is paused at 16 points spread over
         # it so that every part of it is looked at however slowly each look is answered
         # (on a loaded machine a look took over 3 s, so a free run of 8 s got two looks).
@@ -669,15 +732,25 @@ def test_every_robot_is_seen_through_a_whole_run(browser, name):
             loop.call(lambda: loop.set_running(True))
             while loop.snapshot.t < stop and not loop.snapshot.finished:
                 assert time.monotonic() < end, f"{name} did not finish"
-                problems = unseen_robots(frame, client, scene, offset)
+                problems = unseen_robots(frame, client, scene, offset, least_px=least)
+                if problems:  # the page's camera report may lag: the team as it was then
+                    look_at = np.asarray(client.camera.look_at)
+                    then = drawn.when_looked_at(look_at, within=LAG)
+                    assert then is not None, (
+                        f"{name} at t = {loop.snapshot.t:.1f} s: the camera looks at {look_at[:2].round(2)}, "
+                        f"where the team was not in the last {LAG:.0f} s: {problems}"
+                    )
+                    problems = unseen_robots(frame, client, scene, offset, then, least)
                 assert not problems, f"{name} at t = {loop.snapshot.t:.1f} s: {problems}"
                 time.sleep(0.5)
             loop.call(lambda: loop.set_running(False))
             # Paused, the follow has nothing to chase: the team must be seen once the
             # tab's camera report catches up with what the scene last put.
-            team_seen(frame, client, scene, offset, f"{name} paused at t = {loop.snapshot.t:.1f} s", timeout=10.0)
+            at = f"{name} paused at t = {loop.snapshot.t:.1f} s"
+            team_seen(frame, client, scene, offset, at, timeout=10.0, least_px=least)
             if loop.snapshot.finished:
                 break
+        drawn.stop()
         assert loop.snapshot.finished, f"{name} stopped at t = {loop.snapshot.t:.1f} s"
         page.screenshot(path=str(ARTIFACTS / f"browser-run-{name}.png"))
         page.close()
