@@ -349,23 +349,17 @@ STRANDED = {29}
 each other)."""
 
 
-HANGS = {50}
-"""Random set-ups left out: with today's packages (cvxpy 1.9.4, highspy 1.16.1) the
-planner's MILP on seed 50 does not end (over 26 minutes in HiGHS, on the last landed code
-too; `mip_max_nodes`, `mip_max_leaves` and `simplex_iteration_limit` do not bound it). A
-planner defect, open: the run would never finish."""
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "seeds",
-    [range(0, 8), range(8, 33), [s for s in range(33, 58) if s not in HANGS]],
+    [range(0, 8), range(8, 33), range(33, 58)],
     ids=["bench", "8-32", "33-57"],
 )
 def test_random_setups_keep_apart_and_arrive(seeds):
     """The bench's quick set-ups (seeds 0-7: 6 of 8 had robots overlapping, up to 0.52 m
     deep) and 50 more: no two discs touch, nothing touches an obstacle, no torque beyond a
-    limit, every robot within 0.1 m of its place at the end where there is room."""
+    limit, every robot within 0.1 m of its place at the end where there is room. Seed 50's
+    first plan once never ended in HiGHS (a RINS/RENS sub-MIP: 26+ minutes; now 116 s in all)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 

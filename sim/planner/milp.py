@@ -63,8 +63,17 @@ def solve_milp(
     prob = cp.Problem(cp.Minimize(cp.norm1(z[lin.nx :]) + PENALTY * miss), cons)
     try:
         if solver == cp.HIGHS:
-            # One thread: HiGHS's MIP is then deterministic on any machine.
-            opts = {"mip_rel_gap": MIP_GAP, "mip_max_nodes": max_nodes, "threads": 1}
+            # One thread: HiGHS's MIP is then deterministic on any machine. No RINS or RENS:
+            # with highspy 1.16.1 one of their sub-MIPs never returned on a random set-up's
+            # first plan (seed 50: 26+ min, no incumbent, past the node limit, which does not
+            # reach inside a sub-MIP); without them that plan stops at the node limit (58 s).
+            opts = {
+                "mip_rel_gap": MIP_GAP,
+                "mip_max_nodes": max_nodes,
+                "threads": 1,
+                "mip_heuristic_run_rins": False,
+                "mip_heuristic_run_rens": False,
+            }
             prob.solve(solver=solver, **opts, **({} if time_limit is None else {"time_limit": time_limit}))
         else:
             prob.solve(solver=solver)
