@@ -28,11 +28,15 @@ MAX_BODY = 1_000_000
 
 
 def json_safe(value: Any) -> Any:
-    """value with every non-finite float replaced by its name ("nan", "inf")."""
+    """value with every non-finite float replaced by its name ("nan", "inf"), and every
+    string that UTF-8 cannot hold (a lone surrogate, which JSON's "\\ud800" can send) by its
+    escape: the default handler's echo of it was a UnicodeEncodeError, a 500."""
     if isinstance(value, float) and not math.isfinite(value):
         return str(value)
+    if isinstance(value, str):
+        return value.encode("utf-8", "backslashreplace").decode("utf-8")
     if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
+        return {json_safe(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [json_safe(v) for v in value]
     return value

@@ -51,6 +51,7 @@ HEAVY = (
 """62 robots, period 0.01, 50 obstacles of 64 corners: within every size limit, it once took
 184 s to load, every command a 503 meanwhile."""
 
+JSON = {"content-type": "application/json"}
 CASES = [
     # (what, method, url, headers, body (json, or bytes), status, words in the answer)
     (
@@ -106,6 +107,11 @@ CASES = [
     ("an Origin with port 99999", "post", "/api/play", {"origin": "http://127.0.0.1:99999"}, {}, 403, "may not"),
     ("a Host [::1", "post", "/api/play", {"host": "[::1"}, {}, 400, "malformed Host"),
     ("JSON that says jsonx", "post", "/api/play", {"content-type": "application/jsonx"}, b"{}", 415, "must be JSON"),
+    # A lone surrogate escape: the refusal's echo of it could not be encoded, a 500 (a probe).
+    ("a lone surrogate as TOML", "post", "/api/scenario", JSON, rb'{"toml": "\ud800"}', 422, "\\ud800"),
+    ("a lone surrogate as a weight", "put", "/api/weights", JSON, rb'{"gamma": "\udfff"}', 422, "gamma"),
+    ("a lone surrogate as a key", "put", "/api/obstacles/obstacle-1", JSON, rb'{"\ud800": 1}', 422, "\\ud800"),
+    ("a lone surrogate as a link", "post", "/api/link", JSON, rb'{"setup": "\ud800"}', 422, "setup"),
 ]
 
 
