@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, create_model,
 from server.rules import check_speed
 from sim.formation import SHAPES, FormationChange
 from sim.obstacles import Obstacle
-from sim.scenario import COORDINATE_LIMIT, MAX_CORNERS
+from sim.scenario import COORDINATE_LIMIT, MAX_CORNERS, TIME_LIMIT
 from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES, Weights
 
 Number = Annotated[float, Field(strict=True)]
@@ -83,7 +83,7 @@ class ObstacleCreate(BaseModel):
     normals: list[Point] | None = Field(None, max_length=MAX_CORNERS)
     offsets: list[Number] | None = Field(None, max_length=MAX_CORNERS)
     velocity: Point = (0.0, 0.0)
-    at_time: Number | None = None
+    at_time: Number | None = Field(None, ge=-TIME_LIMIT, le=TIME_LIMIT)
 
     @model_validator(mode="after")
     def _one_form(self) -> ObstacleCreate:

@@ -37,6 +37,8 @@ MAX_FORMATION_CHANGES = 100
 MAX_OBSTACLES = 50
 COORDINATE_LIMIT = 1e5
 """Largest |coordinate| (m) or speed (m/s) of an obstacle, wherever it comes from (a file, the API)."""
+TIME_LIMIT = 1e5
+"""Longest duration (s), and the largest |time| a file or the API gives (a change, an obstacle's at_time)."""
 MAX_INITIAL_SPEED = 100.0
 """Largest |v| (m/s) and |omega| (rad/s) of a robot at the start: the shipped robots drive at a few m/s."""
 MAX_CORNERS = 64
@@ -323,7 +325,7 @@ class _Parser:
         simt = self.table(data, "simulation")
         self.keys(simt, "[simulation]", {"period", "duration", "seed", "substeps", "plant"})
         period = self.number(simt, "period", "simulation", 0.5, lo=0.01, hi=10.0)
-        duration = self.number(simt, "duration", "simulation", 60.0, lo=0.0, hi=1e5, lo_open=True)
+        duration = self.number(simt, "duration", "simulation", 60.0, lo=0.0, hi=TIME_LIMIT, lo_open=True)
         seed = self.integer(simt, "seed", "simulation", 0, 0, 2**63 - 1)
         substeps = self.integer(simt, "substeps", "simulation", 10, 1, 1000)
         plant = simt.get("plant", "continuous")
@@ -465,7 +467,7 @@ class _Parser:
         for n, tbl in enumerate(self.tables(items, "formation_change", MAX_FORMATION_CHANGES)):
             path = f"formation_change[{n + 1}]"
             self.keys(tbl, path, {"t", "shape", "spacing"})
-            t = self.number(tbl, "t", path, 0.0, lo=0.0, hi=1e5)
+            t = self.number(tbl, "t", path, 0.0, lo=0.0, hi=TIME_LIMIT)
             shape = tbl.get("shape")
             if shape not in SHAPES:
                 raise ScenarioError(f"{path}.shape: one of {', '.join(map(repr, SHAPES))}, got {shape!r}")
@@ -483,7 +485,7 @@ class _Parser:
             path = f"obstacles[{n + 1}]"
             self.keys(tbl, path, {"normals", "offsets", "vertices", "velocity", "at_time"})
             velocity = self.within(self.vector(tbl, "velocity", path, 2, [0.0, 0.0]), f"{path}.velocity", "m/s")
-            at_time = self.number(tbl, "at_time", path, 0.0, lo=-1e5, hi=1e5)
+            at_time = self.number(tbl, "at_time", path, 0.0, lo=-TIME_LIMIT, hi=TIME_LIMIT)
             rows = tbl.get("vertices", tbl.get("normals"))
             if isinstance(rows, list) and len(rows) > MAX_CORNERS:  # before clipping: 7000 took a minute
                 raise ScenarioError(f"{path}: at most {MAX_CORNERS} corners or half-planes, got {len(rows)}")
@@ -558,6 +560,8 @@ class _Parser:
             max_steps=self.integer(tbl, "max_steps", "planner", d.max_steps, 4, 400),
             max_nodes=self.integer(tbl, "max_nodes", "planner", d.max_nodes, 1, 10**6),
             along_reference=self.boolean(tbl, "along_reference", "planner", d.along_reference),
+            routes=self.boolean(tbl, "routes", "planner", d.routes),
+            lateral_limit=self.number(tbl, "lateral_limit", "planner", d.lateral_limit, lo=0.0, hi=1e3),
             time_limit=self.number(tbl, "time_limit", "planner", d.time_limit, lo=0.0, hi=60.0, lo_open=True),
             retry_period=self.number(tbl, "retry_period", "planner", d.retry_period, lo=0.0, hi=1e3),
         )

@@ -111,6 +111,16 @@ CASES = [
     ("a lone surrogate as TOML", "post", "/api/scenario", JSON, rb'{"toml": "\ud800"}', 422, "\\ud800"),
     ("a lone surrogate as a weight", "put", "/api/weights", JSON, rb'{"gamma": "\udfff"}', 422, "gamma"),
     ("a lone surrogate as a key", "put", "/api/obstacles/obstacle-1", JSON, rb'{"\ud800": 1}', 422, "\\ud800"),
+    # Refused as "the half-planes leave no area" after an overflow in the clipping (a probe).
+    (
+        "an at_time of 1e300",
+        "post",
+        "/api/obstacles",
+        {},
+        {"vertices": [[0, 0], [1, 0], [1, 1]], "velocity": [1, 0], "at_time": 1e300},
+        422,
+        "less than or equal to 100000",
+    ),
     ("a lone surrogate as a link", "post", "/api/link", JSON, rb'{"setup": "\ud800"}', 422, "setup"),
 ]
 
