@@ -85,6 +85,8 @@ def comparison(runs: dict[str, tuple[dict[str, np.ndarray], list[Obstacle]]]) ->
     back = t2[np.any(v2 < -1e-3, axis=1)]
     backing = f"from {back.min():.1f} to {back.max():.1f} s" if len(back) else "never"
     fallback = int(ex2["fallback"].sum())
+    rest = t2[np.abs(ex2["reference"][:, 0, 3]) < 0.02]
+    waits = f"waits at rest from {rest.min():.1f} to {rest.max():.1f} s" if len(rest) else "never waits at rest"
     cross = t2[np.flatnonzero(ex2["state"][:, 0, 0] > 0.5)[:1]]
     passes = f"t = {cross[0]:.1f} s" if len(cross) else "no time in the run"
     rows.append(
@@ -92,8 +94,8 @@ def comparison(runs: dict[str, tuple[dict[str, np.ndarray], list[Obstacle]]]) ->
             "4",
             "The robots meet the box at t = 26 s, move forward and backward within [26, 32] s "
             "to let it pass, and carry on; the figure's y range is [-2, 2].",
-            f"A robot reverses {backing}; robot 1 passes x = 0.5 at "
-            f"{passes}; robot y within "
+            f"The team {waits}; a robot reverses {backing}; robot 1 passes x = 0.5 at "
+            f"{passes}, its reference shifted up by at most {ex2['reference'][:, 0, 1].max():.2f} m; robot y within "
             f"[{y2.min():.2f}, {y2.max():.2f}] m; least clearance {ex2['clearance'].min():.3f} m; least "
             f"separation {ex2['separation'].min():.3f} m; "
             f"{fallback} of {ex2['fallback'].size} robot-steps on the fallback law.",
@@ -161,7 +163,7 @@ def write_figures(runs: dict[str, tuple[dict[str, np.ndarray], list[Obstacle]]],
 
     log, obstacles = runs["example2_paper"]
     t, state = log["t"], log["state"]
-    times = np.linspace(26.0, 40.0, 8)
+    times = np.linspace(26.0, 47.0, 8)
     fig, axes = plt.subplots(2, 4, figsize=(13, 5.5), sharex=True, sharey=True)
     for ax, tt in zip(axes.ravel(), times, strict=True):
         k = int(np.argmin(np.abs(t - tt)))
@@ -183,7 +185,7 @@ def write_figures(runs: dict[str, tuple[dict[str, np.ndarray], list[Obstacle]]],
         "padding:.3em;border-top:1px solid #ccc}img{max-width:100%}</style>"
         "<h1>The paper's figures, and ours</h1><p>Both examples on the Euler plant (the paper's "
         "model (4)) and without the team layer, as the paper has them; Example 2 in the reading "
-        "of <code>example2_paper.toml</code>.</p>"
+        "of <code>example2_paper.toml</code> (the paper's MILP, plans within 1 m of the line).</p>"
         f"<table><tr><th>Figure</th><th>The paper</th><th>Ours</th></tr>{rows}</table>{images}",
         encoding="utf-8",
     )

@@ -61,6 +61,10 @@ class AvoidanceSettings:
     min_steps: int = 12
     along_reference: bool = False
     """Plans keep the reference's heading and only change speed (`PlanRequest.along_reference`)."""
+    routes: bool = True
+    """The global stage (`sim.routes`) before the MILP (`PlanRequest.routes`)."""
+    lateral_limit: float = 0.0
+    """m a plan may stray across the reference (`PlanRequest.lateral_limit`; 0: no limit)."""
     max_nodes: int = 1000
     """Branch-and-bound nodes of one regeneration's MILP: the planner's work limit. Over 12
     random set-ups the MILPs that led to a plan took at most 841 nodes; those that reached
@@ -102,6 +106,8 @@ def plan_request(
         beta=params.beta_nominal,
         u_max=params.u_max_array,
         along_reference=settings.along_reference,
+        routes=settings.routes,
+        lateral_limit=settings.lateral_limit,
         max_nodes=settings.max_nodes,
         time_limit=settings.time_limit if live else None,
     )

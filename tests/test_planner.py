@@ -125,23 +125,45 @@ def test_obstacle_dropped_on_the_team(example1):
         assert sim.avoidance.events[-1].action == "new plan"
 
 
+def test_a_lateral_limit_bounds_how_far_a_plan_strays(example1):
+    """[planner] lateral_limit, on the paper's MILP alone (routes = false): a box that the
+    team (offsets +-1 m, radius 0.3 m, margin 0.2 m) passes only with the leader 1.8 m below
+    the line is passed within a 2 m limit, and not within 1.5 m."""
+    box = Obstacle.from_vertices(np.array([[-4.0, -0.3], [-2.0, -0.3], [-2.0, 0.9], [-4.0, 0.9]]))
+    for limit, passes in ((2.0, True), (1.5, False)):
+        sc = replace(example1, planner=replace(example1.planner, routes=False, lateral_limit=limit))
+        req = request_for(sc, 36.0, 44, (box,))
+        plan = replan(req)
+        assert plan.ok == passes, (limit, plan.status)
+        if passes:
+            check_plan(sc, req, plan)
+            assert 1.7 < np.abs(plan.dense_states[:, 1]).max() <= limit + 0.05
+
+
 @pytest.mark.slow
-def test_example2_as_in_figure_4_waits_on_its_line():
-    """Plans held to the reference's heading (the paper's linearisation of (11a)) cannot
-    swerve: the team slows and waits on its line for the box to pass, as in Figure 4, where
-    the plain Example 2 goes over the box to y = 3.2."""
+def test_example2_as_in_figure_4_waits_then_passes_shifted():
+    """Figure 4: the team stops short of the box sliding down across its line, waits, then
+    passes above it shifted up by at most 1 m (within the figure's y in [-2, 2]) and catches
+    up. Planned by the paper's MILP (no route stage) within a 1 m lateral limit; held to the
+    line's heading instead it waited on the line until 45.5 s, with 106 of 360 robot-steps on
+    the fallback law; plain Example 2 swerves over the box to y = 3.2."""
     from sim.scenario import load_scenario
     from tests.conftest import SCENARIOS
 
     sc = load_scenario(str(SCENARIOS / "example2_paper.toml"))
-    assert sc.planner.along_reference
+    assert not sc.planner.routes and sc.planner.lateral_limit == 1.0
     _, m, log = run(sc)
     assert_no_collision(sc, sc.obstacles, log)
-    places_y = log["reference"][..., 1]
-    assert np.abs(places_y[:, 0]).max() < 1e-6  # the leader's reference never leaves the line
-    assert np.abs(log["dense_state"][log["dense_t"] > 15.0][..., 1]).max() < 1.1  # once past the start off formation
-    near = (log["t"] > 26.0) & (log["t"] < 45.0)
-    assert log["reference"][near, 0, 3].min() < 0.05  # it slowed to a standstill to let the box pass
+    t, ref = log["t"], log["reference"]
+    assert 0.5 < ref[:, 0, 1].max() <= 1.05 and ref[:, 0, 1].min() > -0.05  # shifted up, at most 1 m
+    assert np.abs(log["dense_state"][log["dense_t"] > 15.0][..., 1]).max() < 2.1  # the figure's range
+    rest = t[np.abs(ref[:, 0, 3]) < 0.02]
+    assert len(rest) >= 10 and 26.0 < rest.min() and rest.max() < 40.0  # a wait of 5 s or more
+    passes = t[np.flatnonzero(log["state"][:, :, 0].min(axis=1) > 0.5)[0]]
+    assert rest.max() < passes < 46.0
+    # The paper's controller has no gain at rest (its LPV model is in the reference's speed):
+    # the fallback law holds the robots only while their places rest.
+    assert np.all(np.abs(ref[log["fallback"]][:, 3]) < 0.3)
     assert m.formation_error < 0.1 and m.tracking_error < 0.1
 
 

@@ -15,6 +15,8 @@ from sim.reference import rotation
 
 PENALTY = 1e3
 """Weight of the exact penalties on the end-state miss and on face violations."""
+LATERAL_HEADING = 0.5
+"""rad a plan under a lateral limit may turn from the reference's heading."""
 
 
 def plan_clearance(req: PlanRequest, dense_t: np.ndarray, dense: np.ndarray) -> float:
@@ -199,7 +201,7 @@ class Linearisation:
     def hard_blocks(self) -> tuple[sp.csr_matrix, np.ndarray, sp.csr_matrix, np.ndarray]:
         """The constraints both the MILP and the QPs take as they are, built once over z:
         equalities E z = e (the dynamics (11a), the start, a held heading) and inequalities
-        G z <= g (the trust region, the torque limits (11d))."""
+        G z <= g (the trust region, the torque limits (11d), a lateral limit)."""
         req, n = self.req, self.nx + self.nu
         eq = [(self.dyn, self.dyn_rhs), (sp.eye(5, n, format="csr"), req.start)]
         if len(self.held):
@@ -208,6 +210,19 @@ class Linearisation:
         eye_x, eye_u = sp.eye(self.nx, n, format="csr"), sp.eye(self.nu, n, k=self.nx, format="csr")
         trust, umax = np.tile(self.trust, req.steps + 1), np.tile(req.u_max, req.steps)
         le = [(eye_x, self.xb.ravel() + trust), (-eye_x, trust - self.xb.ravel()), (eye_u, umax), (-eye_u, umax)]
+        if req.lateral_limit > 0.0:
+            # |n_k . (p_k - r_k)| <= d at samples 1..M, n_k the reference's left normal.
+            m = req.steps
+            ref = req.base.state(req.t0 + req.period * np.arange(1, m + 1))
+            normal = np.stack([-np.sin(ref[:, 2]), np.cos(ref[:, 2])], axis=1)  # (M, 2)
+            cols = 5 * np.arange(1, m + 1)[:, None] + np.arange(2)
+            side = sp.csr_matrix((normal.ravel(), (np.repeat(np.arange(m), 2), cols.ravel())), (m, n))
+            across = np.sum(normal * ref[:, :2], axis=1)
+            le += [(side, req.lateral_limit + across), (-side, req.lateral_limit - across)]
+            # The heading within LATERAL_HEADING of the reference's: a shift, not a turn away.
+            phi = req.start[2] + np.unwrap(np.concatenate([[req.start[2]], ref[:, 2]]))[1:] - req.start[2]
+            head = sp.csr_matrix((np.ones(m), (np.arange(m), 5 * np.arange(1, m + 1) + 2)), (m, n))
+            le += [(head, phi + LATERAL_HEADING), (-head, LATERAL_HEADING - phi)]
         return (
             sp.vstack([a for a, _ in eq]).tocsr(),
             np.concatenate([b for _, b in eq]),

@@ -43,6 +43,12 @@ class PlanRequest:
     """[reading] Hold the plan's heading and turn rate to the reference's, as (11a) does
     when its cos/sin are taken at the reference's heading: the team can then only slow,
     stop, back up and catch up along its path (the paper's Figure 4), never swerve."""
+    routes: bool = True
+    """The global stage first (`sim.routes`); False: the paper's MILP alone picks the faces."""
+    lateral_limit: float = 0.0
+    """m the plan may stray from the original reference across its heading, at every
+    sample (0: no limit). [gap] The paper's Figure 4 passes its box shifted by at most
+    1 m; without a bound a plan swerves as far as the obstacles allow."""
     max_nodes: int = 1000
     """Branch-and-bound nodes of the MILP: the planner's work limit, the same on any
     machine under any load (headless runs are deterministic)."""

@@ -32,6 +32,9 @@ CONVERGED = 5e-3
 """Stop when the rollout moves less than this (m, rad, m/s, rad/s) in an iteration ..."""
 TOLERANCE = 1e-2
 """... or when its summed end miss and face violations (m, rad) fall below this."""
+LATERAL_TOLERANCE = 0.05
+"""m a plan's rollout may pass its lateral limit by between the samples the QPs hold it at
+(the limit is hard at the samples, on the linearised model)."""
 
 
 def first_guess(req: PlanRequest, route: Route | None = None) -> np.ndarray:
@@ -149,6 +152,16 @@ def _refine(
     return status, ub, iterations
 
 
+def lateral_excess(req: PlanRequest, times: np.ndarray, states: np.ndarray) -> float:
+    """How far (m) a rollout strays beyond `req.lateral_limit` across the reference's
+    heading at the same times (0 within it, or with no limit)."""
+    if req.lateral_limit <= 0.0:
+        return 0.0
+    ref = req.base.state(times)
+    across = -np.sin(ref[:, 2]) * (states[:, 0] - ref[:, 0]) + np.cos(ref[:, 2]) * (states[:, 1] - ref[:, 1])
+    return float(max(np.max(np.abs(across)) - req.lateral_limit, 0.0))
+
+
 def _checked(req: PlanRequest, end: np.ndarray, status: str, ub: np.ndarray) -> tuple[str, tuple]:
     """The rollout of ub checked densely: the final status, and the rollout's pieces."""
     states, dense = rollout(req.start, ub, req.beta, req.period)
@@ -162,6 +175,8 @@ def _checked(req: PlanRequest, end: np.ndarray, status: str, ub: np.ndarray) -> 
             status = "unsafe"
         elif np.max(np.abs(place_torques(req, states[:-1], ub)) / req.u_max) > 1.0 + 1e-3:
             status = "beyond_a_place_torque_limit"
+        elif lateral_excess(req, dense_t, dense) > LATERAL_TOLERANCE:
+            status = "beyond_the_lateral_limit"
     return status, (states, dense_t, dense, clear, end_err)
 
 
@@ -187,7 +202,7 @@ def replan(
     end = req.base.state(np.array([req.t0 + req.period * m]))[0]
     iterations, n_binaries, milp_nodes, milp_time, found = 0, 0, 0, 0.0, None
     status, ub = "no_route", first_guess(req)
-    if global_stage and req.obstacles and not req.along_reference:
+    if global_stage and req.routes and req.obstacles and not req.along_reference:
         found = find_routes(
             req.start[:2],
             end[:2],
