@@ -33,7 +33,7 @@ from sim.bands import Band
 from sim.formation import FormationChange, FormationError
 from sim.log import collisions, formation_error, replan_counts
 from sim.obstacles import Obstacle
-from sim.scenario import COORDINATE_LIMIT, Scenario, ScenarioError, check_budget
+from sim.scenario import COORDINATE_LIMIT, Scenario, ScenarioError, check_budget, leaves_the_limit
 from sim.sdp import WEIGHT_RANGES, Weights
 from sim.separation import team_note
 from sim.simulation import Simulation, StepRecord
@@ -378,6 +378,8 @@ class SimulationLoop:
         far, was = np.abs(moved.centre(self.sim.t)).max(), np.abs(ob.centre(self.sim.t)).max()
         if not np.isfinite(far) or (far > COORDINATE_LIMIT and far > was):
             raise RuleError(f"an obstacle must stay within {COORDINATE_LIMIT:g} m of the origin: not moved")
+        if (why := leaves_the_limit(moved, self.scenario.duration)) is not None:
+            raise RuleError(f"{why}: not moved")
         self.obstacles[oid] = moved
         self._apply_obstacles()
         return self.obstacles[oid]

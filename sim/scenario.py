@@ -61,8 +61,9 @@ MAX_STEP_BYTES = 1_000_000
 
 
 def check_budget(sc: Scenario) -> None:
-    """Refuse a scenario whose one step would cost too much time or memory: checked
-    wherever a scenario is read (files, the API, the GUI), with the numbers in the message."""
+    """Refuse a scenario whose one step would cost too much time or memory, or whose moving
+    obstacle leaves the coordinate limit within its duration: checked wherever a scenario
+    is read or an obstacle added (files, the API, the GUI), with the numbers in the message."""
     corners = sum(len(o.normals) for o in sc.obstacles)
     work = sc.n_robots * sc.substeps * (1 + corners)
     if work > MAX_STEP_WORK:
@@ -85,6 +86,22 @@ def check_budget(sc: Scenario) -> None:
     step_bytes = sc.n_robots * sc.substeps * 5 * 8
     if step_bytes > MAX_STEP_BYTES:
         raise ScenarioError(f"cost: one step records {step_bytes} bytes, at most {MAX_STEP_BYTES}: fewer substeps")
+    for k, o in enumerate(sc.obstacles, 1):
+        if (why := leaves_the_limit(o, sc.duration)) is not None:
+            raise ScenarioError(f"obstacles[{k}]: {why}")
+
+
+def leaves_the_limit(o: Obstacle, duration: float) -> str | None:
+    """Why a moving obstacle leaves COORDINATE_LIMIT within [0, duration] (None if it stays).
+    It goes on a line, so its centre at both ends bounds it. One at 1e5 m/s was taken,
+    walked to 5e5 m, and the run's own link then refused it."""
+    far = max(float(np.abs(o.centre(t)).max()) for t in (0.0, duration))
+    if not np.any(o.velocity) or far <= COORDINATE_LIMIT:
+        return None
+    return (
+        f"moving at {np.linalg.norm(o.velocity):g} m/s it leaves the {COORDINATE_LIMIT:g} m limit within"
+        f" the run's {duration:g} s (its centre reaches {far:.6g} m)"
+    )
 
 
 @dataclass(frozen=True)

@@ -226,6 +226,10 @@ ONE = "[[robots]]\ninitial = [0, 0, 0, 0, 0]\n"
         ("a = " + "[" * 1000 + "]" * 1000 + "\n" + ONE, "nested too deeply|not valid TOML"),
         ("a" + ".a" * 20000 + " = 1\n" + ONE, "a key nested deeper than 32 levels"),  # 10 s in tomllib
         (ONE + box_toml(5, 0, "at_time = 1e300\n"), r"obstacles\[1\]\.at_time: must be >= -100000"),
+        (
+            ONE + box_toml(90000, 0, "velocity = [1000, 0]\n"),
+            r"obstacles\[1\]: moving at 1000 m/s it leaves the 100000 m limit within the run's 60 s",
+        ),
         (ONE + '[reference]\nkind = "circle"\nradius = 1e-300\n', r"reference\.radius: must be >= 0\.5"),
         ("[simulation]\nperiod = 1e-6\n" + ONE, r"simulation\.period: must be >= 0\.01"),
         (ONE + "".join(box_toml(5 + 2 * k, 0) for k in range(51)), "obstacles: at most 50"),

@@ -121,6 +121,16 @@ CASES = [
         422,
         "less than or equal to 100000",
     ),
+    # Taken, it walked to 5e5 m, and the run's own link was refused (a probe).
+    (
+        "a box at 1e5 m/s",
+        "post",
+        "/api/obstacles",
+        {},
+        {"vertices": [[90000, 200], [90001, 200], [90001, 201]], "velocity": [100000, 0]},
+        422,
+        "leaves the 100000 m limit",
+    ),
     ("a lone surrogate as a link", "post", "/api/link", JSON, rb'{"setup": "\ud800"}', 422, "setup"),
 ]
 
