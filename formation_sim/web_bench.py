@@ -254,7 +254,7 @@ def _command_waits(loop, looks: int) -> dict[str, list[float]]:
     commands = {
         "pause/play": lambda: (loop.set_running(False), loop.set_running(True)),
         "speed": lambda: loop.set_speed(1.0),
-        "weights": lambda: loop.call(lambda: loop.update_weights(gamma=loop.sim.weights.gamma)),
+        "weights": lambda: loop.update_weights(gamma=loop.snapshot.weights.gamma),
         "an obstacle added and removed": added_and_removed,
     }
     waits: dict[str, list[float]] = {what: [] for what in commands}

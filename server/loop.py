@@ -221,6 +221,7 @@ class SimulationLoop:
         Raises LoopBusyError when the loop could not take the command within `timeout`: the
         command is then withdrawn, never applied later."""
         if not self.alive:
+            self._take_weights()
             return fn()
         timeout = self.command_timeout if timeout is None else timeout
         fut = self.submit(fn)
@@ -235,15 +236,29 @@ class SimulationLoop:
     def snapshot(self) -> Snapshot:
         return self._snapshot
 
-    # -- commands (run on the loop thread) --------------------------------------------
+    # -- commands (run on the loop thread, but for the weights and the flags) ----------
+    # The weights, like Play, may be set from any thread and are answered at once: a step
+    # of 50 robots takes over a second here, and a slider once waited for it (1.4-3.7 s
+    # on the heaviest set-up admitted). The loop takes them before its next step or command.
     def set_weights(self, weights: Weights) -> Snapshot:
-        self.sim.set_weights(weights)
-        return self._publish()
+        with self._flags:
+            self._weights_wanted = weights
+            self._snapshot = replace(self._flags_shown(), weights=weights)
+            return self._snapshot
 
     def update_weights(self, **changes: object) -> Snapshot:
-        """Some weights changed, checked by server.rules: read-modify-write on this thread,
-        so two clients' partial updates both land (the API and the GUI both come here)."""
-        return self.set_weights(check_weights(self.sim.weights, **changes))
+        """Some weights changed, checked by server.rules against those last asked for: read,
+        modify and write under the flags' lock, so two clients' partial updates both land
+        (the API and the GUI both come here)."""
+        with self._flags:
+            return self.set_weights(check_weights(self._snapshot.weights, **changes))
+
+    def _take_weights(self) -> None:
+        """On the loop's thread, between steps: the weights asked for since the last one."""
+        with self._flags:
+            if self._weights_wanted is not None:
+                self.sim.set_weights(self._weights_wanted)
+                self._weights_wanted = None
 
     def weight_bands(self) -> Future[tuple[float, dict[str, Band | None]]]:
         """For the present state (its time and, per weight, sim.bands' workable band): a few
@@ -321,6 +336,7 @@ class SimulationLoop:
     def reset(self) -> Snapshot:
         """Back to t = 0 with the scenario's robots, keeping the weights and obstacles now in force."""
         obstacles = dict(self.obstacles)
+        self._take_weights()
         scenario = replace(self.scenario, obstacles=tuple(obstacles.values()), weights=self.sim.weights)
         self.sim.close()
         self._new_simulation(scenario)
@@ -410,6 +426,8 @@ class SimulationLoop:
     def _new_simulation(self, scenario: Scenario) -> None:
         keep = min(self.max_records, max(10, HISTORY_BYTES // record_bytes(scenario)))
         self.sim = Simulation(scenario, max_records=keep, live=True)  # nothing changed before it is built
+        with self._flags:
+            self._weights_wanted: Weights | None = None  # the new run has its own
         self._planning = None  # an answer for the old simulation is never adopted
         self.finished = False
         """The run has reached the scenario's duration (and paused there once)."""
@@ -521,6 +539,7 @@ class SimulationLoop:
                 self._planning = None
             elif not self._plan_ahead():
                 return False  # the plan due now is not in yet: the simulated clock waits for it
+            self._take_weights()
             rec = self.sim.step(plan=plan_inline)
         except Exception as exc:  # never let one bad step end the loop: pause and say why
             with self._flags:
@@ -578,7 +597,7 @@ class SimulationLoop:
             speed=self.speed,
             state=sim.state.copy(),
             place=sim.places_ahead(t, 0)[0][0],
-            weights=sim.weights,
+            weights=sim.weights if self._weights_wanted is None else self._weights_wanted,
             obstacles=dict(self.obstacles),
             radii=self.scenario.radii,
             margin=self.scenario.planner.safety_margin,
@@ -685,6 +704,7 @@ class SimulationLoop:
                 continue
             if fut.set_running_or_notify_cancel():
                 try:
+                    self._take_weights()  # a command sees the weights asked for before it
                     fut.set_result(fn())
                 except Exception as exc:  # the caller gets it; the loop goes on
                     fut.set_exception(exc)

@@ -146,7 +146,7 @@ async def read_weights(loop: LoopDep) -> WeightsModel:
 
 @weights_router.put("", response_model=WeightsModel)
 def update_weights(body: WeightsUpdate, loop: LoopDep) -> WeightsModel:
-    snap = loop.call(lambda: loop.update_weights(**body.changes()))
+    snap = loop.update_weights(**body.changes())  # at once, even beside a long step
     return WeightsModel.of(snap.weights)
 
 

@@ -37,7 +37,6 @@ from server.rules import (
     SPEED_RANGE,
     RuleError,
     check_speed,
-    check_weights,
     from_log,
     scenario_file,
     scenario_names,
@@ -470,12 +469,10 @@ class SceneView:
             self._put_back = True  # `2e0` for 2: the box shows the value as it is
             return
         try:
-            check_weights(loop.snapshot.weights, **{name: value})
+            loop.update_weights(**{name: value})  # at once, even beside a long step
         except RuleError as exc:
             self._refuse(str(exc))
             self._put_back = True  # by the next frame: a callback writing the box raced the next message
-            return
-        self._submit(lambda: loop.update_weights(**{name: value}))
 
     def _show_weights(self, snap: Snapshot) -> None:
         for name in WEIGHT_RANGES:

@@ -74,13 +74,45 @@ def test_a_command_the_loop_cannot_take_in_time_is_503_and_never_applied(client)
     loop.command_timeout = 0.3
     loop.submit(lambda: time.sleep(1.5))  # the loop is busy
     time.sleep(0.05)
-    r = client.put("/api/weights", json={"gamma": 3.0})
+    r = client.put("/api/formation", json={"shape": "column", "spacing": 2.0})
     assert r.status_code == 503 and "not applied" in r.json()["detail"]
     time.sleep(1.6)
-    assert client.get("/api/weights").json()["gamma"] == 1.2
+    assert client.get("/api/formation").json()["shape"] == "scenario"
     with pytest.raises(LoopBusyError):
         loop.submit(lambda: time.sleep(1.0))
         loop.call(lambda: None, timeout=0.1)
+
+
+def test_weights_are_answered_at_once_beside_a_long_step(client):
+    """A slider or PUT /api/weights once waited for the step under way (1.4-3.7 s on the
+    heaviest set-up admitted): held here in a step until released, the weights are answered
+    and shown, and the next step is solved with them."""
+    loop = client.app.state.loop
+    entered, release = threading.Event(), threading.Event()
+    step, seen = loop.sim.step, []
+
+    def long_step(**kwargs):
+        seen.append(loop.sim.weights.gamma)
+        entered.set()
+        release.wait(60.0)
+        return step(**kwargs)
+
+    loop.command_timeout = 2.0  # the old code: a 503 once the held step outlasts it
+    loop.call(lambda: setattr(loop.sim, "step", long_step))
+    client.post("/api/play")
+    assert entered.wait(30.0)
+    try:
+        r = client.put("/api/weights", json={"gamma": 3.0})
+        assert r.status_code == 200 and r.json()["gamma"] == 3.0, r.text
+        assert client.put("/api/weights", json={"q2": 2.5}).json() == {**r.json(), "q2": 2.5}
+        assert not release.is_set() and len(seen) == 1  # the step is still held
+        assert client.get("/api/state").json()["weights"]["gamma"] == 3.0
+    finally:
+        release.set()
+    assert wait_for(lambda: len(seen) >= 2, 30.0)
+    client.post("/api/pause")
+    assert seen[0] == 1.2 and seen[1] == 3.0
+    assert loop.call(lambda: (loop.sim.weights.gamma, loop.sim.weights.q2)) == (3.0, 2.5)
 
 
 @pytest.mark.slow
