@@ -43,9 +43,12 @@ def allowed_hosts(settings: Settings) -> set[str]:
 
 def hostname(value: str) -> str | None:
     """The host part of a Host header or an origin's netloc, without port or brackets;
-    None if it is malformed (`[::1`: urlsplit raises, and the guard once answered 500)."""
+    None if it is malformed (`[::1`: urlsplit raises, and the guard once answered 500; a
+    port `abc` or 99999 was let through as the bare host)."""
     try:
-        return (urlsplit(f"//{value}").hostname or "").lower()
+        parts = urlsplit(f"//{value}")
+        parts.port  # noqa: B018 - raises ValueError for a port that is not one
+        return (parts.hostname or "").lower()
     except ValueError:
         return None
 

@@ -106,6 +106,8 @@ CASES = [
     ("an Origin with port abc", "post", "/api/play", {"origin": "http://127.0.0.1:abc"}, {}, 403, "may not control"),
     ("an Origin with port 99999", "post", "/api/play", {"origin": "http://127.0.0.1:99999"}, {}, 403, "may not"),
     ("a Host [::1", "post", "/api/play", {"host": "[::1"}, {}, 400, "malformed Host"),
+    ("a Host with port abc", "post", "/api/play", {"host": "127.0.0.1:abc"}, {}, 400, "malformed Host"),
+    ("a Host with port 99999", "post", "/api/pause", {"host": "localhost:99999"}, {}, 400, "malformed Host"),
     ("JSON that says jsonx", "post", "/api/play", {"content-type": "application/jsonx"}, b"{}", 415, "must be JSON"),
     # A lone surrogate escape: the refusal's echo of it could not be encoded, a 500 (a probe).
     ("a lone surrogate as TOML", "post", "/api/scenario", JSON, rb'{"toml": "\ud800"}', 422, "\\ud800"),
