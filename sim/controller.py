@@ -64,11 +64,11 @@ class ControllerSettings:
     behind it; `sim.sdp.SOLVERS`). Not yet the default: its slightly different inputs
     leave one of the random set-ups' robots short of its place (seed 7, 3.7 m), where
     Clarabel's arrive, a liveness fragility of the team layer (issue 22) it exposes."""
-    cover_plant_turn: bool = False
+    cover_plant_turn: bool = True
     """Solve a robot's SDP again, over a wider Omega_i(k), where its input would turn it out
-    of its Omega within the step (`next_heading_errors`). Off by default until its effect
-    on every random set-up is measured (it changes the motion where it acts: about 1% more
-    solves there)."""
+    of its Omega within the step (`next_heading_errors`): Theorem 1's proof needs
+    A(theta(k + 1)) in Omega_i(k) for the plant's next state, not the Euler model's. About
+    1% more solves on the random set-ups, every one of them still safe and arriving."""
     model: str = "euler"
     """The error model of the SDP: the paper's (4), or "hold" (`sim.error_model.CONTROLLER_MODELS`)."""
     input_bound: bool = True

@@ -149,13 +149,21 @@ def test_gamma_far_too_small_is_infeasible_and_falls_back():
         ctl.close()
 
 
+def hull_gap(point: np.ndarray, vertices: np.ndarray) -> float:
+    """The least 1-norm distance from point (d,) to the convex hull of vertices (L, d): an
+    LP, independent of how the polytope was built. As a distance, not a feasibility test:
+    on a flat hull (3 vertices in 4 entries, two of them constant) HiGHS called points on
+    it infeasible, 6 of Example 1's 237 robot-steps, each at distance 0."""
+    n, d = vertices.shape
+    cost = np.r_[np.zeros(n), np.ones(2 * d)]
+    a_eq = np.block([[vertices.T, np.eye(d), -np.eye(d)], [np.ones((1, n)), np.zeros((1, 2 * d))]])
+    res = linprog(cost, A_eq=a_eq, b_eq=np.append(point, 1.0), bounds=[(0, None)] * (n + 2 * d), method="highs")
+    assert res.status == 0, res.message
+    return float(res.fun)
+
+
 def in_hull(point: np.ndarray, vertices: np.ndarray) -> bool:
-    """Whether point (d,) is a convex combination of vertices (L, d): an LP, independent of
-    how the polytope was built."""
-    n = len(vertices)
-    a_eq = np.vstack([vertices.T, np.ones((1, n))])
-    res = linprog(np.zeros(n), A_eq=a_eq, b_eq=np.append(point, 1.0), bounds=[(0, None)] * n, method="highs")
-    return res.status == 0
+    return hull_gap(point, vertices) <= 1e-9
 
 
 def test_the_polytope_holds_this_sample_and_the_plants_next(example1):
@@ -163,16 +171,15 @@ def test_the_polytope_holds_this_sample_and_the_plants_next(example1):
     both). Built from the Euler prediction e3 + T e5 alone, it missed the plant's e3(k + 1)
     at k = 0 for robot 3 of Example 1 (0.129 rad against a range ending at 0.100): the
     plant also turns within the step by (T^2/2) beta2 u2. Checked here against the next
-    state the plant actually reached, as logged, at every robot-step of 20 s."""
-    from dataclasses import replace
-
+    state the plant actually reached, as logged, at every robot-step of 40 s."""
     from sim.error_model import a_matrix
     from sim.simulation import Simulation
 
-    sc = replace(example1, obstacles=(), controller=replace(example1.controller, cover_plant_turn=True))
+    assert example1.controller.cover_plant_turn  # the default
+    sc = example1  # its obstacles too: the reference is regenerated at 36.5 s
     entries = [(0, 2), (1, 2), (0, 3), (1, 3)]
     with Simulation(sc) as sim:
-        sim.run(20.0)
+        sim.run(40.0)
         records = sim.records
     T = sc.period
 
@@ -188,7 +195,7 @@ def test_the_polytope_holds_this_sample_and_the_plants_next(example1):
             assert in_hull(a_entries(rec, i), verts), (rec.t, i)
             assert in_hull(a_entries(nxt, i), verts), (rec.t, i, "the plant's next heading error is outside")
             checked += 1
-    assert checked == 3 * 39
+    assert checked == 3 * 79
 
 
 def test_direct_clarabel_call_solves_the_modelled_problem():
