@@ -248,8 +248,8 @@ def _command_waits(loop, looks: int) -> dict[str, list[float]]:
     far = Obstacle.from_vertices(np.array([[500.0, 500.0], [501.0, 500.0], [501.0, 501.0]]))
 
     def added_and_removed() -> None:
-        oid = loop.call(lambda: loop.add_obstacle(far))
-        loop.call(lambda: loop.remove_obstacle(oid))
+        oid = loop.add_obstacle(far)  # as the API does, from another thread
+        loop.remove_obstacle(oid)
 
     commands = {
         "pause/play": lambda: (loop.set_running(False), loop.set_running(True)),

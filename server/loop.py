@@ -221,7 +221,7 @@ class SimulationLoop:
         Raises LoopBusyError when the loop could not take the command within `timeout`: the
         command is then withdrawn, never applied later."""
         if not self.alive:
-            self._take_weights()
+            self._take_edits()
             return fn()
         timeout = self.command_timeout if timeout is None else timeout
         fut = self.submit(fn)
@@ -236,29 +236,47 @@ class SimulationLoop:
     def snapshot(self) -> Snapshot:
         return self._snapshot
 
-    # -- commands (run on the loop thread, but for the weights and the flags) ----------
-    # The weights, like Play, may be set from any thread and are answered at once: a step
-    # of 50 robots takes over a second here, and a slider once waited for it (1.4-3.7 s
-    # on the heaviest set-up admitted). The loop takes them before its next step or command.
+    # -- commands (run on the loop thread, but for the weights, obstacles and flags) ----
+    # The weights and the obstacles, like Play, may be edited from any thread and are
+    # answered at once: a step of 64 robots takes about a second here, and an edit once
+    # waited for it (a slider 1.4-3.7 s on the heaviest set-up admitted, an obstacle added
+    # and removed up to 3.2 s). The loop takes the edits before its next step or command.
     def set_weights(self, weights: Weights) -> Snapshot:
         with self._flags:
-            self._weights_wanted = weights
-            self._snapshot = replace(self._flags_shown(), weights=weights)
-            return self._snapshot
+            self._want_weights(weights)
+        self._edited()
+        return self._snapshot
 
     def update_weights(self, **changes: object) -> Snapshot:
         """Some weights changed, checked by server.rules against those last asked for: read,
         modify and write under the flags' lock, so two clients' partial updates both land
         (the API and the GUI both come here)."""
         with self._flags:
-            return self.set_weights(check_weights(self._snapshot.weights, **changes))
+            self._want_weights(check_weights(self._snapshot.weights, **changes))
+        self._edited()
+        return self._snapshot
 
-    def _take_weights(self) -> None:
-        """On the loop's thread, between steps: the weights asked for since the last one."""
+    def _want_weights(self, weights: Weights) -> None:
+        self._weights_wanted = weights
+        self._snapshot = replace(self._flags_shown(), weights=weights)
+
+    def _edited(self) -> None:
+        """An edit is taken at once on the loop's thread (or with none); from another, the
+        loop is woken to take it (paused, it would otherwise look only every IDLE_WAIT)."""
+        if not self.alive or threading.current_thread() is self._thread:
+            self._take_edits()
+        else:
+            self.submit(lambda: None)
+
+    def _take_edits(self) -> None:
+        """On the loop's thread, between steps: the weights and obstacles edited since."""
         with self._flags:
             if self._weights_wanted is not None:
                 self.sim.set_weights(self._weights_wanted)
                 self._weights_wanted = None
+            obstacles_edited, self._obstacles_edited = self._obstacles_edited, False
+        if obstacles_edited:
+            self._apply_obstacles()
 
     def weight_bands(self) -> Future[tuple[float, dict[str, Band | None]]]:
         """For the present state (its time and, per weight, sim.bands' workable band): a few
@@ -335,14 +353,12 @@ class SimulationLoop:
 
     def reset(self) -> Snapshot:
         """Back to t = 0 with the scenario's robots, keeping the weights and obstacles now in force."""
-        obstacles = dict(self.obstacles)
-        self._take_weights()
-        scenario = replace(self.scenario, obstacles=tuple(obstacles.values()), weights=self.sim.weights)
+        self._take_edits()
+        scenario = replace(self.scenario, obstacles=tuple(self.obstacles.values()), weights=self.sim.weights)
         self.sim.close()
         self._new_simulation(scenario)
         if self.formation_choice[0] != "scenario":
             self.sim.set_formation(*self.formation_choice)
-        self.obstacles = obstacles
         self.scenario_version = next(self._scenario_versions)  # the scene starts afresh: no old trails
         return self._publish()
 
@@ -364,15 +380,16 @@ class SimulationLoop:
         return self._snapshot
 
     def add_obstacle(self, obstacle: Obstacle) -> str:
-        if len(self.obstacles) >= MAX_OBSTACLES:
-            raise RuleError(f"at most {MAX_OBSTACLES} obstacles")
-        try:
-            check_budget(replace(self.scenario, obstacles=(*self.obstacles.values(), obstacle)))
-        except ScenarioError as exc:
-            raise RuleError(str(exc)) from None
-        oid = f"obstacle-{next(self._obstacle_ids)}"
-        self.obstacles[oid] = obstacle
-        self._apply_obstacles()
+        with self._flags:
+            if len(self.obstacles) >= MAX_OBSTACLES:
+                raise RuleError(f"at most {MAX_OBSTACLES} obstacles")
+            try:
+                check_budget(replace(self.scenario, obstacles=(*self.obstacles.values(), obstacle)))
+            except ScenarioError as exc:
+                raise RuleError(str(exc)) from None
+            oid = f"obstacle-{next(self._obstacle_ids)}"
+            self._set_obstacles({**self.obstacles, oid: obstacle})
+        self._edited()
         return oid
 
     def obstacle(self, oid: str) -> Obstacle:
@@ -382,28 +399,37 @@ class SimulationLoop:
         return self.obstacles[oid]
 
     def move_obstacle(self, oid: str, delta: np.ndarray | None = None, position: np.ndarray | None = None) -> Obstacle:
-        """Move by `delta`, or put the obstacle's centre at `position` (now)."""
-        ob = self.obstacle(oid)
-        if delta is None:
-            assert position is not None
-            delta = np.asarray(position, float) - ob.centre(self.sim.t)
-        moved = ob.translated(np.asarray(delta, float))
-        # The API checks each move's numbers, not where moves add up to: a hundred `delta`
-        # moves walked a box to 1e7 m, and a gizmo drag took it to 5e6 (then a 500).
-        # One whose drawn centre lies just past it (a half-plane at the limit) may come back.
-        far, was = np.abs(moved.centre(self.sim.t)).max(), np.abs(ob.centre(self.sim.t)).max()
-        if not np.isfinite(far) or (far > COORDINATE_LIMIT and far > was):
-            raise RuleError(f"an obstacle must stay within {COORDINATE_LIMIT:g} m of the origin: not moved")
-        if (why := leaves_the_limit(moved, self.scenario.duration)) is not None:
-            raise RuleError(f"{why}: not moved")
-        self.obstacles[oid] = moved
-        self._apply_obstacles()
-        return self.obstacles[oid]
+        """Move by `delta`, or put the obstacle's centre at `position` (at the time shown)."""
+        with self._flags:
+            ob, t = self.obstacle(oid), self._snapshot.t
+            if delta is None:
+                assert position is not None
+                delta = np.asarray(position, float) - ob.centre(t)
+            moved = ob.translated(np.asarray(delta, float))
+            # The API checks each move's numbers, not where moves add up to: a hundred `delta`
+            # moves walked a box to 1e7 m, and a gizmo drag took it to 5e6 (then a 500).
+            # One whose drawn centre lies just past it (a half-plane at the limit) may come back.
+            far, was = np.abs(moved.centre(t)).max(), np.abs(ob.centre(t)).max()
+            if not np.isfinite(far) or (far > COORDINATE_LIMIT and far > was):
+                raise RuleError(f"an obstacle must stay within {COORDINATE_LIMIT:g} m of the origin: not moved")
+            if (why := leaves_the_limit(moved, self.scenario.duration)) is not None:
+                raise RuleError(f"{why}: not moved")
+            self._set_obstacles({**self.obstacles, oid: moved})
+        self._edited()
+        return moved
 
     def remove_obstacle(self, oid: str) -> None:
-        self.obstacle(oid)
-        del self.obstacles[oid]
-        self._apply_obstacles()
+        with self._flags:
+            self.obstacle(oid)
+            self._set_obstacles({k: o for k, o in self.obstacles.items() if k != oid})
+        self._edited()
+
+    def _set_obstacles(self, obstacles: dict[str, Obstacle]) -> None:
+        """Under the flags' lock: the registry is replaced, never changed in place (readers on
+        other threads hold the old one whole), and shown at once."""
+        self.obstacles = obstacles
+        self._obstacles_edited = True
+        self._snapshot = replace(self._flags_shown(), obstacles=dict(obstacles))
 
     def log_view(self) -> tuple[Simulation, float]:
         """What the downloads are built from, off this thread: a view of the run so far and
@@ -419,8 +445,10 @@ class SimulationLoop:
         self.scenario = scenario
         self.formation_choice: tuple[str, float] = ("scenario", FormationChange.spacing)
         self.scenario_version = next(self._scenario_versions)
-        self._obstacle_ids = itertools.count(1)
-        self.obstacles = {f"obstacle-{next(self._obstacle_ids)}": o for o in scenario.obstacles}
+        with self._flags:  # an edit from another thread lands in the new registry, or is replaced
+            self._obstacle_ids = itertools.count(1)
+            self.obstacles = {f"obstacle-{next(self._obstacle_ids)}": o for o in scenario.obstacles}
+            self._obstacles_edited = False
         self._apply_obstacles()
 
     def _new_simulation(self, scenario: Scenario) -> None:
@@ -539,7 +567,7 @@ class SimulationLoop:
                 self._planning = None
             elif not self._plan_ahead():
                 return False  # the plan due now is not in yet: the simulated clock waits for it
-            self._take_weights()
+            self._take_edits()
             rec = self.sim.step(plan=plan_inline)
         except Exception as exc:  # never let one bad step end the loop: pause and say why
             with self._flags:
@@ -704,7 +732,7 @@ class SimulationLoop:
                 continue
             if fut.set_running_or_notify_cancel():
                 try:
-                    self._take_weights()  # a command sees the weights asked for before it
+                    self._take_edits()  # a command sees the weights asked for before it
                     fut.set_result(fn())
                 except Exception as exc:  # the caller gets it; the loop goes on
                     fut.set_exception(exc)

@@ -185,7 +185,7 @@ def add_obstacle(body: ObstacleCreate, loop: LoopDep) -> ObstaclePublic:
     except ObstacleError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
 
-    oid = loop.call(lambda: loop.add_obstacle(ob))
+    oid = loop.add_obstacle(ob)  # at once, even beside a long step
     return ObstaclePublic.of(oid, ob, loop.snapshot.t)
 
 
@@ -199,13 +199,13 @@ async def read_obstacle(oid: str, loop: LoopDep) -> ObstaclePublic:
 
 @obstacles_router.put("/{oid}", response_model=ObstaclePublic)
 def move_obstacle(oid: str, body: ObstacleMove, loop: LoopDep) -> ObstaclePublic:
-    moved = loop.call(lambda: loop.move_obstacle(oid, body.delta, body.position))
+    moved = loop.move_obstacle(oid, body.delta, body.position)  # at once, even beside a long step
     return ObstaclePublic.of(oid, moved, loop.snapshot.t)
 
 
 @obstacles_router.delete("/{oid}", status_code=status.HTTP_204_NO_CONTENT)
 def remove_obstacle(oid: str, loop: LoopDep) -> Response:
-    loop.call(lambda: loop.remove_obstacle(oid))
+    loop.remove_obstacle(oid)  # at once, even beside a long step
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

@@ -83,36 +83,51 @@ def test_a_command_the_loop_cannot_take_in_time_is_503_and_never_applied(client)
         loop.call(lambda: None, timeout=0.1)
 
 
-def test_weights_are_answered_at_once_beside_a_long_step(client):
+def test_weights_and_obstacles_are_answered_at_once_beside_a_long_step(client):
     """A slider or PUT /api/weights once waited for the step under way (1.4-3.7 s on the
-    heaviest set-up admitted): held here in a step until released, the weights are answered
-    and shown, and the next step is solved with them."""
+    heaviest set-up admitted), an obstacle added and removed up to 3.2 s with 64 robots:
+    held here in a step until released, the edits are answered and shown, and the next
+    step is taken with them."""
     loop = client.app.state.loop
     entered, release = threading.Event(), threading.Event()
     step, seen = loop.sim.step, []
 
     def long_step(**kwargs):
-        seen.append(loop.sim.weights.gamma)
+        seen.append((loop.sim.weights.gamma, len(loop.sim.obstacles)))
         entered.set()
         release.wait(60.0)
         return step(**kwargs)
 
     loop.command_timeout = 2.0  # the old code: a 503 once the held step outlasts it
     loop.call(lambda: setattr(loop.sim, "step", long_step))
+    before = [o["id"] for o in client.get("/api/obstacles").json()]
     client.post("/api/play")
     assert entered.wait(30.0)
     try:
         r = client.put("/api/weights", json={"gamma": 3.0})
         assert r.status_code == 200 and r.json()["gamma"] == 3.0, r.text
         assert client.put("/api/weights", json={"q2": 2.5}).json() == {**r.json(), "q2": 2.5}
+        box = {"vertices": [[20, 20], [21, 20], [21, 21], [20, 21]]}
+        added = client.post("/api/obstacles", json=box)
+        assert added.status_code == 201, added.text
+        oid = added.json()["id"]
+        moved = client.put(f"/api/obstacles/{oid}", json={"position": [30.5, 20.5]})
+        assert moved.status_code == 200 and moved.json()["centre_now"] == [30.5, 20.5], moved.text
+        assert client.delete(f"/api/obstacles/{before[0]}").status_code == 204
         assert not release.is_set() and len(seen) == 1  # the step is still held
-        assert client.get("/api/state").json()["weights"]["gamma"] == 3.0
+        state = client.get("/api/state").json()
+        assert state["weights"]["gamma"] == 3.0
+        assert [o["id"] for o in client.get("/api/obstacles").json()] == [*before[1:], oid]
     finally:
         release.set()
     assert wait_for(lambda: len(seen) >= 2, 30.0)
     client.post("/api/pause")
-    assert seen[0] == 1.2 and seen[1] == 3.0
-    assert loop.call(lambda: (loop.sim.weights.gamma, loop.sim.weights.q2)) == (3.0, 2.5)
+    assert seen[0] == (1.2, len(before)) and seen[1] == (3.0, len(before))
+    weights, centres = loop.call(
+        lambda: ((loop.sim.weights.gamma, loop.sim.weights.q2), [o.centre(loop.sim.t) for o in loop.sim.obstacles])
+    )
+    assert weights == (3.0, 2.5)
+    assert len(centres) == len(before) and np.allclose(centres[-1], [30.5, 20.5])
 
 
 @pytest.mark.slow
