@@ -2,9 +2,11 @@
 
 Everything else (HTTP handlers, viser callbacks, the scene updater) talks to it through
 `submit` / `call`, which queue a function to run on the loop's thread, and reads the
-immutable `Snapshot` it publishes after every change; only Play, pause and the speed are
-set directly from any thread (they are the loop's flags, not the simulation's). No other
-thread touches the simulation. Problem 3 is solved on one planner thread from a pure request
+immutable `Snapshot` it publishes after every change. Play, pause, the speed, the weights
+and the obstacle registry are set directly from any thread, under the flags' lock (they
+are the loop's, not the simulation's; the loop takes the last two into the simulation
+between steps, `_take_edits`), so they never wait for a step. No other thread touches the
+simulation. Problem 3 is solved on one planner thread from a pure request
 (`sim.avoidance.Need`), so that a replan never stops the stepping (`_plan_ahead`) and,
 paused, never keeps a command waiting (`_plan_paused`): the loop's thread only steps and
 applies commands, so it answers within a step's time whatever was loaded.
