@@ -200,9 +200,9 @@ def run_soak(minutes: float = 10.0, max_records: int = 14400) -> Iterator[str]:
 
 
 def run_command_bench(quick: bool = False) -> Iterator[str]:
-    """How long a command waits for the loop while it runs at 1x: pause/play and the speed
-    (which apply at once), and a weight change and an obstacle added far away (which wait
-    for the step under way), with 3, 50 and 64 robots (the most a scenario may have); and,
+    """How long a command waits for the loop while it runs at 1x: pause/play, the speed, a
+    weight change and an obstacle added far away and removed (all answered at once, as the
+    API calls them) against a step, with 3, 50 and 64 robots (the most a scenario may have); and,
     paused, how long an edit that needs a plan takes to answer and the plan to be adopted."""
     from server.loop import SimulationLoop
     from sim.scenario import find_scenario, load_scenario
@@ -230,7 +230,7 @@ def run_command_bench(quick: bool = False) -> Iterator[str]:
         lead = loop.snapshot.state[0]
         box = Obstacle.from_vertices(lead[:2] + np.array([[6.0, -0.6], [7.5, -0.6], [7.5, 0.6], [6.0, 0.6]]))
         start = time.perf_counter()
-        loop.call(lambda: loop.add_obstacle(box))
+        loop.add_obstacle(box)
         answered = time.perf_counter() - start
         while loop.snapshot.plans_made == 0 and time.perf_counter() - start < 60.0:
             time.sleep(0.002)
