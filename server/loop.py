@@ -278,7 +278,12 @@ class SimulationLoop:
                 self._weights_wanted = None
             obstacles_edited, self._obstacles_edited = self._obstacles_edited, False
         if obstacles_edited:
-            self._apply_obstacles()
+            try:
+                self._apply_obstacles()
+            except Exception as exc:  # the edit was answered already: say so, never lose it
+                with self._flags:
+                    self.error = f"the obstacles edited could not be taken at t = {self.sim.t:.2f} s: {exc!r}"
+                traceback.print_exc()
 
     def weight_bands(self) -> Future[tuple[float, dict[str, Band | None]]]:
         """For the present state (its time and, per weight, sim.bands' workable band): a few
@@ -565,11 +570,11 @@ class SimulationLoop:
         """One period, unless the plan due now is not in yet (False)."""
         start = time.perf_counter()
         try:
+            self._take_edits()  # before the look-ahead: a new obstacle is planned round from this step
             if plan_inline:
                 self._planning = None
             elif not self._plan_ahead():
                 return False  # the plan due now is not in yet: the simulated clock waits for it
-            self._take_edits()
             rec = self.sim.step(plan=plan_inline)
         except Exception as exc:  # never let one bad step end the loop: pause and say why
             with self._flags:
