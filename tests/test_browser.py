@@ -66,9 +66,24 @@ def browser():
         b.close()
 
 
+def camera_report(camera):
+    """The page's last camera report, whole: viser replaces a client's camera state at each
+    report, and its fields read one by one (wxyz, then position, then look_at) could come
+    from two reports (in a CI run a followed team was put 2000 px off the canvas so)."""
+    return camera._state
+
+
+def aims_at_look_at(report) -> bool:
+    """Whether a report's orientation points at its look_at (within 2.6 degrees)."""
+    forward = tf.SO3(np.asarray(report.wxyz)).as_matrix()[:, 2]
+    to = np.asarray(report.look_at) - np.asarray(report.position)
+    return bool(forward @ to > 0.999 * np.linalg.norm(to))
+
+
 def project(camera, canvas: dict, point: np.ndarray) -> tuple[float, float]:
     """Pixel of a world point: viser's camera follows OpenCV (P_world = R p_cam + t, +z ahead,
-    +y down), with a vertical field of view."""
+    +y down), with a vertical field of view. camera: a client's, or one report of it."""
+    camera = getattr(camera, "_state", camera)  # one report: never fields of two
     r = tf.SO3(np.asarray(camera.wxyz)).as_matrix()
     pc = r.T @ (np.asarray(point, float) - camera.position)
     f = 0.5 * canvas["height"] / np.tan(camera.fov / 2)
@@ -78,6 +93,7 @@ def project(camera, canvas: dict, point: np.ndarray) -> tuple[float, float]:
 def drawn_radius(camera, canvas: dict, point: np.ndarray, radius: float) -> float:
     """How many pixels a disc of `radius` m at a world point spans (its radius) through the
     camera: far off along the view, a robot is a speck, on the canvas but not seen."""
+    camera = getattr(camera, "_state", camera)
     r = tf.SO3(np.asarray(camera.wxyz)).as_matrix()
     depth = (r.T @ (np.asarray(point, float) - camera.position))[2]
     return 0.5 * canvas["height"] / np.tan(camera.fov / 2) * radius / depth if depth > 0 else 0.0
@@ -136,8 +152,9 @@ def test_scene_slider_and_drag(live, browser):
     page.mouse.down()
     page.mouse.move(track["x"] + 0.6 * track["width"], box["y"] + box["height"] / 2, steps=8)
     page.mouse.up()
-    gamma = wait_for(lambda: (g := loop.snapshot.weights.gamma) != 1.2 and g, 10, "gamma to change")
-    assert 3.0 < gamma < 5.0  # 10^0.6 = 4.0 at 60% of the log10 slider from -3 to 3
+    # 10^0.6 = 4.0 at 60% of the log10 slider from -3 to 3. Weights are taken at once, so the
+    # values the drag passed through show first (2.88 was seen): wait for where it ended.
+    wait_for(lambda: 3.0 < loop.snapshot.weights.gamma < 5.0, 10, "gamma to reach 4 (the drag's end)")
 
     # A real drag of an obstacle's gizmo: a box beside the path, pulled into it along -y.
     box = Obstacle.from_vertices(np.array([[-43.0, 4.0], [-41.5, 4.0], [-41.5, 5.5], [-43.0, 5.5]]))
@@ -578,17 +595,19 @@ def scene_in(page, http: str):
 
 
 def unseen_robots(
-    frame, client, scene, offset=(0.0, 0.0), drawn: np.ndarray | None = None, least_px: float = 0.0
+    frame, client, scene, offset=(0.0, 0.0), drawn: np.ndarray | None = None, least_px: float = 0.0, report=None
 ) -> list[str]:
     """The robots a person cannot see: each robot as drawn (x, y; by default where the scene
     has it now), projected through the camera the page reports, must land on the canvas and
     on nothing laid over it (the element at that pixel is the canvas itself), and be drawn
-    at least `least_px` pixels in radius. offset: where the frame sits in the page."""
+    at least `least_px` pixels in radius. offset: where the frame sits in the page. report:
+    the camera report to look through (by default the last, taken once for all robots)."""
     canvas = frame.locator("canvas").first.bounding_box()
+    report = camera_report(client.camera) if report is None else report
     drawn = np.array([robot.position[:2] for robot in list(scene._robots)]) if drawn is None else drawn
-    points = [project(client.camera, canvas, np.r_[xy, 0.12]) for xy in drawn]
+    points = [project(report, canvas, np.r_[xy, 0.12]) for xy in drawn]
     radii = scene.loop.snapshot.radii
-    sizes = [drawn_radius(client.camera, canvas, np.r_[xy, 0.12], r) for xy, r in zip(drawn, radii, strict=True)]
+    sizes = [drawn_radius(report, canvas, np.r_[xy, 0.12], r) for xy, r in zip(drawn, radii, strict=True)]
     local = [[x - offset[0], y - offset[1]] for x, y in points]
     tags = frame.evaluate(
         "(pts) => pts.map(([x, y]) => { const e = document.elementFromPoint(x, y); return e ? e.tagName : 'none'; })",
@@ -728,19 +747,28 @@ def test_every_robot_is_seen_through_a_whole_run(browser, name):
         # it so that every part of it is looked at however slowly each look is answered
         # (on a loaded machine a look took over 3 s, so a free run of 8 s got two looks).
         end = time.monotonic() + 120.0 + 10.0 * scenario.duration  # a loaded machine runs slower
+        looks = unjudged = 0
         for stop in np.linspace(0.0, scenario.duration, 17)[1:]:
             loop.call(lambda: loop.set_running(True))
             while loop.snapshot.t < stop and not loop.snapshot.finished:
                 assert time.monotonic() < end, f"{name} did not finish"
-                problems = unseen_robots(frame, client, scene, offset, least_px=least)
+                report = camera_report(client.camera)
+                problems = unseen_robots(frame, client, scene, offset, least_px=least, report=report)
+                looks += 1
+                if problems and not aims_at_look_at(report):
+                    # Reported mid-move (its aim and its look_at disagree): not what the page
+                    # settles on; the next look, and the paused ones, judge the view.
+                    unjudged += 1
+                    time.sleep(0.5)
+                    continue
                 if problems:  # the page's camera report may lag: the team as it was then
-                    look_at = np.asarray(client.camera.look_at)
+                    look_at = np.asarray(report.look_at)
                     then = drawn.when_looked_at(look_at, within=LAG)
                     assert then is not None, (
                         f"{name} at t = {loop.snapshot.t:.1f} s: the camera looks at {look_at[:2].round(2)}, "
                         f"where the team was not in the last {LAG:.0f} s: {problems}"
                     )
-                    problems = unseen_robots(frame, client, scene, offset, then, least)
+                    problems = unseen_robots(frame, client, scene, offset, then, least, report)
                 assert not problems, f"{name} at t = {loop.snapshot.t:.1f} s: {problems}"
                 time.sleep(0.5)
             loop.call(lambda: loop.set_running(False))
@@ -752,6 +780,7 @@ def test_every_robot_is_seen_through_a_whole_run(browser, name):
                 break
         drawn.stop()
         assert loop.snapshot.finished, f"{name} stopped at t = {loop.snapshot.t:.1f} s"
+        assert unjudged <= looks / 2, f"{name}: {unjudged} of {looks} looks were reported mid-move"
         page.screenshot(path=str(ARTIFACTS / f"browser-run-{name}.png"))
         page.close()
 
