@@ -243,24 +243,15 @@ class SimulationLoop:
     # answered at once: a step of 64 robots takes about a second here, and an edit once
     # waited for it (a slider 1.4-3.7 s on the heaviest set-up admitted, an obstacle added
     # and removed up to 3.2 s). The loop takes the edits before its next step or command.
-    def set_weights(self, weights: Weights) -> Snapshot:
-        with self._flags:
-            self._want_weights(weights)
-        self._edited()
-        return self._snapshot
-
     def update_weights(self, **changes: object) -> Snapshot:
         """Some weights changed, checked by server.rules against those last asked for: read,
         modify and write under the flags' lock, so two clients' partial updates both land
         (the API and the GUI both come here)."""
         with self._flags:
-            self._want_weights(check_weights(self._snapshot.weights, **changes))
+            self._weights_wanted = check_weights(self._snapshot.weights, **changes)
+            self._snapshot = replace(self._flags_shown(), weights=self._weights_wanted)
         self._edited()
         return self._snapshot
-
-    def _want_weights(self, weights: Weights) -> None:
-        self._weights_wanted = weights
-        self._snapshot = replace(self._flags_shown(), weights=weights)
 
     def _edited(self) -> None:
         """An edit is taken at once on the loop's thread (or with none); from another, the

@@ -68,7 +68,8 @@ class ControllerSettings:
     """Solve a robot's SDP again, over a wider Omega_i(k), where its input would turn it out
     of its Omega within the step (`next_heading_errors`): Theorem 1's proof needs
     A(theta(k + 1)) in Omega_i(k) for the plant's next state, not the Euler model's. About
-    1% more solves on the random set-ups, every one of them still safe and arriving."""
+    1% more solves on the random set-ups, all still safe, arriving as without it (seed 29
+    strands either way, issue 22)."""
     model: str = "euler"
     """The error model of the SDP: the paper's (4), or "hold" (`sim.error_model.CONTROLLER_MODELS`)."""
     input_bound: bool = True
