@@ -607,6 +607,8 @@ def unseen_robots(
     drawn = np.array([robot.position[:2] for robot in list(scene._robots)]) if drawn is None else drawn
     points = [project(report, canvas, np.r_[xy, 0.12]) for xy in drawn]
     radii = scene.loop.snapshot.radii
+    if len(radii) != len(drawn):  # a load under way: the scene still draws the team before it
+        return [f"the scene draws {len(drawn)} robots, the run has {len(radii)}"]
     sizes = [drawn_radius(report, canvas, np.r_[xy, 0.12], r) for xy, r in zip(drawn, radii, strict=True)]
     local = [[x - offset[0], y - offset[1]] for x, y in points]
     tags = frame.evaluate(
