@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from formation_sim.quiet import quiet_solvers
+from sim.controllers import CONTROLLERS
 from sim.scenario import Scenario, ScenarioError
 
 EXIT_COLLISION = 3
@@ -69,6 +70,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(find_scenario(args.scenario))
     ready_for(scenario)
+    if args.certificates and scenario.controller.kind != "paper":
+        kind = scenario.controller.kind
+        raise UsageError(f"--certificates: the {kind!r} controller solves no SDP (only 'paper' does)")
     out = writable_dir(args.out)  # before the simulation, so that no result is lost
     with contextlib.ExitStack() as stack:
         executor = None
@@ -112,10 +116,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"  min clearance {clearance}, max |u|/u_max {m['max_input_ratio']:.3f}, "
         f"final formation error {m['formation_error']:.4f} m, tracking error {m['tracking_error']:.4f} m"
     )
-    print(
-        f"  SDP median {m['sdp_time_median_ms']:.1f} ms, p95 {m['sdp_time_p95_ms']:.1f} ms, "
-        f"fallbacks {m['sdp_fallbacks']}"
-    )
+    if m["controller"] == "paper":
+        print(
+            f"  SDP median {m['sdp_time_median_ms']:.1f} ms, p95 {m['sdp_time_p95_ms']:.1f} ms, "
+            f"fallbacks {m['sdp_fallbacks']}"
+        )
+    else:
+        print(
+            f"  controller {m['controller']} (a baseline): median {m['control_time_median_ms']:.2f} ms a step, "
+            f"fallbacks {m['sdp_fallbacks']}"
+        )
     if m["certificate_misses"]:
         print(
             f"  {m['certificate_misses']} robot-steps' certificates miss the LMI tolerance "
@@ -440,6 +450,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--input-gain", type=float, default=None, metavar="G", help="the SDP's inputs times G (to see the check fail)"
     )
     th.set_defaults(fn=cmd_theorem)
+    cmp = sub.add_parser("compare", help="one scenario under several controllers: a table, plots and a page")
+    cmp.add_argument("scenario")
+    cmp.add_argument("--out", required=True, help="output directory")
+    cmp.add_argument(
+        "--controllers",
+        default="paper,kanayama,lqr",
+        help="comma-separated, from: " + ", ".join(CONTROLLERS) + " (default: all)",
+    )
+    cmp.add_argument("--corners", action="store_true", help="also at the 4 corners of the parameter uncertainty box")
+    cmp.add_argument("--duration", type=_positive, default=None, help="simulated seconds (default: the scenario's)")
+    cmp.set_defaults(fn=cmd_compare)
     sweep = sub.add_parser("sweep", help="Monte Carlo runs and parameter sweeps")
     sweep.add_argument("scenario")
     sweep.add_argument("--out", required=True, help="output directory")
@@ -519,6 +540,30 @@ def ready_for(scenario: Scenario) -> None:
     """The structured solver made ready, said if slow, before a run that uses it starts."""
     if scenario.controller.solver == "structured":
         warm_solver()
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from formation_sim.compare import compare, markdown_table
+    from sim.scenario import find_scenario, load_scenario
+
+    kinds = [k.strip() for k in args.controllers.split(",") if k.strip()]
+    unknown = [k for k in kinds if k not in CONTROLLERS]
+    if not kinds or unknown or len(set(kinds)) < len(kinds):
+        raise UsageError(
+            f"--controllers: expected distinct names from {', '.join(CONTROLLERS)}, got {args.controllers!r}"
+        )
+    scenario = load_scenario(find_scenario(args.scenario))
+    ready_for(scenario)
+    out = writable_dir(args.out)
+    runs = compare(scenario, kinds, out, args.corners, args.duration)
+    print(markdown_table(runs), end="")
+    for name in ("compare.csv", "compare.md", "compare.html", "compare.png"):
+        print(f"  wrote {out / name}")
+    collided = [f"{r.case}/{r.controller}" for r in runs if r.collided]
+    if collided:
+        print(f"COLLISION in {', '.join(collided)} (see their summary.json)")
+        return EXIT_COLLISION
+    return 0
 
 
 def cmd_figures(args: argparse.Namespace) -> int:

@@ -117,7 +117,9 @@ class Snapshot:
     fallback_reasons: tuple[str, ...]
     """Per robot: why its SDP gave no input at the last step ('' when it did)."""
     sdp_ms: np.ndarray
-    """Per robot, its SDP's solve time at the last step (ms)."""
+    """Per robot, its SDP's solve time at the last step (ms; 0 for a baseline, which solves none)."""
+    controller: str
+    """Who decides the torques (`[controller] kind`)."""
     safety_interventions: int
     """Robot-periods the safety filter braked, since the start."""
     apart_interventions: int
@@ -589,7 +591,7 @@ class SimulationLoop:
         h["u"].append(rec.u)
         h["track"].append(np.linalg.norm(rec.state[:, :2] - rec.place[:, :2], axis=1))
         h["formation"].append(formation_error(rec.state[:, :2], rec.place[:, :2], self.scenario.formation.edges))
-        h["sdp_ms"].append(1e3 * max(r.solve_time for r in rec.decision.results))
+        h["sdp_ms"].append(1e3 * max((r.solve_time for r in rec.decision.results), default=0.0))
         for key in h:
             del h[key][:-HISTORY]
         self._publish()
@@ -632,7 +634,10 @@ class SimulationLoop:
             fallback=last.decision.fallback.copy() if last else np.zeros(self.scenario.n_robots, bool),
             statuses=tuple(r.status for r in last.decision.results) if last else (),
             fallback_reasons=last.decision.reasons if last else (),
-            sdp_ms=np.array([1e3 * r.solve_time for r in last.decision.results]) if last else np.zeros(0),
+            sdp_ms=np.array([1e3 * r.solve_time for r in last.decision.results])
+            if last and last.decision.results
+            else np.zeros(len(last.u) if last else 0),
+            controller=sim.scenario.controller.kind,
             safety_interventions=self._interventions,
             apart_interventions=self._apart_interventions,
             formation=sim.formation_history[-1][1:] if sim.formation_history else self.formation_choice,

@@ -66,9 +66,11 @@ def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str
     for i in range(len(snap.sdp_ms)):
         fell = i < len(snap.fallback) and snap.fallback[i]
         reason = snap.fallback_reasons[i] if i < len(snap.fallback_reasons) else ""
-        state = f"fallback law: {plain(reason)}" if fell else "SDP solved"
+        paper = snap.controller == "paper"
+        state = f"fallback law: {plain(reason)}" if fell else "SDP solved" if paper else f"{plain(snap.controller)} law"
+        timing = f" ({snap.sdp_ms[i]:.0f} ms)" if paper else ""
         note = snap.team_notes[i] if i < len(snap.team_notes) else ""
-        lines.append(f"robot {i + 1}: {state} ({snap.sdp_ms[i]:.0f} ms){'; ' + plain(note) if note else ''}  ")
+        lines.append(f"robot {i + 1}: {state}{timing}{'; ' + plain(note) if note else ''}  ")
     for e in snap.events[-3:]:
         what = plain(f"{e.reason}: {e.status}, {e.action}")
         lines.append(f"t = {e.t:.1f} s: {what} ({1e3 * e.solve_time:.0f} ms)  ")

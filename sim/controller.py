@@ -70,6 +70,10 @@ class ControllerSettings:
     A(theta(k + 1)) in Omega_i(k) for the plant's next state, not the Euler model's. About
     1% more solves on the random set-ups, all still safe, arriving as without it (seed 29
     strands either way, issue 22)."""
+    kind: str = "paper"
+    """Which controller decides the inputs: the paper's robust law (32), or a baseline to
+    compare it with (`sim.controllers.CONTROLLERS`). The team layer and the obstacle filter
+    apply to every one alike."""
     model: str = "euler"
     """The error model of the SDP: the paper's (4), or "hold" (`sim.error_model.CONTROLLER_MODELS`)."""
     input_bound: bool = True
@@ -87,13 +91,33 @@ class ControlDecision:
     """The shifted inputs u~_ei actually used (SDP solution or fallback)."""
     fallback: np.ndarray
     inputs: list[SdpInput]
+    """The SDPs solved (one per robot; empty for a controller that solves none)."""
     results: list[SdpResult]
     reasons: tuple[str, ...]
-    """Per robot: why its SDP gave no input ('' when it did), see `diagnose`."""
+    """Per robot: why its SDP (or the controller's own law) gave no input ('' when it did),
+    see `diagnose`."""
     certificate_margin: np.ndarray | None = None
     """Per robot, the least eigenvalue of (27a)-(27d) and slack of (27e) at unit error scale
     (`sim.sdp.lmi_margins`; NaN on the fallback law): below -LMI_TOLERANCE, the solver's
     certificate misses the tolerance, and the log says so."""
+
+    @classmethod
+    def of_law(
+        cls, u: np.ndarray, u_place: np.ndarray, fallback: np.ndarray | None = None, reasons: tuple[str, ...] = ()
+    ) -> ControlDecision:
+        """The decision of a controller that solves no SDP (a baseline): torques u (Na, 2)
+        within the limits, the places' nominal torques u_place; which robots it gave up on
+        (the fallback law's input in u) and why."""
+        n = len(u)
+        return cls(
+            u=u,
+            u_tilde=u - u_place,
+            fallback=np.zeros(n, bool) if fallback is None else fallback,
+            inputs=[],
+            results=[],
+            reasons=reasons or ("",) * n,
+            certificate_margin=np.full(n, np.nan),
+        )
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:

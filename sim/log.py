@@ -13,6 +13,8 @@ Metrics, all over the whole run:
 - tracking_error (m): at the end, max over robots of |p_i - place_i|.
 - apart_interventions, giving_way: robot-steps where the team layer changed an input to
   keep two robots apart, and where a robot steered round another (`sim.separation`).
+- controller, control_time_median_ms: which controller decided (`[controller] kind`) and
+  its time for the team at one step.
 - sdp_fallbacks: robot-steps that used the fallback input instead of an SDP solution;
   sdp_fallback_reasons: how many for each reason (the constraint that failed).
 - replans: plans adopted; replan_failures: attempts that found none (see the events).
@@ -22,7 +24,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -63,11 +65,13 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "dense_t": np.concatenate([[first.t], *[r.dense_t for r in recs]]),
         "dense_state": np.concatenate([first.state[None], *[r.dense_state for r in recs]]),
         "fallback": np.stack([r.decision.fallback for r in recs]),
-        "sdp_status": np.array([[res.status for res in r.decision.results] for r in recs]),
+        "sdp_status": np.array(per_solve(recs, n_robots, lambda res: res.status, ""), dtype=str),
         "sdp_reason": np.array([r.decision.reasons for r in recs], dtype=str),
-        "sdp_time": np.array([[res.solve_time for res in r.decision.results] for r in recs]),
-        "solver_time": np.array([[res.solver_time for res in r.decision.results] for r in recs]),
-        "sdp_solver": np.array([[res.solver for res in r.decision.results] for r in recs], dtype=str),
+        "sdp_time": np.array(per_solve(recs, n_robots, lambda res: res.solve_time, 0.0)),
+        "solver_time": np.array(per_solve(recs, n_robots, lambda res: res.solver_time, 0.0)),
+        "sdp_solver": np.array(per_solve(recs, n_robots, lambda res: res.solver, ""), dtype=str),
+        "controller": np.array(sim.scenario.controller.kind),
+        "control_time": np.array([r.control_time for r in recs]),
         "certificate_margin": np.stack([r.decision.certificate_margin for r in recs]),
         "clearance": np.stack([r.clearance for r in recs]),
         "separation": np.stack([r.separation for r in recs]),
@@ -86,6 +90,12 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "u_max": sim.scenario.params.u_max_array,
         "formation_edges": np.array(sim.scenario.formation.edges, dtype=int).reshape(-1, 2),
     }
+
+
+def per_solve(recs: Sequence[Any], n_robots: int, field: Callable[[Any], Any], blank: Any) -> list[list[Any]]:
+    """A field of every robot's SDP result at every step; `blank` for a controller that
+    solves no SDP (a baseline)."""
+    return [[field(res) for res in r.decision.results] if r.decision.results else [blank] * n_robots for r in recs]
 
 
 def obstacle_arrays(sim: Simulation) -> dict[str, np.ndarray]:
@@ -242,6 +252,10 @@ class Metrics:
     """Robot-periods where the team layer changed the input to keep two robots apart."""
     giving_way: int
     """Robot-periods spent steering round another robot (the right-hand rule)."""
+    controller: str
+    """`[controller] kind`: the paper's, or a baseline's (`sim.controllers`)."""
+    control_time_median_ms: float
+    """The controller's time for the whole team at one step (all its SDPs), median."""
     sdp_fallbacks: int
     sdp_fallback_reasons: dict[str, int]
     sdp_not_optimal: int
@@ -293,13 +307,15 @@ def metrics(sim: Simulation, wall_time: float) -> Metrics:
         safety_interventions=int(np.sum(log["safety_intervention"])),
         apart_interventions=int(np.sum(log["apart_intervention"])),
         giving_way=int(np.sum(log["giving_way"] >= 0)),
+        controller=sim.scenario.controller.kind,
+        control_time_median_ms=float(np.median(log["control_time"]) * 1e3),
         sdp_fallbacks=int(np.sum(log["fallback"])),
         sdp_fallback_reasons=dict(Counter(str(x) for x in log["sdp_reason"].ravel() if x)),
-        sdp_not_optimal=int(np.sum(log["sdp_status"] != "optimal")),
+        sdp_not_optimal=int(np.sum((log["sdp_status"] != "optimal") & (log["sdp_status"] != ""))),
         sdp_time_median_ms=float(np.median(times)),
         sdp_time_p95_ms=float(np.percentile(times, 95)),
         solver_time_median_ms=float(np.nanmedian(solver)) if np.any(np.isfinite(solver)) else None,
-        sdp_solvers=dict(sorted(Counter(str(x) for x in log["sdp_solver"].ravel()).items())),
+        sdp_solvers=dict(sorted(Counter(str(x) for x in log["sdp_solver"].ravel() if x).items())),
         certificate_worst=float(np.nanmin(margins)) if np.any(np.isfinite(margins)) else None,
         certificate_misses=int(np.sum(margins < -LMI_TOLERANCE)),
         wall_seconds=wall_time,

@@ -17,6 +17,7 @@ import numpy as np
 
 from sim.avoidance import AvoidanceSettings, plan_request
 from sim.controller import ControllerSettings
+from sim.controllers import CONTROLLERS
 from sim.error_model import CONTROLLER_MODELS
 from sim.formation import SHAPES, Formation, FormationChange, FormationError, check_spacing
 from sim.obstacles import Obstacle, ObstacleError
@@ -552,6 +553,9 @@ class _Parser:
             raise ScenarioError(
                 f"controller.model: expected {' or '.join(map(repr, CONTROLLER_MODELS))}, got {model!r}"
             )
+        kind = tbl.get("kind", d.kind)
+        if kind not in CONTROLLERS:
+            raise ScenarioError(f"controller.kind: expected {' or '.join(map(repr, CONTROLLERS))}, got {kind!r}")
         solver = tbl.get("solver", d.solver)
         if solver not in SOLVERS:
             raise ScenarioError(f"controller.solver: expected {' or '.join(map(repr, SOLVERS))}, got {solver!r}")
@@ -564,6 +568,7 @@ class _Parser:
             cover_plant_turn=self.boolean(tbl, "cover_plant_turn", "controller", d.cover_plant_turn),
             solver=solver,
             model=model,
+            kind=kind,
         )
 
     def planner(self, tbl: dict[str, Any]) -> AvoidanceSettings:
@@ -661,6 +666,7 @@ def scenario_toml(sc: Scenario) -> str:
             "cover_plant_turn": sc.controller.cover_plant_turn,
             "solver": sc.controller.solver,
             "model": sc.controller.model,
+            "kind": sc.controller.kind,
         },
         # Every planner setting a scenario file has (all but the internal min_steps).
         "planner": {f.name: getattr(sc.planner, f.name) for f in fields(sc.planner) if f.name != "min_steps"},

@@ -1,9 +1,10 @@
 """The closed loop, docs/method.md section 6: robots, reference, obstacles and weights, stepped by T.
 
 Each step (Steps 3 and 5 of the paper's algorithm): measure the states, take each robot's
-formation place along the current reference, solve the robots' SDPs (`TeamController`),
-hold the torques over the period and integrate the true nonlinear model with RK4 on
-substeps. Weights, the reference and the obstacles may be replaced between steps.
+formation place along the current reference, let the controller decide the torques
+(`sim.controllers`; the paper's solves each robot's SDP), hold them over the period and
+integrate the true nonlinear model with RK4 on substeps. Weights, the reference and the
+obstacles may be replaced between steps.
 Headless runs are deterministic for a given scenario (its seed fixes any drawn
 parameters; the planner is limited by work, not time), on any machine under any load.
 """
@@ -19,7 +20,8 @@ import numpy as np
 
 from sim.avoidance import Avoidance, Need, ReplanEvent
 from sim.bands import Band, workable_band
-from sim.controller import ControlDecision, TeamController, shifted_error
+from sim.controller import ControlDecision, shifted_error
+from sim.controllers import build_controller
 from sim.formation import reshaped
 from sim.obstacles import Obstacle, point_segment_distance, swept_clearance
 from sim.planner import Plan
@@ -79,6 +81,8 @@ class StepRecord:
     wall_time: float
     layer_time: float = 0.0
     """s of wall_time spent in the team layer (`sim.separation`): the bench's figure."""
+    control_time: float = 0.0
+    """s of wall_time spent in the controller's `decide` (all robots' solves)."""
 
 
 def robot_separation(positions: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, tuple[tuple[int, int, float], ...]]:
@@ -145,7 +149,7 @@ class Simulation:
         # sample, whom the obstacle filter braked, and who was steering for a point.
         self._engaged = self._braked = np.zeros(sc.n_robots, bool)
         self._steering = Steering.start(sc.n_robots)
-        self.controller = TeamController(sc.params, sc.formation, sc.period, sc.controller, self.executor)
+        self.controller = build_controller(sc.params, sc.formation, sc.period, sc.controller, self.executor)
         self.avoidance = Avoidance(
             sc.planner, sc.params, sc.formation, sc.radii, sc.period, sc.reference, live=self.live
         )
@@ -188,7 +192,9 @@ class Simulation:
             self.avoidance.update(t, self.obstacles)  # Step 4: regenerate if an obstacle is near
         places, u_place = self.places_ahead(t, sc.controller.lookahead)
         e_tilde = shifted_error(self.state, places[0])
+        tick = time.perf_counter()
         decision = self.controller.decide(e_tilde, places, u_place[0], self.weights)
+        control = time.perf_counter() - tick
         n = sc.n_robots
         u, intervened = decision.u, np.zeros(n, bool)
         steering, apart = Steering.start(n), ApartResult.untouched(u)
@@ -239,6 +245,7 @@ class Simulation:
             robot_overlaps=overlaps,
             wall_time=time.perf_counter() - start,
             layer_time=layer,
+            control_time=control,
         )
         self.records.append(record)
         if self.max_records is not None and len(self.records) > self.max_records:
