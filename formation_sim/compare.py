@@ -47,7 +47,7 @@ HEADINGS = {
 @dataclass(frozen=True)
 class ComparedRun:
     case: str
-    """"drawn" (the scenario's own parameter errors) or "corner+-+-"."""
+    """"scenario" (its own parameter errors, given or drawn from its seed) or "corner+-" (dbeta signs)."""
     controller: str
     folder: Path
     row: dict[str, float | int | None]
@@ -56,7 +56,7 @@ class ComparedRun:
 
 
 def cases(scenario: Scenario, corners: bool) -> list[tuple[str, Scenario]]:
-    out = [("drawn", scenario)]
+    out = [("scenario", scenario)]
     for signs in CORNERS if corners else ():
         name = "corner" + "".join("+" if s > 0 else "-" for s in signs)
         errors = np.tile(np.array(signs), (scenario.n_robots, 1))
