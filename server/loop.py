@@ -32,6 +32,7 @@ import numpy as np
 from server.rules import MAX_OBSTACLES, RuleError, check_speed, check_weights
 from sim.avoidance import Need, ReplanEvent, solve_need
 from sim.bands import Band
+from sim.controllers import CONTROLLERS
 from sim.formation import FormationChange, FormationError
 from sim.log import collisions, formation_error, replan_counts
 from sim.obstacles import Obstacle
@@ -294,6 +295,15 @@ class SimulationLoop:
         self.formation_choice = (shape, float(spacing))
         return self._publish()
 
+    def set_controller(self, kind: str) -> Snapshot:
+        """Another controller decides from the next step on (`sim.controllers.CONTROLLERS`);
+        Reset keeps it, a load takes the scenario's own."""
+        try:
+            self.sim.set_controller(kind)
+        except KeyError:
+            raise RuleError(f"controller: expected one of {', '.join(CONTROLLERS)}, got {kind!r}") from None
+        return self._publish()
+
     # Play, pause and the speed may be called from any thread and apply at once: they only
     # set the loop's flags, so they never wait for a step under way (a step of 50 robots
     # takes over a second here; that step finishes and is the last before a pause).
@@ -352,9 +362,15 @@ class SimulationLoop:
         return taken
 
     def reset(self) -> Snapshot:
-        """Back to t = 0 with the scenario's robots, keeping the weights and obstacles now in force."""
+        """Back to t = 0 with the scenario's robots, keeping the weights, obstacles and controller
+        now in force."""
         self._take_edits()
-        scenario = replace(self.scenario, obstacles=tuple(self.obstacles.values()), weights=self.sim.weights)
+        scenario = replace(
+            self.scenario,
+            obstacles=tuple(self.obstacles.values()),
+            weights=self.sim.weights,
+            controller=self.sim.scenario.controller,
+        )
         self.sim.close()
         self._new_simulation(scenario)
         if self.formation_choice[0] != "scenario":

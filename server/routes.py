@@ -17,6 +17,8 @@ from server.loop import SimulationLoop, Snapshot, UnknownObstacleError
 from server.replay import page, recording
 from server.rules import RuleError, scenario_file, scenario_names
 from server.schemas import (
+    ControllerPublic,
+    ControllerUpdate,
     FormationPublic,
     FormationUpdate,
     LinkOpen,
@@ -31,6 +33,7 @@ from server.schemas import (
     WeightsModel,
     WeightsUpdate,
 )
+from sim.controllers import CONTROLLERS
 from sim.log import log_arrays, summary, summary_json
 from sim.obstacles import ObstacleError
 from sim.scenario import ScenarioError, load_scenario, parse_scenario
@@ -54,6 +57,7 @@ def state_of(snap: Snapshot, request: Request | None = None) -> StatePublic:
         state=snap.state.tolist(),
         places=snap.place.tolist(),
         weights=WeightsModel.of(snap.weights),
+        controller=snap.controller,
         obstacles=list(snap.obstacles),
         fallback=snap.fallback.tolist(),
         sdp_status=list(snap.statuses),
@@ -167,6 +171,24 @@ async def read_formation(loop: LoopDep) -> FormationPublic:
 def update_formation(body: FormationUpdate, loop: LoopDep) -> FormationPublic:
     """The team takes this shape from where it is (the team layer keeps the robots apart)."""
     return formation_of(loop.call(lambda: loop.set_formation(body.shape, body.spacing)))
+
+
+controller_router = APIRouter(prefix="/api/controller", tags=["controller"])
+
+
+def controller_of(snap: Snapshot) -> ControllerPublic:
+    return ControllerPublic(kind=snap.controller, available=list(CONTROLLERS))
+
+
+@controller_router.get("", response_model=ControllerPublic)
+async def read_controller(loop: LoopDep) -> ControllerPublic:
+    return controller_of(loop.snapshot)
+
+
+@controller_router.put("", response_model=ControllerPublic)
+def update_controller(body: ControllerUpdate, loop: LoopDep) -> ControllerPublic:
+    """The paper's controller or a baseline decides from the next step on (Reset keeps it)."""
+    return controller_of(loop.call(lambda: loop.set_controller(body.kind)))
 
 
 obstacles_router = APIRouter(prefix="/api/obstacles", tags=["obstacles"])
@@ -306,4 +328,4 @@ def set_view(preset: Literal["top", "team", "scene"], request: Request) -> Respo
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-ROUTERS = (state_router, weights_router, formation_router, obstacles_router, control_router)
+ROUTERS = (state_router, weights_router, formation_router, controller_router, obstacles_router, control_router)

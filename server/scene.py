@@ -46,6 +46,7 @@ from server.settings import Settings
 from server.status import plain, status_text
 from server.timeline import Recorded, Timeline, obstacles_at, plan_at
 from sim.bands import Band
+from sim.controllers import CONTROLLERS
 from sim.formation import SHAPES, FormationError, check_spacing
 from sim.obstacles import Obstacle
 from sim.scenario import COORDINATE_LIMIT, ScenarioError, load_scenario
@@ -254,6 +255,13 @@ class SceneView:
                 )
             bands = gui.add_button("Where do the SDPs solve?", hint="each weight's band for the state now")
             self.bands = gui.add_markdown("")
+            self.controller = gui.add_dropdown(
+                "Controller",
+                list(CONTROLLERS),
+                initial_value=snap.controller,
+                hint="the paper's robust law, or a baseline to compare it with (README, Controllers compared)",
+            )
+            self._controller_shown = snap.controller
         with gui.add_folder("Formation", order=50):
             shape, spacing = snap.formation
             self.shape = gui.add_dropdown("Shape", list(SHAPES), initial_value=shape)
@@ -361,6 +369,12 @@ class SceneView:
                     fut.result().add_done_callback(shown)
 
             loop.submit(loop.weight_bands).add_done_callback(asked)
+
+        @self.controller.on_update
+        def _(_: object) -> None:
+            kind = self.controller.value
+            if kind != loop.snapshot.controller:
+                self._submit(lambda: loop.set_controller(kind))
 
         @apply.on_click
         def _(_: object) -> None:
@@ -874,6 +888,8 @@ class SceneView:
         self._show_weights(snap)
         self.play.label = "Pause" if snap.running else "Play"
         self._show_speed(snap.speed)
+        if snap.controller != self._controller_shown:  # set elsewhere (the API, another tab, a load)
+            self._controller_shown = self.controller.value = snap.controller
         if snap.formation != self._formation_shown:  # set elsewhere (the API, Reset, a load)
             self._formation_shown = snap.formation
             self.shape.value, self.spacing.value = snap.formation

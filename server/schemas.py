@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, create_model, field_validator, model_validator
 
 from server.rules import check_speed
+from sim.controllers import CONTROLLERS
 from sim.formation import SHAPES, FormationChange
 from sim.obstacles import Obstacle
 from sim.scenario import COORDINATE_LIMIT, MAX_CORNERS, TIME_LIMIT
@@ -66,6 +67,18 @@ class FormationUpdate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     shape: Literal[SHAPES]  # type: ignore[valid-type]
     spacing: Number = FormationChange.spacing
+
+
+class ControllerUpdate(BaseModel):
+    """Who decides the torques from the next step on (`[controller] kind`)."""
+
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal[tuple(CONTROLLERS)]  # type: ignore[valid-type]
+
+
+class ControllerPublic(BaseModel):
+    kind: str
+    available: list[str] = Field(description="the controllers there are: the paper's and the baselines")
 
 
 class FormationPublic(BaseModel):
@@ -193,6 +206,7 @@ class StatePublic(BaseModel):
     state: list[list[float]] = Field(description="[x, y, phi, v, omega] per robot")
     places: list[list[float]] = Field(description="each robot's desired state (its formation place)")
     weights: WeightsModel
+    controller: str = Field(description="who decides the torques: 'paper' or a baseline (/api/controller)")
     obstacles: list[str]
     fallback: list[bool]
     sdp_status: list[str]

@@ -45,6 +45,10 @@ def status_text(snap: Snapshot, t_shown: float, rate: float | None, refused: str
     else:
         lines.append("real-time factor: not stepped yet  ")
     lines.append(f"scene {rate or 0:.0f} updates/s  ")
+    lines.append(
+        f"controller: {plain(snap.controller)}"
+        + (" (the paper's robust law)  " if snap.controller == "paper" else " (a baseline)  ")
+    )
     shape, spacing = snap.formation
     lines.append(f"formation: {plain(shape)}" + ("" if shape == "scenario" else f", {spacing:g} m apart") + "  ")
     if snap.collisions:

@@ -11,7 +11,7 @@ Na robots, with e_i(k) = p_i(k) - place_i(k):
 - min_clearance, min_separation (m): least disc-to-obstacle and disc-to-disc distance over
   the dense states (None: no obstacle / one robot).
 - effort (N^2 m^2 s): sum over k, i of |u_i(k)|^2 T.
-- saturated_pct: % of robot-samples with a torque at its limit.
+- saturated_pct: % of robot-samples with a torque at its limit (within 0.01%).
 - fallback_steps: robot-samples on the fallback law.
 - control_ms: the controller's time for the team at one sample, median (the one
   column that depends on the machine).
@@ -35,8 +35,9 @@ COLUMNS = (
     "fallback_steps",
     "control_ms",
 )
-SATURATED = 1.0 - 1e-9
-"""|u_j| / u_j,max at or above this counts as saturated (the limit is applied by clipping)."""
+SATURATED = 1.0 - 1e-4
+"""|u_j| / u_j,max at or above this counts as saturated: the baselines clip to the limit, the
+paper's SDP meets its bound (27e) to the solver's accuracy (1e-5 of the limit, measured)."""
 
 
 def edge_errors(position_error: np.ndarray, edges: np.ndarray) -> np.ndarray:

@@ -70,7 +70,7 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "sdp_time": np.array(per_solve(recs, n_robots, lambda res: res.solve_time, 0.0)),
         "solver_time": np.array(per_solve(recs, n_robots, lambda res: res.solver_time, 0.0)),
         "sdp_solver": np.array(per_solve(recs, n_robots, lambda res: res.solver, ""), dtype=str),
-        "controller": np.array(sim.scenario.controller.kind),
+        "controller": np.array([r.controller for r in recs], dtype=str),
         "control_time": np.array([r.control_time for r in recs]),
         "certificate_margin": np.stack([r.decision.certificate_margin for r in recs]),
         "clearance": np.stack([r.clearance for r in recs]),
@@ -253,7 +253,8 @@ class Metrics:
     giving_way: int
     """Robot-periods spent steering round another robot (the right-hand rule)."""
     controller: str
-    """`[controller] kind`: the paper's, or a baseline's (`sim.controllers`)."""
+    """`[controller] kind`: the paper's, or a baseline's (`sim.controllers`); those used, in
+    order, comma-separated, where it was changed live."""
     control_time_median_ms: float
     """The controller's time for the whole team at one step (all its SDPs), median."""
     sdp_fallbacks: int
@@ -307,7 +308,7 @@ def metrics(sim: Simulation, wall_time: float) -> Metrics:
         safety_interventions=int(np.sum(log["safety_intervention"])),
         apart_interventions=int(np.sum(log["apart_intervention"])),
         giving_way=int(np.sum(log["giving_way"] >= 0)),
-        controller=sim.scenario.controller.kind,
+        controller=",".join(dict.fromkeys(str(k) for k in log["controller"])),
         control_time_median_ms=float(np.median(log["control_time"]) * 1e3),
         sdp_fallbacks=int(np.sum(log["fallback"])),
         sdp_fallback_reasons=dict(Counter(str(x) for x in log["sdp_reason"].ravel() if x)),

@@ -21,7 +21,7 @@ import numpy as np
 from sim.avoidance import Avoidance, Need, ReplanEvent
 from sim.bands import Band, workable_band
 from sim.controller import ControlDecision, shifted_error
-from sim.controllers import build_controller
+from sim.controllers import CONTROLLERS, build_controller
 from sim.formation import reshaped
 from sim.obstacles import Obstacle, point_segment_distance, swept_clearance
 from sim.planner import Plan
@@ -83,6 +83,8 @@ class StepRecord:
     """s of wall_time spent in the team layer (`sim.separation`): the bench's figure."""
     control_time: float = 0.0
     """s of wall_time spent in the controller's `decide` (all robots' solves)."""
+    controller: str = "paper"
+    """Which controller decided (`[controller] kind`; it may change live)."""
 
 
 def robot_separation(positions: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, tuple[tuple[int, int, float], ...]]:
@@ -246,6 +248,7 @@ class Simulation:
             wall_time=time.perf_counter() - start,
             layer_time=layer,
             control_time=control,
+            controller=sc.controller.kind,
         )
         self.records.append(record)
         if self.max_records is not None and len(self.records) > self.max_records:
@@ -303,6 +306,17 @@ class Simulation:
         self.controller.formation = self.avoidance.formation = formation
         self.avoidance.obstacles_changed()
         self.formation_history.append((self.t, shape, float(spacing)))
+
+    def set_controller(self, kind: str) -> None:
+        """Let another controller (`sim.controllers.CONTROLLERS`) decide from the next step on;
+        KeyError for an unknown one. The team layer and the obstacle filter stay."""
+        if kind not in CONTROLLERS:
+            raise KeyError(kind)
+        controller = replace(self.scenario.controller, kind=kind)
+        sc = self.scenario
+        built = build_controller(sc.params, sc.formation, sc.period, controller, self.executor)
+        self.controller.close()
+        self.controller, self.scenario = built, replace(sc, controller=controller)
 
     def set_obstacles(self, obstacles: list[Obstacle]) -> None:
         self.obstacles = list(obstacles)

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from sim.controllers import CONTROLLERS
 from sim.formation import stack_eta_sigma
 from sim.log import describe_collision, metrics
 from sim.scenario import Scenario, ScenarioError, parse_scenario
@@ -52,6 +53,9 @@ class SweepSpec:
     """m/s: each obstacle's velocity changed uniformly within +- this per axis."""
     weights: dict[str, tuple[float, ...]] = field(default_factory=dict)
     """Grids of weights; the runs take the combinations in turn."""
+    controllers: tuple[str, ...] = ()
+    """`[controller] kind`s to compare (`sim.controllers`); combined with the weights' grid,
+    the runs take the combinations in turn. Empty: the scenario's own."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.runs <= 1_000_000:
@@ -75,10 +79,22 @@ class SweepSpec:
                     f"sweep.weights.{name}: expected a list of numbers from {lo:g} to {hi:g}, got {list(grid)!r}"
                 )
 
+        unknown = [k for k in self.controllers if k not in CONTROLLERS]
+        if unknown or len(set(self.controllers)) < len(self.controllers):
+            raise ScenarioError(
+                f"sweep.controller: expected distinct names from {', '.join(CONTROLLERS)}, "
+                f"got {list(self.controllers)!r}"
+            )
+
     @property
     def grid(self) -> list[dict[str, float]]:
         names = sorted(self.weights)
         return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*(self.weights[n] for n in names))]
+
+    @property
+    def combinations(self) -> list[tuple[dict[str, float], str | None]]:
+        """(weights, controller kind or None: the scenario's) for the runs to take in turn."""
+        return list(itertools.product(self.grid or [{}], self.controllers or [None]))
 
     def seeds(self) -> list[int]:
         return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(self.seed).spawn(self.runs)]
@@ -96,6 +112,7 @@ def parse_spec(table: dict[str, Any], overrides: dict[str, Any] | None = None) -
         "obstacle_position",
         "obstacle_speed",
         "weights",
+        "controller",
     }
     unknown = sorted(set(data) - known - set(WEIGHT_NAMES))
     if unknown:
@@ -131,11 +148,20 @@ def parse_spec(table: dict[str, Any], overrides: dict[str, Any] | None = None) -
             obstacle_position=number("obstacle_position", data.get("obstacle_position", 0.0)),
             obstacle_speed=number("obstacle_speed", data.get("obstacle_speed", 0.0)),
             weights=grids,
+            controllers=controller_names(data.get("controller", [])),
         )
     except ScenarioError:
         raise
     except (TypeError, ValueError) as exc:
         raise ScenarioError(f"sweep: {exc}") from None
+
+
+def controller_names(value: object) -> tuple[str, ...]:
+    """`controller = ["paper", "lqr"]` in [sweep], or "paper,lqr" from --vary."""
+    names = value.split(",") if isinstance(value, str) else value
+    if not isinstance(names, list | tuple) or not all(isinstance(n, str) for n in names):
+        raise ScenarioError(f"sweep.controller: expected names from {', '.join(CONTROLLERS)}, got {value!r}")
+    return tuple(n.strip() for n in names)
 
 
 def run_scenario(base: Scenario, spec: SweepSpec, run: int, seed: int) -> Scenario:
@@ -159,8 +185,8 @@ def run_scenario(base: Scenario, spec: SweepSpec, run: int, seed: int) -> Scenar
         )
         for o in base.obstacles
     )
-    grid = spec.grid
-    weights = replace(base.weights, **grid[run % len(grid)]) if grid else base.weights
+    chosen, kind = spec.combinations[run % len(spec.combinations)]
+    weights = replace(base.weights, **chosen)
     return replace(
         base,
         name=f"{base.name} [run {run}]",
@@ -169,7 +195,7 @@ def run_scenario(base: Scenario, spec: SweepSpec, run: int, seed: int) -> Scenar
         obstacles=obstacles,
         weights=weights,
         seed=seed,
-        controller=replace(base.controller, workers=1),
+        controller=replace(base.controller, workers=1, kind=kind or base.controller.kind),
     )
 
 
@@ -201,6 +227,7 @@ class RunRow:
     seed: int
     status: str = "ok"
     """'ok' or 'failed'."""
+    controller: str = ""
     collided: bool | None = None
     collision: str = ""
     min_clearance: float | None = None
@@ -243,7 +270,7 @@ def run_outcome(scenario_text: str, run: int, seed: int, duration: float | None 
     row = RunRow(run, seed)
     try:
         scenario = parse_scenario(scenario_text)
-        row.weights = scenario.weights.as_dict()
+        row.weights, row.controller = scenario.weights.as_dict(), scenario.controller.kind
         if scenario.param_error is not None:
             row.param_error_max = float(np.max(np.abs(scenario.param_error)))
         with Simulation(scenario) as sim:

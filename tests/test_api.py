@@ -43,6 +43,29 @@ def test_weights(client):
     assert client.get("/api/state").json()["weights"]["gamma"] == 2.5
 
 
+def test_the_controller_is_changed_live_and_kept_by_reset(client):
+    """Issue 24: PUT /api/controller swaps the law from the next step on; the log says which
+    decided each step, the status names it, Reset keeps it and a load takes the scenario's."""
+    from server.status import status_text
+
+    assert client.get("/api/controller").json() == {"kind": "paper", "available": ["paper", "kanayama", "lqr"]}
+    client.post("/api/step")
+    assert client.put("/api/controller", json={"kind": "lqr"}).json()["kind"] == "lqr"
+    s = client.post("/api/step").json()
+    assert s["controller"] == "lqr" and s["t"] == 1.0
+    log = np.load(io.BytesIO(client.get("/api/log.npz").content))
+    assert list(log["controller"]) == ["paper", "lqr"]
+    assert json.loads(client.get("/api/summary.json").content)["metrics"]["controller"] == "paper,lqr"
+    loop = client.app.state.loop
+    text = status_text(loop.snapshot, loop.snapshot.t, 0.0, "")
+    assert "controller: lqr (a baseline)" in text and "robot 1: lqr law" in text
+    assert client.post("/api/reset").json()["controller"] == "lqr"
+    client.post("/api/step")
+    assert list(np.load(io.BytesIO(client.get("/api/log.npz").content))["controller"]) == ["lqr"]
+    client.post("/api/scenario", json={"name": "example1"})
+    assert client.get("/api/controller").json()["kind"] == "paper"
+
+
 def test_infeasible_gamma_shows_the_fallback(client):
     client.post("/api/step")
     assert client.put("/api/weights", json={"gamma": 0.001}).status_code == 200
@@ -86,6 +109,9 @@ def test_infeasible_gamma_shows_the_fallback(client):
         ("post", "/api/scenario", {"toml": "[[robots]"}, 422, "not valid TOML"),
         ("post", "/api/scenario", {"toml": "[[robots]]\ninitial = [0, 0]\n"}, 422, r"robots\[1\]\.initial"),
         ("post", "/api/scenario", {}, 422, "either a scenario name or its TOML"),
+        ("put", "/api/controller", {"kind": "pid"}, 422, "Input should be 'paper', 'kanayama' or 'lqr'"),
+        ("put", "/api/controller", {"kind": ["lqr"]}, 422, "Input should be 'paper', 'kanayama' or 'lqr'"),
+        ("put", "/api/controller", {}, 422, "Field required"),
     ],
 )
 def test_bad_input_leaves_the_simulation_untouched(client, method, url, body, code, match):
@@ -95,7 +121,7 @@ def test_bad_input_leaves_the_simulation_untouched(client, method, url, body, co
     assert r.status_code == code, r.text
     assert re.search(match, r.text), r.text
     after = client.get("/api/state").json()
-    for key in ("t", "scenario", "weights", "obstacles", "speed", "state"):
+    for key in ("t", "scenario", "weights", "controller", "obstacles", "speed", "state"):
         assert after[key] == before[key]
 
 

@@ -55,7 +55,7 @@ def test_a_new_controller_is_one_class_and_one_registration_line(monkeypatch):
     scenario = replace(scenario, planner=replace(scenario.planner, enabled=False))
     assert scenario.controller.kind == "full_ahead"
     _, m, log = run(scenario, 30.0)
-    assert str(log["controller"]) == "full_ahead"
+    assert set(log["controller"]) == {"full_ahead"}
     assert_safe(scenario, log)
     assert m.safety_interventions > 0 and m.min_clearance > 0.0
     unfiltered = replace(scenario, controller=replace(scenario.controller, safety_filter=False))
@@ -129,7 +129,7 @@ def recomputed(log) -> dict[str, float]:
     edges = log["formation_edges"]
     pair = np.stack([np.hypot(*(e[:, i] - e[:, j]).T) for i, j in edges], axis=1)
     t = log["t"]
-    sat = np.abs(log["input"]) >= log["u_max"] * (1 - 1e-9)
+    sat = np.abs(log["input"]) >= log["u_max"] * 0.9999  # within 0.01% of the limit
     return {
         "tracking_rms": np.sqrt(np.sum(dist**2) / dist.size),
         "tracking_final": dist[-1].max(),
@@ -150,7 +150,7 @@ def check_table(out, cases, kinds):
     assert [(r["case"], r["controller"]) for r in rows] == [(c, k) for c in cases for k in kinds]
     for row in rows:
         log = np.load(out / row["case"] / row["controller"] / "log.npz")
-        assert str(log["controller"]) == row["controller"]
+        assert set(log["controller"]) == {row["controller"]}
         for name, value in recomputed(log).items():
             assert float(row[name]) == pytest.approx(float(value), rel=1e-12, abs=1e-12), (row["case"], name)
     page = (out / "compare.html").read_text()
@@ -199,3 +199,32 @@ def test_compare_refuses_unknown_or_repeated_controllers(tmp_path):
             [*COMPARE, "example1", "--out", str(tmp_path), "--controllers", bad], capture_output=True, text=True
         )
         assert proc.returncode == 2 and "--controllers: expected distinct names" in proc.stderr, proc.stderr
+
+
+def test_a_sweep_takes_the_controllers_in_turn(tmp_path):
+    """`--vary controller=...` is a sweep axis: the runs take each kind in turn (with the
+    weights' grid), each run's file names its controller, and a wrong name exits 2."""
+    from sim.scenario import load_scenario
+    from sim.sweep import parse_spec, run_scenario
+
+    spec = parse_spec({}, {"controller": "lqr,paper", "gamma": [1.2, 2.0], "runs": 4})
+    base = load_scenario(str(SCENARIOS / "example1.toml"))
+    runs = [run_scenario(base, spec, n, 0) for n in range(4)]
+    assert [(r.weights.gamma, r.controller.kind) for r in runs] == [
+        (1.2, "lqr"),
+        (1.2, "paper"),
+        (2.0, "lqr"),
+        (2.0, "paper"),
+    ]
+    assert parse_scenario(scenario_toml(runs[0])).controller.kind == "lqr"
+    sweep = [sys.executable, "-m", "formation_sim", "sweep", "example1", "--out", str(tmp_path / "s")]
+    proc = subprocess.run(
+        [*sweep, "--runs", "2", "--duration", "2", "--workers", "1", "--vary", "controller=kanayama,lqr"],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    with (tmp_path / "s" / "runs.csv").open() as f:
+        assert [r["controller"] for r in csv.DictReader(f)] == ["kanayama", "lqr"]
+    proc = subprocess.run([*sweep, "--vary", "controller=paper,pid"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "sweep.controller: expected distinct names" in proc.stderr
