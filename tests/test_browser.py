@@ -584,6 +584,32 @@ def test_formation_changed_from_the_page_keeps_robots_apart(browser):
         page.close()
 
 
+def test_the_controller_is_picked_from_the_page(browser):
+    """Issue 24: the Controller dropdown, as a person uses it: the law changes from the next
+    step on, the status says so, and a change made elsewhere (the API's) shows in the box."""
+    http_port, viser_port = free_port(), free_port()
+    app = create_app(Settings(port=http_port, viser_port=viser_port, autoplay=False))
+    with serving(app, http_port):
+        loop, scene = app.state.loop, app.state.scene
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        known = set(scene.server.get_clients())
+        page.goto(f"http://127.0.0.1:{viser_port}/")
+        page.wait_for_selector("canvas", timeout=30000)
+        newest_client(scene, known)
+        box = page.locator("xpath=//*[normalize-space(text())='Controller']/following::input[1]")
+        box.scroll_into_view_if_needed()
+        box.click()
+        page.get_by_role("option", name="lqr", exact=True).click()
+        wait_for(lambda: loop.snapshot.controller == "lqr", 20, "the lqr controller to be taken")
+        page.wait_for_function("document.body.innerText.includes('controller: lqr (a baseline)')", timeout=20000)
+        step(loop)
+        page.wait_for_function("document.body.innerText.includes('robot 1: lqr law')", timeout=20000)
+        assert [r.controller for r in loop.sim.records] == ["lqr"]
+        loop.call(lambda: loop.set_controller("kanayama"))
+        wait_for(lambda: box.input_value() == "kanayama", 20, "the box to show the API's choice")
+        page.close()
+
+
 # -- Issue 23: the page shows the team -----------------------------------------------------
 def scene_in(page, http: str):
     """The page at / and the scene's frame in it, once the scene's canvas is there."""
