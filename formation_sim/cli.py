@@ -289,7 +289,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _recording(source: str) -> dict:
-    from server.replay import RecordingError, load_run, recording
+    from session.replay import RecordingError, load_run, recording
 
     try:
         log, info = load_run(Path(source))
@@ -310,7 +310,7 @@ def cmd_export(args: argparse.Namespace) -> int:
             raise UsageError(f"{path}: no such directory to write it in")
     rec = _recording(args.run)
     if args.html:
-        from server.replay import page
+        from session.replay import page
 
         start = time.perf_counter()
         text = page(rec)
@@ -333,7 +333,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     """Serve the recording's page on this machine until Ctrl-C (nothing is solved)."""
     from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-    from server.replay import page
+    from session.replay import page
 
     body = page(_recording(args.run)).encode()
 

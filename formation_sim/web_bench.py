@@ -108,7 +108,7 @@ def _replay_figures(browser, quick: bool) -> Iterator[str]:
     from pathlib import Path
 
     from formation_sim.video import write_video
-    from server.replay import page, recording
+    from session.replay import page, recording
     from sim.log import log_arrays, summary
     from sim.scenario import BUNDLED_SCENARIOS, load_scenario
     from sim.simulation import Simulation
@@ -204,7 +204,7 @@ def run_command_bench(quick: bool = False) -> Iterator[str]:
     weight change and an obstacle added far away and removed (all answered at once, as the
     API calls them) against a step, with 3, 50 and 64 robots (the most a scenario may have); and,
     paused, how long an edit that needs a plan takes to answer and the plan to be adopted."""
-    from server.loop import SimulationLoop
+    from session.loop import SimulationLoop
     from sim.scenario import find_scenario, load_scenario
 
     looks = 5 if quick else 15

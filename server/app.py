@@ -17,10 +17,10 @@ from fastapi_offline import FastAPIOffline
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.guard import Guard
-from server.loop import LoopBusyError, SimulationLoop, UnknownObstacleError
 from server.routes import ROUTERS
-from server.rules import RuleError
 from server.settings import Settings
+from session.loop import LoopBusyError, SimulationLoop, UnknownObstacleError
+from session.rules import RuleError
 from sim.scenario import Scenario, find_scenario, load_scenario
 
 MAX_BODY = 1_000_000

@@ -7,8 +7,8 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
-from server.drawing import css_colour
-from server.loop import Snapshot
+from session.drawing import css_colour
+from session.loop import Snapshot
 
 PANEL_WIDTH = 560
 """px of the plots' panel: plots of at least 480 x 240 px."""

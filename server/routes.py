@@ -13,9 +13,6 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 
 from server.links import LinkError, described, make_link, scenario_of_link
-from server.loop import SimulationLoop, Snapshot, UnknownObstacleError
-from server.replay import page, recording
-from server.rules import RuleError, scenario_file, scenario_names
 from server.schemas import (
     ControllerPublic,
     ControllerUpdate,
@@ -33,6 +30,9 @@ from server.schemas import (
     WeightsModel,
     WeightsUpdate,
 )
+from session.loop import SimulationLoop, Snapshot, UnknownObstacleError
+from session.replay import page, recording
+from session.rules import RuleError, scenario_file, scenario_names
 from sim.controllers import CONTROLLERS
 from sim.log import log_arrays, summary, summary_json
 from sim.obstacles import ObstacleError
@@ -117,7 +117,7 @@ def download_log(loop: LoopDep) -> Response:
 
 @state_router.get("/replay.html", response_class=Response)
 def download_replay(loop: LoopDep) -> Response:
-    """The run so far as one self-contained page (server.replay): it opens offline."""
+    """The run so far as one self-contained page (session.replay): it opens offline."""
     view, wall = loop.call(loop.log_view)
     if not view.records:
         raise HTTPException(409, "nothing to replay yet: the run has no steps")

@@ -29,11 +29,13 @@ from server.camera import (
     initial_scale,
     translated_pose,
 )
-from server.drawing import BODY, COLOURS, LEGEND, extrude, grip_point, heading_wxyz, polyline, ring, translated
 from server.guard import guarded_handshakes
-from server.loop import SimulationLoop, Snapshot
 from server.plots import PlotPanel
-from server.rules import (
+from server.settings import Settings
+from server.timeline import Recorded, Timeline, obstacles_at, plan_at
+from session.drawing import BODY, COLOURS, LEGEND, extrude, grip_point, heading_wxyz, polyline, ring, translated
+from session.loop import SimulationLoop, Snapshot
+from session.rules import (
     SPEED_RANGE,
     RuleError,
     check_speed,
@@ -42,9 +44,7 @@ from server.rules import (
     scenario_names,
     typed_number,
 )
-from server.settings import Settings
-from server.status import plain, status_text
-from server.timeline import Recorded, Timeline, obstacles_at, plan_at
+from session.status import plain, status_text
 from sim.bands import Band
 from sim.controllers import CONTROLLERS
 from sim.formation import SHAPES, FormationError, check_spacing
@@ -103,7 +103,7 @@ def shown_number(value: float) -> str:
 
 
 def scenario_titles(directory: Path) -> dict[str, str]:
-    """The scenarios on offer (`server.rules.scenario_names`), each with the name inside it:
+    """The scenarios on offer (`session.rules.scenario_names`), each with the name inside it:
     the dropdown shows the loaded one by it (unreadable files left out)."""
     titles = {}
     for stem in scenario_names(directory):
@@ -247,7 +247,7 @@ class SceneView:
             for name, (lo, hi) in WEIGHT_RANGES.items():
                 value = float(getattr(snap.weights, name))
                 hint = WEIGHT_MEANINGS[name]
-                # A text box, read by server.rules: the page's number box read `1e3` as 13
+                # A text box, read by session.rules: the page's number box read `1e3` as 13
                 # and `2.5e1` as 2.51, silently; a refusal here says why and shows the value in force.
                 self.weight_boxes[name] = gui.add_text(name, shown_number(value), hint=hint)
                 self.weight_sliders[name] = gui.add_slider(
@@ -283,7 +283,7 @@ class SceneView:
         # The plots in a panel of their own, wide enough to read (its width is the user's to change).
         self.plots = PlotPanel(gui)
 
-        # Every value from the browser goes through server.rules, as the HTTP API's do: a
+        # Every value from the browser goes through session.rules, as the HTTP API's do: a
         # refused one is put back (the controls follow the snapshot) and the reason shown.
         def play_pause(event: object) -> None:
             # Two tabs pressing Play at once left it paused (each toggled): a press from
@@ -475,7 +475,7 @@ class SceneView:
         self._set_weight(name, value)
 
     def _set_weight(self, name: str, value: float) -> None:
-        """A weight typed or slid: checked by server.rules; a refused one is put back by the
+        """A weight typed or slid: checked by session.rules; a refused one is put back by the
         next frame, and the reason shown."""
         loop = self.loop
         current = getattr(loop.snapshot.weights, name)

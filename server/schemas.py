@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, create_model, field_validator, model_validator
 
-from server.rules import check_speed
+from session.rules import check_speed
 from sim.controllers import CONTROLLERS
 from sim.formation import SHAPES, FormationChange
 from sim.obstacles import Obstacle

@@ -2,7 +2,7 @@
 event, "Live" to come back to now, and the events in a dropdown to jump to.
 
 While it shows a past time the scene draws the run's recording at that time (the same
-`server.replay.recording` the replay page is made of) and the plots end there; the
+`session.replay.recording` the replay page is made of) and the plots end there; the
 simulation goes on, or stays paused, meanwhile. Times are simulated seconds. While live,
 the marks are refreshed from a recording built on a thread of the timeline's own, so that
 a long run's log (seconds of it at the record cap) never stalls the scene.
@@ -19,8 +19,8 @@ import numpy as np
 import viser
 from viser._messages import GuiSliderMark  # the type of a slider's marks (see refresh)
 
-from server.loop import SimulationLoop, Snapshot
-from server.replay import recording
+from session.loop import SimulationLoop, Snapshot
+from session.replay import recording
 from sim.log import log_arrays
 from sim.simulation import sample_index
 

@@ -46,7 +46,7 @@ def test_weights(client):
 def test_the_controller_is_changed_live_and_kept_by_reset(client):
     """Issue 24: PUT /api/controller swaps the law from the next step on; the log says which
     decided each step, the status names it, Reset keeps it and a load takes the scenario's."""
-    from server.status import status_text
+    from session.status import status_text
 
     assert client.get("/api/controller").json() == {"kind": "paper", "available": ["paper", "kanayama", "lqr"]}
     client.post("/api/step")
@@ -264,7 +264,7 @@ def test_replay_download(client, tmp_path):
     assert "Example 1" in r.text and "RECORDING_BASE64" not in r.text
     # The downloaded log replays too (formation-sim replay / export take a log.npz alone).
     (tmp_path / "log.npz").write_bytes(client.get("/api/log.npz").content)
-    from server.replay import load_run, recording
+    from session.replay import load_run, recording
 
     rec = recording(*load_run(tmp_path / "log.npz"))
     assert rec["n"] == 3 and len(rec["t"]) == 4 and rec["name"].startswith("Example 1")

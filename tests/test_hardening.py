@@ -68,7 +68,7 @@ def test_a_speed_change_applies_at_once(client):
 
 
 def test_a_command_the_loop_cannot_take_in_time_is_503_and_never_applied(client):
-    from server.loop import LoopBusyError
+    from session.loop import LoopBusyError
 
     loop = client.app.state.loop
     loop.command_timeout = 0.3
@@ -484,7 +484,7 @@ def test_a_slow_plan_never_stalls_the_running_loop(monkeypatch):
     """The plan was solved on the loop's thread: the simulation and the scene stood still
     while it solved. Now, with planning made 2 s slow, the simulated time and the scene go
     on at pace meanwhile, and the plan is adopted at the sample it was posed for."""
-    import server.loop as loop_module
+    import session.loop as loop_module
 
     real = loop_module.solve_need
     solving = threading.Event()
@@ -544,7 +544,7 @@ def test_plot_colours_are_css():
     """Robot series were stroked with "rgb(np.int64(220), ...)": faint grey lines, blank swatches."""
     import re
 
-    from server.drawing import css_colour
+    from session.drawing import css_colour
 
     for i in range(12):
         assert re.fullmatch(r"rgb\(\d{1,3}, \d{1,3}, \d{1,3}\)", css_colour(i)), css_colour(i)
@@ -572,8 +572,8 @@ def test_a_move_of_the_timeline_is_not_lost_to_the_live_follow():
     import viser
     from viser import GuiEvent
 
-    from server.loop import SimulationLoop
     from server.timeline import Timeline
+    from session.loop import SimulationLoop
     from sim.scenario import find_scenario, load_scenario
 
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
@@ -627,8 +627,8 @@ def test_a_scenario_from_a_file_is_named_in_the_dropdown(tmp_path):
 def test_a_scenario_that_cannot_be_built_leaves_the_run_as_it_was(monkeypatch):
     """The old simulation was closed and the new scenario taken before the new simulation
     was built: a failure there left the loop half-switched, every command a 500."""
-    import server.loop
-    from server.loop import SimulationLoop
+    import session.loop
+    from session.loop import SimulationLoop
     from sim.scenario import find_scenario, load_scenario
 
     loop = SimulationLoop(load_scenario(find_scenario("example1")), autoplay=False)
@@ -639,7 +639,7 @@ def test_a_scenario_that_cannot_be_built_leaves_the_run_as_it_was(monkeypatch):
         def broken(*args, **kwargs):
             raise RuntimeError("cannot build this one")
 
-        monkeypatch.setattr(server.loop, "Simulation", broken)
+        monkeypatch.setattr(session.loop, "Simulation", broken)
         with pytest.raises(RuntimeError, match="cannot build"):
             loop.load_scenario(load_scenario(find_scenario("circle")))
         monkeypatch.undo()

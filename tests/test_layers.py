@@ -1,7 +1,7 @@
-"""The layers: `sim/` (the pure engine) imports nothing above it, `server/` only the engine,
-`formation_sim/` (the edge) anything; and no module imports itself round a cycle (there
-were two: cli -> server/bench -> sim/bench -> sweep_runner -> cli, and avoidance ->
-planner -> scenario -> avoidance)."""
+"""The layers: `sim/` (the pure engine) imports nothing above it, `session/` (the
+application, no web code) only the engine, `server/` those two, `formation_sim/` (the edge)
+anything; and no module imports itself round a cycle (there were two: cli -> server/bench ->
+sim/bench -> sweep_runner -> cli, and avoidance -> planner -> scenario -> avoidance)."""
 
 import ast
 import subprocess
@@ -12,8 +12,13 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("sim", "server", "formation_sim")
-MAY_IMPORT = {"sim": {"sim"}, "server": {"sim", "server"}, "formation_sim": set(PACKAGES)}
+PACKAGES = ("sim", "session", "server", "formation_sim")
+MAY_IMPORT = {
+    "sim": {"sim"},
+    "session": {"sim", "session"},
+    "server": {"sim", "session", "server"},
+    "formation_sim": set(PACKAGES),
+}
 
 
 def module_name(path: Path, root: Path) -> str:
@@ -61,32 +66,45 @@ def test_the_cycle_check_can_fail(tmp_path):
         list(TopologicalSorter(import_graph(tmp_path)).static_order())
 
 
-BLOCKED = ("fastapi", "viser", "uvicorn", "matplotlib", "dask", "distributed", "server", "formation_sim")
-IMPORT_ALL_OF_SIM = f"""
+WEB = ("fastapi", "starlette", "viser", "uvicorn", "pydantic", "pydantic_settings", "websockets")
+BLOCKED = {
+    "sim": (*WEB, "matplotlib", "dask", "distributed", "session", "server", "formation_sim"),
+    "session": (*WEB, "matplotlib", "dask", "distributed", "server", "formation_sim"),
+}
+"""What each lower layer loads without: the engine nothing of the web, plots, cluster or the
+layers above; the application layer (issue 24) no web framework, no viser, no pydantic."""
+
+
+def import_all(package: str, first: str = "") -> str:
+    return f"""
 import importlib, pkgutil, sys
-BLOCKED = {BLOCKED!r}
+BLOCKED = {BLOCKED[package]!r}
 class Block:
     def find_spec(self, name, path=None, target=None):
         if name.split(".")[0] in BLOCKED:
-            raise ImportError(f"the engine imported {{name}}")
+            raise ImportError(f"{package} imported {{name}}")
 sys.meta_path.insert(0, Block())
-import sim
-for info in pkgutil.walk_packages(sim.__path__, "sim."):
+{first}
+import {package}
+for info in pkgutil.walk_packages({package}.__path__, "{package}."):
     importlib.import_module(info.name)
 loaded = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
 assert not loaded, loaded
-print(len([m for m in sys.modules if m.startswith("sim.")]))
+print(len([m for m in sys.modules if m.startswith("{package}.")]))
 """
 
 
-def test_the_engine_loads_without_the_web_plots_or_dask():
-    done = subprocess.run([sys.executable, "-c", IMPORT_ALL_OF_SIM], cwd=ROOT, capture_output=True, text=True)
+@pytest.mark.parametrize("package", ["sim", "session"])
+def test_each_layer_loads_without_those_above_it_and_the_web(package):
+    done = subprocess.run([sys.executable, "-c", import_all(package)], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    assert int(done.stdout) == len(list((ROOT / "sim").rglob("*.py"))) - 1  # every module (bar sim/__init__)
+    modules = [p for p in (ROOT / package).rglob("*.py") if p.name != "__init__.py" or p.parent != ROOT / package]
+    assert int(done.stdout) == len(modules)  # every module (bar the package's own __init__)
 
 
 def test_the_blocking_can_fail():
     """The same check fails for a module that does import the web."""
-    code = IMPORT_ALL_OF_SIM.replace("import sim\n", "import sim\nimport server.app\n", 1)
-    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
-    assert done.returncode != 0 and "the engine imported server" in done.stderr
+    for package, first, culprit in (("sim", "import server.app", "server"), ("session", "import viser", "viser")):
+        code = import_all(package, first)
+        done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+        assert done.returncode != 0 and f"{package} imported {culprit}" in done.stderr

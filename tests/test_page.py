@@ -16,8 +16,8 @@ from server.camera import (
     initial_scale,
     translated_pose,
 )
-from server.rules import RuleError, typed_number
 from server.timeline import event_time, plan_at
+from session.rules import RuleError, typed_number
 
 
 @pytest.mark.parametrize(

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from server.local import CHROMIUM, CHROMIUM_FLAGS
-from server.replay import RecordingError, load_run, page, recording
+from session.replay import RecordingError, load_run, page, recording
 from sim.log import log_arrays, summary
 from sim.simulation import Simulation
 

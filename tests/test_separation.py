@@ -129,8 +129,8 @@ def test_robots_started_on_each_others_side_pass_without_touching(example1):
 
 
 def test_the_live_status_says_which_robot_the_layer_held_and_why(example1):
-    from server.loop import SimulationLoop
-    from server.status import status_text
+    from session.loop import SimulationLoop
+    from session.status import status_text
 
     loop = SimulationLoop(swapped_example1(example1), autoplay=False)
     try:

@@ -7,7 +7,7 @@ import re
 
 import numpy as np
 
-from server.loop import Snapshot
+from session.loop import Snapshot
 from sim.log import describe_collision
 
 _MARKDOWN = re.compile(r"([\\`*_{}\[\]()#+\-.!|~\"'=:^$])")

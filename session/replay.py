@@ -3,7 +3,7 @@ the plots and the status at any sample, offline and with no solver (issue 14).
 
 The same page serves `formation-sim replay DIR`, `formation-sim export DIR --html` and the
 live page's "Download replay" (`GET /api/replay.html`). Everything is inside it: three.js
-(r187, with its orbit controls) and uPlot from `static/vendor/` (MIT; rebuilt by
+(r187, with its orbit controls) and uPlot from `session/replay_page/vendor/` (MIT; rebuilt by
 scripts/vendor-js), and the recording as JSON, deflated and in base64, which the browser
 inflates with its own DecompressionStream.
 """
@@ -20,13 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from server.drawing import css_colour
+from session.drawing import css_colour
 from sim.avoidance import Action
 from sim.log import formation_error
 from sim.obstacles import Obstacle
 from sim.sdp import WEIGHT_RANGES
 
-STATIC = Path(__file__).parent / "static"
+PAGE = Path(__file__).parent / "replay_page"
 TRAIL_STEP = 0.1
 """s between the drawn states: the log's substeps (0.05 s in the examples) thinned to what
 the eye needs."""
@@ -223,8 +223,8 @@ def recording(log: Mapping[str, np.ndarray], summary: Mapping[str, Any], name: s
 def page(rec: Mapping[str, Any]) -> str:
     """The page, with the libraries and the recording inside it."""
     packed = base64.b64encode(zlib.compress(json.dumps(rec, separators=(",", ":")).encode(), 9)).decode()
-    vendor = STATIC / "vendor"
-    html = (STATIC / "replay.html").read_text()
+    vendor = PAGE / "vendor"
+    html = (PAGE / "replay.html").read_text()
     # str.replace, not format: the page's CSS and JS are full of braces.
     for marker, text in (
         ("/*UPLOT_CSS*/", (vendor / "uPlot.min.css").read_text()),
