@@ -16,7 +16,7 @@ from server.app import create_app
 from server.local import CHROMIUM, CHROMIUM_FLAGS, free_port, serving
 from server.settings import Settings
 from sim.obstacles import Obstacle
-from sim.scenario import Scenario
+from sim.scenario import MAX_ROBOTS, Scenario
 
 FRAME_RATE_JS = """() => new Promise(done => {
     let n = 0; const t0 = performance.now();
@@ -212,7 +212,7 @@ def run_command_bench(quick: bool = False) -> Iterator[str]:
     for label, scenario in (
         ("3 robots (Example 1)", load_scenario(find_scenario("example1"))),
         ("50 robots (team50)", load_scenario(find_scenario("team50"))),
-        ("64 robots", team_scenario(64)),
+        (f"{MAX_ROBOTS} robots", team_scenario(MAX_ROBOTS)),
     ):
         loop = SimulationLoop(scenario, autoplay=True)
         loop.start()

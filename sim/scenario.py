@@ -35,6 +35,7 @@ class ScenarioError(ValueError):
 
 
 MAX_FORMATION_CHANGES = 100
+MAX_ROBOTS = 64
 MAX_OBSTACLES = 50
 COORDINATE_LIMIT = 1e5
 """Largest |coordinate| (m) or speed (m/s) of an obstacle, wherever it comes from (a file, the API)."""
@@ -354,8 +355,8 @@ class _Parser:
         robots = data.get("robots")
         if not isinstance(robots, list) or not robots or not all(isinstance(r, dict) for r in robots):
             raise ScenarioError("robots: expected one [[robots]] table per robot, at least one")
-        if len(robots) > 64:
-            raise ScenarioError(f"robots: at most 64 robots, got {len(robots)}")
+        if len(robots) > MAX_ROBOTS:
+            raise ScenarioError(f"robots: at most {MAX_ROBOTS} robots, got {len(robots)}")
         initial, errors, radii = [], [], []
         for n, rob in enumerate(robots):
             path = f"robots[{n + 1}]"
