@@ -109,7 +109,7 @@ def create_app(settings: Settings | None = None, scenario: Scenario | None = Non
         loop.start()
         try:
             if settings.viser:
-                from server.scene import SceneView
+                from server.viewer.scene import SceneView
 
                 app.state.scene = SceneView(loop, settings)
             yield

@@ -108,3 +108,32 @@ def test_the_blocking_can_fail():
         code = import_all(package, first)
         done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
         assert done.returncode != 0 and f"{package} imported {culprit}" in done.stderr
+
+
+def importers_of(library: str, root: Path = ROOT) -> set[str]:
+    """The project modules that import `library` (or a part of it), anywhere in them."""
+    found = set()
+    for pkg in PACKAGES:
+        for path in (root / pkg).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = (
+                    [a.name for a in node.names]
+                    if isinstance(node, ast.Import)
+                    else [node.module or ""]
+                    if isinstance(node, ast.ImportFrom) and node.level == 0
+                    else []
+                )
+                if any(n.split(".")[0] == library for n in names):
+                    found.add(module_name(path, root))
+    return found
+
+
+def test_only_the_viser_adapter_imports_viser(tmp_path):
+    """viser's API moves between releases: one package (`server/viewer/`) meets it."""
+    users = importers_of("viser")
+    assert users and all(m.startswith("server.viewer.") for m in users), sorted(users)
+    (tmp_path / "server").mkdir()
+    for pkg in PACKAGES:
+        (tmp_path / pkg).mkdir(exist_ok=True)
+    (tmp_path / "server" / "routes.py").write_text("def f():\n    from viser import uplot\n")
+    assert importers_of("viser", tmp_path) == {"server.routes"}  # the check can fail

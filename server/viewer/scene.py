@@ -30,9 +30,9 @@ from server.camera import (
     translated_pose,
 )
 from server.guard import guarded_handshakes
-from server.plots import PlotPanel
 from server.settings import Settings
-from server.timeline import Recorded, Timeline, obstacles_at, plan_at
+from server.viewer.plots import PlotPanel
+from server.viewer.timeline import Recorded, Timeline, obstacles_at, plan_at
 from session.drawing import BODY, COLOURS, LEGEND, extrude, grip_point, heading_wxyz, polyline, ring, translated
 from session.loop import SimulationLoop, Snapshot
 from session.rules import (
