@@ -28,17 +28,36 @@ from pathlib import Path
 import cvxpy as cp
 import numpy as np
 
-from sim.avoidance import Avoidance, Need, solve_need
+from sim.avoidance import Avoidance, Need, plan_request, solve_need
 from sim.controller import ControllerSettings
 from sim.formation import Formation
 from sim.obstacles import Obstacle
-from sim.planner import replan
+from sim.planner import PlanRequest, replan
 from sim.reference import StraightLine
-from sim.scenario import BUNDLED_SCENARIOS, Scenario, load_scenario, request_for
+from sim.scenario import Scenario
+from sim.scenario_file import BUNDLED_SCENARIOS, load_scenario
 from sim.sdp import LMI_TOLERANCE, SOLVERS, compiled_sdp, lmi_margins
 from sim.simulation import Simulation
 
 SCENARIOS = BUNDLED_SCENARIOS
+
+
+def request_for(
+    scenario: Scenario, t0: float, steps: int, obstacles: tuple[Obstacle, ...] | None = None
+) -> PlanRequest:
+    """Problem 3 for a scenario's team, from its original reference's state at t0."""
+    return plan_request(
+        scenario.planner,
+        scenario.params,
+        scenario.formation,
+        scenario.radii,
+        scenario.period,
+        scenario.reference,
+        t0,
+        scenario.reference.state(np.array([t0]))[0],
+        steps,
+        scenario.obstacles if obstacles is None else obstacles,
+    )
 
 
 def team_scenario(n_robots: int, workers: int = 2, seed: int = 0) -> Scenario:
@@ -193,7 +212,7 @@ def run_shell_bench(quick: bool = False) -> Iterator[str]:
     import sys
     import tempfile
 
-    from sim.scenario import scenario_toml
+    from sim.scenario_file import scenario_toml
 
     yield "`formation-sim run` from the shell (process start, SDPs built, run, log written)"
     starts = []

@@ -65,7 +65,7 @@ def _cluster(scenario: Scenario, address: str, stack: contextlib.ExitStack) -> t
 def cmd_run(args: argparse.Namespace) -> int:
     from formation_sim.files import save_npz_atomic, write_atomic
     from sim.log import certificate_arrays, describe_collision, log_arrays, summary, summary_json
-    from sim.scenario import find_scenario, load_scenario
+    from sim.scenario_file import find_scenario, load_scenario
     from sim.simulation import Simulation
 
     scenario = load_scenario(find_scenario(args.scenario))
@@ -160,7 +160,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_theorem(args: argparse.Namespace) -> int:
-    from sim.scenario import find_scenario, load_scenario
+    from sim.scenario_file import find_scenario, load_scenario
     from sim.theorem import altered, check_theorem, measured_gain
 
     scenario = load_scenario(find_scenario(args.scenario))
@@ -216,7 +216,7 @@ def _vary(items: list[str]) -> dict[str, object]:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from formation_sim.sweep_runner import run_sweep, study_numbers
-    from sim.scenario import find_scenario, load_scenario
+    from sim.scenario_file import find_scenario, load_scenario
     from sim.sweep import parse_spec
 
     # SIGTERM ends a sweep as Ctrl-C does: its workers are stopped, what finished is kept.
@@ -544,7 +544,7 @@ def ready_for(scenario: Scenario) -> None:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from formation_sim.compare import compare, markdown_table
-    from sim.scenario import find_scenario, load_scenario
+    from sim.scenario_file import find_scenario, load_scenario
 
     kinds = [k.strip() for k in args.controllers.split(",") if k.strip()]
     unknown = [k for k in kinds if k not in CONTROLLERS]

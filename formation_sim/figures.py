@@ -31,7 +31,7 @@ def paper_runs(duration: float | None = None) -> dict[str, tuple[dict[str, np.nd
     """Example 1 and Example 2 (the `_paper` reading) on the Euler plant: their logs and
     obstacle sets."""
     from sim.log import log_arrays
-    from sim.scenario import find_scenario, load_scenario
+    from sim.scenario_file import find_scenario, load_scenario
     from sim.simulation import Simulation
 
     out = {}

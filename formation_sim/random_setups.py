@@ -15,7 +15,8 @@ import numpy as np
 from sim.formation import Formation
 from sim.obstacles import Obstacle
 from sim.reference import StraightLine
-from sim.scenario import BUNDLED_SCENARIOS, Scenario, load_scenario
+from sim.scenario import Scenario
+from sim.scenario_file import BUNDLED_SCENARIOS, load_scenario
 from sim.simulation import Simulation
 
 SCENARIOS = BUNDLED_SCENARIOS

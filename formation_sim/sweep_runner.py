@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 
 from formation_sim.files import write_atomic
-from sim.scenario import Scenario, ScenarioError, scenario_toml
+from sim.scenario import Scenario, ScenarioError
+from sim.scenario_file import scenario_toml
 from sim.sdp import Weights
 from sim.sweep import WEIGHT_NAMES, RunRow, SweepSpec, run_outcome, run_scenario
 

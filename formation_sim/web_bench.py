@@ -110,7 +110,7 @@ def _replay_figures(browser, quick: bool) -> Iterator[str]:
     from formation_sim.video import write_video
     from session.replay import page, recording
     from sim.log import log_arrays, summary
-    from sim.scenario import BUNDLED_SCENARIOS, load_scenario
+    from sim.scenario_file import BUNDLED_SCENARIOS, load_scenario
     from sim.simulation import Simulation
 
     yield "Replay (a whole run as one offline page; load: opened from a file in chromium until drawn)"
@@ -179,7 +179,7 @@ def run_soak(minutes: float = 10.0, max_records: int = 14400) -> Iterator[str]:
     `minutes`: its memory sampled every 30 s, and the growth as MB per minute (a fit over
     the samples after the first). Not part of the tests: it takes minutes."""
     from formation_sim.bench import SCENARIOS
-    from sim.scenario import load_scenario
+    from sim.scenario_file import load_scenario
 
     scenario = replace(load_scenario(str(SCENARIOS / "circle.toml")), duration=1e5)  # never finishes
     http, viser_port = free_port(), free_port()
@@ -205,7 +205,7 @@ def run_command_bench(quick: bool = False) -> Iterator[str]:
     API calls them) against a step, with 3, 50 and 64 robots (the most a scenario may have); and,
     paused, how long an edit that needs a plan takes to answer and the plan to be adopted."""
     from session.loop import SimulationLoop
-    from sim.scenario import find_scenario, load_scenario
+    from sim.scenario_file import find_scenario, load_scenario
 
     looks = 5 if quick else 15
     yield f"Commands while the run plays at 1x (medians and max of {looks}; the step's own time for scale)"

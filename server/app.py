@@ -21,7 +21,8 @@ from server.routes import ROUTERS
 from server.settings import Settings
 from session.loop import LoopBusyError, SimulationLoop, UnknownObstacleError
 from session.rules import RuleError
-from sim.scenario import Scenario, find_scenario, load_scenario
+from sim.scenario import Scenario
+from sim.scenario_file import find_scenario, load_scenario
 
 MAX_BODY = 1_000_000
 """Bytes a request body may have (a scenario's TOML text is far smaller)."""

@@ -24,7 +24,8 @@ from pydantic import ConfigDict, Field, ValidationError
 from server.schemas import Number, ObstacleCreate, ScenarioLoad
 from session.rules import MAX_OBSTACLES, RuleError, check_weights, scenario_file, scenario_names
 from sim.obstacles import Obstacle, ObstacleError
-from sim.scenario import Scenario, ScenarioError, check_budget, load_scenario, parse_scenario, scenario_toml
+from sim.scenario import Scenario, ScenarioError, check_budget
+from sim.scenario_file import load_scenario, parse_scenario, scenario_toml
 from sim.sdp import WEIGHT_RANGES, Weights
 
 PREFIX = "v1."

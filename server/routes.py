@@ -36,7 +36,8 @@ from session.rules import RuleError, scenario_file, scenario_names
 from sim.controllers import CONTROLLERS
 from sim.log import log_arrays, summary, summary_json
 from sim.obstacles import ObstacleError
-from sim.scenario import ScenarioError, load_scenario, parse_scenario
+from sim.scenario import ScenarioError
+from sim.scenario_file import load_scenario, parse_scenario
 
 
 async def get_loop(request: Request) -> SimulationLoop:

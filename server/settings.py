@@ -7,7 +7,7 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from sim.scenario import BUNDLED_SCENARIOS
+from sim.scenario_file import BUNDLED_SCENARIOS
 
 STATIC = Path(__file__).resolve().parent / "static"
 """The page, shipped with the package (`scenarios/` and `static/` at the top of a checkout

@@ -91,7 +91,7 @@ def plan_request(
     live: bool = False,
 ) -> PlanRequest:
     """Problem 3 for this team from `start` at t0 over M = steps, ending on `base`: the one
-    place a PlanRequest is made (the closed loop's trigger, `sim.scenario.request_for`)."""
+    place a PlanRequest is made (the closed loop's trigger, `formation_sim.bench.request_for`)."""
     return PlanRequest(
         t0=t0,
         period=period,

@@ -5,7 +5,7 @@ from run to run: each robot's true parameters within the bound (uniform in the b
 its corners), the initial positions and headings, the obstacles' positions and speeds, and
 grids of weights (every combination, the runs spread over them in turn). Run n draws its
 variation from its own seed (SeedSequence(spec.seed).spawn), so a run is a pure function of
-(scenario, spec, n): `run_scenario` gives the concrete scenario, which `sim.scenario.scenario_toml`
+(scenario, spec, n): `run_scenario` gives the concrete scenario, which `sim.scenario_file.scenario_toml`
 writes out so that `formation-sim run` replays it alone; `run_outcome` runs it.
 
 The measured H-infinity ratio of a closed-loop run, after Theorem 1 (docs/method.md 5), is
@@ -29,7 +29,8 @@ import numpy as np
 from sim.controllers import CONTROLLERS
 from sim.formation import stack_eta_sigma
 from sim.log import describe_collision, metrics
-from sim.scenario import Scenario, ScenarioError, parse_scenario
+from sim.scenario import Scenario, ScenarioError
+from sim.scenario_file import parse_scenario
 from sim.sdp import WEIGHT_RANGES
 from sim.simulation import Simulation
 

@@ -1,7 +1,8 @@
 import pytest
 
 from sim.log import log_arrays, metrics
-from sim.scenario import BUNDLED_SCENARIOS, Scenario, load_scenario
+from sim.scenario import Scenario
+from sim.scenario_file import BUNDLED_SCENARIOS, load_scenario
 from sim.simulation import Simulation
 
 SCENARIOS = BUNDLED_SCENARIOS

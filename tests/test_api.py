@@ -303,7 +303,7 @@ def test_link_rebuilds_the_set_up(client):
 
 
 def test_link_of_a_scenario_given_as_toml(client):
-    from sim.scenario import BUNDLED_SCENARIOS
+    from sim.scenario_file import BUNDLED_SCENARIOS
 
     text = (BUNDLED_SCENARIOS / "example1.toml").read_text().replace("duration = 80.0", "duration = 12.0")
     assert client.post("/api/scenario", json={"toml": text}).status_code == 200

@@ -752,7 +752,7 @@ def test_every_robot_is_seen_through_a_whole_run(browser, name):
     and every robot, as drawn and projected through the page's own camera, is on the
     visible, uncovered canvas at every look (twice a second while it plays, and at 16
     pauses spread over the run)."""
-    from sim.scenario import find_scenario, load_scenario
+    from sim.scenario_file import find_scenario, load_scenario
 
     scenario = load_scenario(find_scenario(name))
     http_port, viser_port = free_port(), free_port()
@@ -818,7 +818,7 @@ def test_the_team_is_seen_after_reset_fit_load_a_late_page_and_the_scene_alone(b
     """After Reset, Load, Fit team, on a page opened mid-run and on /scene alone, every
     robot is on the uncovered canvas; Reset keeps the user's zoom; each tab has its own
     follow and presets (unticking it or pressing Top-down in one tab once did it in all)."""
-    from sim.scenario import find_scenario, load_scenario
+    from sim.scenario_file import find_scenario, load_scenario
 
     width, height = size
     http_port, viser_port = free_port(), free_port()
@@ -1007,7 +1007,7 @@ def test_markup_in_names_and_reasons_is_shown_as_text(browser):
     """Issue 27: viser's panels render raw HTML, and a scenario named with an iframe ran its
     script in the scene's page. A name, a refusal reason and a link's offer holding markup
     are shown as the text they are, in the scene and on the page."""
-    from sim.scenario import parse_scenario
+    from sim.scenario_file import parse_scenario
 
     name = '<img src=x onerror="window.hacked=1"><b id="bold">B</b> **md** _u_'
     toml = (Path(__file__).resolve().parent.parent / "sim" / "scenarios" / "example1.toml").read_text()

@@ -128,7 +128,7 @@ def test_the_theorem_check_fails_for_a_controller_it_does_not_cover(example1, wh
 def test_the_paper_examples_meet_theorem_1_with_each_failure_explained(name):
     """Unmodified, (D) fails only on the first moves, where the input bound binds, and the
     same steps with the bound lifted meet it (Remark 5): the verdict holds."""
-    from sim.scenario import find_scenario, load_scenario
+    from sim.scenario_file import find_scenario, load_scenario
 
     res = check_theorem(load_scenario(find_scenario(name)), 40, 1.0)
     assert res.holds and res.failures and not res.unexplained

@@ -15,7 +15,8 @@ from sim.controller import ControlDecision
 from sim.controllers import CONTROLLERS
 from sim.error_model import a_matrix, b2_matrix
 from sim.lqr import UNSTABILISABLE, lqr_gain
-from sim.scenario import ScenarioError, parse_scenario, scenario_toml
+from sim.scenario import ScenarioError
+from sim.scenario_file import parse_scenario, scenario_toml
 from tests.conftest import SCENARIOS, run
 from tests.test_safety import assert_safe
 
@@ -204,7 +205,7 @@ def test_compare_refuses_unknown_or_repeated_controllers(tmp_path):
 def test_a_sweep_takes_the_controllers_in_turn(tmp_path):
     """`--vary controller=...` is a sweep axis: the runs take each kind in turn (with the
     weights' grid), each run's file names its controller, and a wrong name exits 2."""
-    from sim.scenario import load_scenario
+    from sim.scenario_file import load_scenario
     from sim.sweep import parse_spec, run_scenario
 
     spec = parse_spec({}, {"controller": "lqr,paper", "gamma": [1.2, 2.0], "runs": 4})

@@ -301,7 +301,8 @@ def test_scenario_files_that_once_crashed_or_froze_are_refused(text, match):
     minutes; now a ScenarioError that names the field (422 over the API)."""
     import re
 
-    from sim.scenario import ScenarioError, parse_scenario
+    from sim.scenario import ScenarioError
+    from sim.scenario_file import parse_scenario
 
     with pytest.raises(ScenarioError) as err:
         parse_scenario(text)
@@ -574,7 +575,7 @@ def test_a_move_of_the_timeline_is_not_lost_to_the_live_follow():
 
     from server.viewer.timeline import Timeline
     from session.loop import SimulationLoop
-    from sim.scenario import find_scenario, load_scenario
+    from sim.scenario_file import find_scenario, load_scenario
 
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     loop = SimulationLoop(load_scenario(find_scenario("example1")), autoplay=False)
@@ -607,7 +608,7 @@ def test_a_scenario_from_a_file_is_named_in_the_dropdown(tmp_path):
     while the status named the file's: a newcomer read the wrong one."""
     from viser._messages import GuiUpdateMessage
 
-    from sim.scenario import BUNDLED_SCENARIOS
+    from sim.scenario_file import BUNDLED_SCENARIOS
 
     path = tmp_path / "mine.toml"
     text = (BUNDLED_SCENARIOS / "example1.toml").read_text()
@@ -629,7 +630,7 @@ def test_a_scenario_that_cannot_be_built_leaves_the_run_as_it_was(monkeypatch):
     was built: a failure there left the loop half-switched, every command a 500."""
     import session.loop
     from session.loop import SimulationLoop
-    from sim.scenario import find_scenario, load_scenario
+    from sim.scenario_file import find_scenario, load_scenario
 
     loop = SimulationLoop(load_scenario(find_scenario("example1")), autoplay=False)
     try:

@@ -6,11 +6,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from formation_sim.bench import request_for
 from sim.log import log_arrays
 from sim.obstacles import Obstacle
 from sim.planner import place_points, replan
 from sim.robot import rk4_integrate
-from sim.scenario import request_for
 from sim.simulation import Simulation
 from tests.conftest import run
 from tests.geometry import disc_outside
@@ -147,7 +147,7 @@ def test_example2_as_in_figure_4_waits_then_passes_shifted():
     up. Planned by the paper's MILP (no route stage) within a 1 m lateral limit; held to the
     line's heading instead it waited on the line until 45.5 s, with 106 of 360 robot-steps on
     the fallback law; plain Example 2 swerves over the box to y = 3.2."""
-    from sim.scenario import load_scenario
+    from sim.scenario_file import load_scenario
     from tests.conftest import SCENARIOS
 
     sc = load_scenario(str(SCENARIOS / "example2_paper.toml"))

@@ -10,7 +10,8 @@ import re
 import pytest
 
 from session.rules import SPEED_RANGE
-from sim.scenario import ScenarioError, parse_scenario
+from sim.scenario import ScenarioError
+from sim.scenario_file import parse_scenario
 from sim.sdp import WEIGHT_RANGES
 from sim.sweep import parse_spec
 from tests.client import local_client

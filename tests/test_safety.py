@@ -12,7 +12,7 @@ from sim.formation import Formation
 from sim.obstacles import Obstacle
 from sim.planner import PlannedReference
 from sim.reference import StraightLine, place_states, rotation
-from sim.scenario import load_scenario
+from sim.scenario_file import load_scenario
 from tests.conftest import SCENARIOS, run
 from tests.geometry import disc_outside
 
@@ -204,8 +204,8 @@ def test_plans_keep_every_place_within_its_torque_limits(example1, t0):
     leader turns. Round a 7 m wide box the planner bounded the leader's torques alone and
     asked robot 3's place for 2.3 times its limit. Checked independently: the places'
     speeds along the plan, differentiated, against beta u_max."""
+    from formation_sim.bench import request_for
     from sim.planner import replan
-    from sim.scenario import request_for
 
     box = Obstacle.from_vertices(np.array([[-1.0, -4.0], [1.0, -4.0], [1.0, 3.0], [-1.0, 3.0]]))
     sc = turning(example1)

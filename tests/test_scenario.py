@@ -10,7 +10,8 @@ import pytest
 
 from sim.obstacles import Obstacle, ObstacleError
 from sim.reference import StraightLine
-from sim.scenario import ScenarioError, parse_scenario, scenario_toml
+from sim.scenario import ScenarioError
+from sim.scenario_file import parse_scenario, scenario_toml
 
 GOOD = """
 [[robots]]

@@ -13,7 +13,7 @@ from sim.formation import SHAPES, Formation, FormationError, reshaped, shape_pla
 from sim.reference import StraightLine
 from sim.robot import RobotParams, rk4_integrate
 from sim.safety import braking_torques
-from sim.scenario import find_scenario, load_scenario, parse_scenario, scenario_toml
+from sim.scenario_file import find_scenario, load_scenario, parse_scenario, scenario_toml
 from sim.separation import PIECES, SUBSTEPS, futures, horizon_steps, keep_apart, least_gaps
 from sim.simulation import Simulation
 from tests.conftest import run

@@ -199,7 +199,7 @@ def test_a_run_replays_alone(local_rows, tmp_path):
 
 
 def test_scenario_file_round_trip(example1, example2):
-    from sim.scenario import parse_scenario, scenario_toml
+    from sim.scenario_file import parse_scenario, scenario_toml
 
     for sc in (example1, example2, replace(example1, param_error=None)):
         back = parse_scenario(scenario_toml(sc))
@@ -268,7 +268,7 @@ def test_the_hinf_ratio_of_a_row_recomputed_from_its_log(local_rows):
     """The sweep's hinf_ratio, sum|z|^2 / (gamma^2 r sum|w|^2 + J*(0)), recomputed from the
     replayed run's log with the formation cost written out edge by edge (15)-(17), not Qf."""
     from sim.log import certificate_arrays, log_arrays
-    from sim.scenario import load_scenario
+    from sim.scenario_file import load_scenario
     from sim.simulation import Simulation
 
     out, rows = local_rows

@@ -49,7 +49,8 @@ from sim.bands import Band
 from sim.controllers import CONTROLLERS
 from sim.formation import SHAPES, FormationError, check_spacing
 from sim.obstacles import Obstacle
-from sim.scenario import COORDINATE_LIMIT, ScenarioError, load_scenario
+from sim.scenario import COORDINATE_LIMIT, ScenarioError
+from sim.scenario_file import load_scenario
 from sim.sdp import WEIGHT_MEANINGS, WEIGHT_RANGES, Weights
 from sim.simulation import sample_index
 
