@@ -22,7 +22,7 @@ from pathlib import Path
 from pydantic import ConfigDict, Field, ValidationError
 
 from server.schemas import Number, ObstacleCreate, ScenarioLoad
-from session.rules import MAX_OBSTACLES, RuleError, check_weights, scenario_file, scenario_names
+from session.rules import MAX_OBSTACLES, RuleError, scenario_file, scenario_names
 from sim.obstacles import Obstacle, ObstacleError
 from sim.scenario import Scenario, ScenarioError, check_budget
 from sim.scenario_file import load_scenario, parse_scenario, scenario_toml
@@ -113,7 +113,10 @@ def scenario_of_link(token: str, directory: Path) -> Scenario:
         unknown = set(link.weights) - set(WEIGHT_RANGES)
         if unknown:
             raise RuleError(f"unknown weights {sorted(unknown)}")
-        weights = check_weights(scenario.weights, **link.weights)
+        try:
+            weights = scenario.weights.changed(**link.weights)
+        except (TypeError, ValueError) as exc:
+            raise RuleError(str(exc)) from None
         obstacles = tuple(ob.to_obstacle(0.0) for ob in link.obstacles)
         scenario = replace(scenario, weights=weights, obstacles=obstacles, seed=link.seed)
         check_budget(scenario)

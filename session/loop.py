@@ -29,7 +29,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from session.rules import MAX_OBSTACLES, RuleError, check_speed, check_weights
+from session.rules import MAX_OBSTACLES, RuleError, check_speed
 from sim.avoidance import Need, ReplanEvent, solve_need
 from sim.bands import Band
 from sim.controllers import CONTROLLERS
@@ -247,11 +247,14 @@ class SimulationLoop:
     # waited for it (a slider 1.4-3.7 s on the heaviest set-up admitted, an obstacle added
     # and removed up to 3.2 s). The loop takes the edits before its next step or command.
     def update_weights(self, **changes: object) -> Snapshot:
-        """Some weights changed, checked by session.rules against those last asked for: read,
-        modify and write under the flags' lock, so two clients' partial updates both land
-        (the API and the GUI both come here)."""
+        """Some weights changed (`Weights.changed`, RuleError if one is refused), from those last
+        asked for: read, modify and write under the flags' lock, so two clients' partial
+        updates both land (the API and the GUI both come here)."""
         with self._flags:
-            self._weights_wanted = check_weights(self._snapshot.weights, **changes)
+            try:
+                self._weights_wanted = self._snapshot.weights.changed(**changes)
+            except (TypeError, ValueError) as exc:
+                raise RuleError(str(exc)) from None
             self._snapshot = replace(self._flags_shown(), weights=self._weights_wanted)
         self._edited()
         return self._snapshot

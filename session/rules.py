@@ -10,13 +10,11 @@ import math
 from pathlib import Path
 
 from sim.scenario import MAX_OBSTACLES
-from sim.sdp import Weights
 
 __all__ = [
     "MAX_OBSTACLES",
     "RuleError",
     "check_speed",
-    "check_weights",
     "scenario_file",
     "scenario_names",
     "typed_number",
@@ -60,14 +58,6 @@ def check_speed(speed: object) -> float:
     if not (number and math.isfinite(speed) and lo <= speed <= hi):  # type: ignore[arg-type]
         raise RuleError(f"speed must be a number from {lo:g} to {hi:g}, got {speed!r}")
     return float(speed)
-
-
-def check_weights(current: Weights, **changes: object) -> Weights:
-    """current with some weights changed, each checked against its range."""
-    try:
-        return Weights(**{**current.as_dict(), **changes})
-    except (TypeError, ValueError) as exc:
-        raise RuleError(str(exc)) from None
 
 
 def scenario_names(directory: Path) -> list[str]:

@@ -132,6 +132,12 @@ class Weights:
     def as_dict(self) -> dict[str, float]:
         return {name: getattr(self, name) for name in WEIGHT_RANGES}
 
+    def changed(self, **changes: object) -> Weights:
+        """These weights with some changed, each checked against its range: ValueError (or
+        TypeError for an unknown name) saying which and why. What every writer calls (the
+        API, the GUI, a link), so the rule is this class's alone."""
+        return Weights(**{**self.as_dict(), **changes})  # type: ignore[arg-type]
+
 
 @dataclass(frozen=True)
 class SdpInput:
