@@ -164,6 +164,11 @@ def cmd_theorem(args: argparse.Namespace) -> int:
     from sim.theorem import altered, check_theorem, measured_gain
 
     scenario = load_scenario(find_scenario(args.scenario))
+    if scenario.controller.kind != "paper":
+        raise UsageError(
+            f"theorem: Theorem 1 is the paper's controller's; this scenario's [controller] kind is "
+            f"{scenario.controller.kind!r}, a baseline with no certificate"
+        )
     ready_for(scenario)
     alter = altered(args.shrink_certificate, args.input_gain)
     res = check_theorem(scenario, args.steps, args.w_scale, args.seed, random_w=args.random_w, alter=alter)

@@ -205,6 +205,7 @@ def recording(log: Mapping[str, np.ndarray], summary: Mapping[str, Any], name: s
         "weight_names": list(WEIGHT_RANGES),
         "fallback": np.asarray(log.get("fallback", np.zeros((len(t), n), bool))).astype(int).tolist(),
         "sdp_status": np.asarray(log.get("sdp_status", np.full((len(t), n), ""))).tolist(),
+        "controller": np.asarray(log.get("controller", np.full(len(t), "paper"))).tolist(),
         "summary": {
             key: metrics.get(key)
             for key in (

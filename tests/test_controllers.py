@@ -229,3 +229,21 @@ def test_a_sweep_takes_the_controllers_in_turn(tmp_path):
         assert [r["controller"] for r in csv.DictReader(f)] == ["kanayama", "lqr"]
     proc = subprocess.run([*sweep, "--vary", "controller=paper,pid"], capture_output=True, text=True)
     assert proc.returncode == 2 and "sweep.controller: expected distinct names" in proc.stderr
+
+
+def test_theorem_refuses_a_baseline_and_the_replay_names_the_controller(tmp_path, example1):
+    from session.replay import recording
+    from sim.log import log_arrays, summary
+    from sim.simulation import Simulation
+
+    path = tmp_path / "lqr.toml"
+    path.write_text(with_kind((SCENARIOS / "example1.toml").read_text(), "lqr"))
+    theorem = [sys.executable, "-m", "formation_sim", "theorem", str(path), "--steps", "2"]
+    proc = subprocess.run(theorem, capture_output=True, text=True)
+    assert proc.returncode == 2 and "Theorem 1 is the paper's controller's" in proc.stderr, proc.stderr
+    with Simulation(example1) as sim:
+        sim.step()
+        sim.set_controller("kanayama")
+        sim.step()
+        rec = recording(log_arrays(sim), summary(sim, 1.0))
+    assert rec["controller"] == ["paper", "kanayama"]
