@@ -33,6 +33,7 @@ from server.schemas import (
 from session.loop import SimulationLoop, Snapshot, UnknownObstacleError
 from session.replay import page, recording
 from session.rules import RuleError, scenario_file, scenario_names
+from session.status import status_lines
 from sim.controllers import CONTROLLERS
 from sim.log import log_arrays, summary, summary_json
 from sim.obstacles import ObstacleError
@@ -90,6 +91,7 @@ def state_of(snap: Snapshot, request: Request | None = None) -> StatePublic:
         planning=snap.planning,
         steps_wanted=snap.steps_wanted,
         scene_updates_per_second=scene.updates_per_second if scene is not None else None,
+        status=[line.words() for line in status_lines(snap, snap.t, scene.updates_per_second if scene else None)],
     )
 
 

@@ -229,3 +229,6 @@ class StatePublic(BaseModel):
     scene_updates_per_second: float | None = None
     planning: bool = Field(False, description="a plan is being made on the planner's thread")
     steps_wanted: int = Field(0, description="steps asked for while paused that wait for that plan")
+    status: list[str] = Field(
+        default_factory=list, description="the status in words, a line each: what the scene's panel shows"
+    )

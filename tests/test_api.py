@@ -46,7 +46,6 @@ def test_weights(client):
 def test_the_controller_is_changed_live_and_kept_by_reset(client):
     """Issue 24: PUT /api/controller swaps the law from the next step on; the log says which
     decided each step, the status names it, Reset keeps it and a load takes the scenario's."""
-    from session.status import status_text
 
     assert client.get("/api/controller").json() == {"kind": "paper", "available": ["paper", "kanayama", "lqr"]}
     client.post("/api/step")
@@ -56,9 +55,8 @@ def test_the_controller_is_changed_live_and_kept_by_reset(client):
     log = np.load(io.BytesIO(client.get("/api/log.npz").content))
     assert list(log["controller"]) == ["paper", "lqr"]
     assert json.loads(client.get("/api/summary.json").content)["metrics"]["controller"] == "paper,lqr"
-    loop = client.app.state.loop
-    text = status_text(loop.snapshot, loop.snapshot.t, 0.0, "")
-    assert "controller: lqr (a baseline)" in text and "robot 1: lqr law" in text
+    status = client.get("/api/state").json()["status"]  # the scene panel's lines, as words
+    assert "controller: lqr (a baseline)" in status and "robot 1: lqr law" in status
     assert client.post("/api/reset").json()["controller"] == "lqr"
     client.post("/api/step")
     assert list(np.load(io.BytesIO(client.get("/api/log.npz").content))["controller"]) == ["lqr"]
