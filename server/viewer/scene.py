@@ -849,8 +849,8 @@ class SceneView:
             shown, recorded = self.timeline.shown, self.timeline.recorded
             if shown is not None and recorded is not None:
                 if shown != self._drawn_time:
-                    self._drawn_time = shown
                     self._draw_recorded(recorded, shown)
+                    self._drawn_time = shown  # once all of it is drawn (a test read robot 3 before it moved)
                     self.timeline_drawn_at = time.monotonic()
                     self.plots.update(snap, marker=shown)
                     self._last_status = 0.0
