@@ -285,8 +285,11 @@ class Simulation:
         return view
 
     def run(self, duration: float | None = None) -> None:
-        """Step until `duration` (default: the scenario's) of simulated time has passed."""
+        """Step until `duration` (default: the scenario's) of simulated time has passed, and at
+        least once: a duration shorter than a period is one period (it once left no step to
+        summarise, a traceback)."""
         end = self.scenario.duration if duration is None else self.t + duration
+        self.step()
         while self.t < end - 1e-9:
             self.step()
 

@@ -247,3 +247,28 @@ def test_theorem_refuses_a_baseline_and_the_replay_names_the_controller(tmp_path
         sim.step()
         rec = recording(log_arrays(sim), summary(sim, 1.0))
     assert rec["controller"] == ["paper", "kanayama"]
+
+
+@pytest.mark.parametrize("command", ["run", "compare"])
+def test_a_duration_shorter_than_a_period_is_one_period(tmp_path, command):
+    """An outside probe: --duration 1e-9 ended in a KeyError traceback, exit 1."""
+    extra = ["--controllers", "lqr"] if command == "compare" else []
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "formation_sim",
+            command,
+            "example1",
+            "--out",
+            str(tmp_path),
+            "--duration",
+            "1e-9",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    log = np.load(next(tmp_path.rglob("log.npz")))
+    assert len(log["t"]) == 1

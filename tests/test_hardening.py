@@ -797,3 +797,22 @@ def test_a_value_typed_is_not_lost_to_the_controls_following_the_run(monkeypatch
         later.run()
         assert wait_for(lambda: any("weight r must be" in m for m in scene.refusals), 15), list(scene.refusals)
         assert app.state.loop.snapshot.weights.r == 1.0
+
+
+def test_the_controller_box_following_the_run_never_sets_the_controller():
+    """An outside probe: a load right after another, or a PUT right after a load, was undone
+    1.5 s later in 2 of 10 tries. The Controller box follows the snapshot by assignment,
+    and its callback took that assignment for the user's choice, submitting a stale value.
+    Only a value a browser sends may set it."""
+    from viser._messages import GuiUpdateMessage
+
+    app = make_app(viser=True)
+    with local_client(app):
+        scene, loop = app.state.scene, app.state.loop
+        assert loop.snapshot.controller == "paper"
+        scene.controller.value = "kanayama"  # as _sync_controls does, this side's own
+        assert not wait_for(lambda: loop.snapshot.controller != "paper", 3.0), loop.snapshot.controller
+        scene.server.gui._resolve_client = lambda client_id: object()  # a client, as if connected
+        message = GuiUpdateMessage(scene.controller._impl.uuid, {"value": "lqr"})
+        asyncio.run(scene.server.gui._handle_gui_updates("test-client", message))
+        assert wait_for(lambda: loop.snapshot.controller == "lqr", 15), loop.snapshot.controller

@@ -371,11 +371,9 @@ class SceneView:
 
             loop.submit(loop.weight_bands).add_done_callback(asked)
 
-        @self.controller.on_update
-        def _(_: object) -> None:
-            kind = self.controller.value
-            if kind != loop.snapshot.controller:
-                self._submit(lambda: loop.set_controller(kind))
+        # Only a value a browser sent: the box follows the snapshot by assignment, and taking
+        # that for a choice submitted a stale one (a load, then the old controller again).
+        self._on_sent(self.controller, lambda kind: self._submit(lambda: loop.set_controller(str(kind))))
 
         @apply.on_click
         def _(_: object) -> None:
