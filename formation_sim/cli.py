@@ -551,16 +551,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from formation_sim.compare import compare, markdown_table
     from sim.scenario_file import find_scenario, load_scenario
 
-    kinds = [k.strip() for k in args.controllers.split(",") if k.strip()]
+    kinds = [k.strip() for k in args.controllers.split(",")]
     unknown = [k for k in kinds if k not in CONTROLLERS]
-    if not kinds or unknown or len(set(kinds)) < len(kinds):
+    if unknown or len(set(kinds)) < len(kinds):
         raise UsageError(
             f"--controllers: expected distinct names from {', '.join(CONTROLLERS)}, got {args.controllers!r}"
         )
     scenario = load_scenario(find_scenario(args.scenario))
     ready_for(scenario)
     out = writable_dir(args.out)
-    runs = compare(scenario, kinds, out, args.corners, args.duration)
+    try:
+        runs = compare(scenario, kinds, out, args.corners, args.duration)
+    except OSError as exc:  # a folder of its runs cannot be made (a file in the way): before any run
+        raise UsageError(f"--out {out}: cannot write the runs there ({exc.strerror or exc}: {exc.filename})") from None
     print(markdown_table(runs), end="")
     for name in ("compare.csv", "compare.md", "compare.html", "compare.png"):
         print(f"  wrote {out / name}")

@@ -32,9 +32,9 @@ CORNERS = tuple(itertools.product((1.0, -1.0), repeat=2))
 """(dbeta1, dbeta2) / dbeta_max at the box's corners."""
 HEADINGS = {
     "tracking_rms": "tracking RMS (m)",
-    "tracking_final": "tracking final (m)",
+    "tracking_final": "tracking, last sample (m)",
     "formation_rms": "formation RMS (m)",
-    "formation_final": "formation final (m)",
+    "formation_final": "formation, last sample (m)",
     "min_clearance": "least clearance (m)",
     "min_separation": "least separation (m)",
     "effort": "effort sum u^2 T",
@@ -68,19 +68,20 @@ def compare(
     scenario: Scenario, controllers: list[str], out: Path, corners: bool = False, duration: float | None = None
 ) -> list[ComparedRun]:
     """Run every case with every controller and write each run's files and the tables."""
+    every = [(case, sc, kind) for case, sc in cases(scenario, corners) for kind in controllers]
+    for case, _, kind in every:  # all of them first: an unwritable one (OSError) before any run
+        (out / case / kind).mkdir(parents=True, exist_ok=True)
     runs = []
-    for case, sc in cases(scenario, corners):
-        for kind in controllers:
-            folder = out / case / kind
-            folder.mkdir(parents=True, exist_ok=True)
-            start = time.perf_counter()
-            with Simulation(replace(sc, controller=replace(sc.controller, kind=kind))) as sim:
-                sim.run(duration)
-                log, info = log_arrays(sim), summary(sim, time.perf_counter() - start)
-            save_npz_atomic(folder / "log.npz", log)
-            write_atomic(folder / "summary.json", summary_json(info))
-            collided = bool(info["metrics"]["collided"])
-            runs.append(ComparedRun(case, kind, folder, comparison_row(log), log, collided))
+    for case, sc, kind in every:
+        folder = out / case / kind
+        start = time.perf_counter()
+        with Simulation(replace(sc, controller=replace(sc.controller, kind=kind))) as sim:
+            sim.run(duration)
+            log, info = log_arrays(sim), summary(sim, time.perf_counter() - start)
+        save_npz_atomic(folder / "log.npz", log)
+        write_atomic(folder / "summary.json", summary_json(info))
+        collided = bool(info["metrics"]["collided"])
+        runs.append(ComparedRun(case, kind, folder, comparison_row(log), log, collided))
     write_tables(runs, out)
     write_page(scenario.name, runs, out)
     return runs

@@ -121,6 +121,9 @@ class Snapshot:
     """Per robot, its SDP's solve time at the last step (ms; 0 for a baseline, which solves none)."""
     controller: str
     """Who decides the torques (`[controller] kind`)."""
+    decided_by: str
+    """Who decided the last step's (what `statuses` and `sdp_ms` are of; the controller may
+    have been changed since)."""
     safety_interventions: int
     """Robot-periods the safety filter braked, since the start."""
     apart_interventions: int
@@ -657,6 +660,7 @@ class SimulationLoop:
             if last and last.decision.results
             else np.zeros(len(last.u) if last else 0),
             controller=sim.scenario.controller.kind,
+            decided_by=last.controller if last else sim.scenario.controller.kind,
             safety_interventions=self._interventions,
             apart_interventions=self._apart_interventions,
             formation=sim.formation_history[-1][1:] if sim.formation_history else self.formation_choice,

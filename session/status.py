@@ -88,11 +88,11 @@ def status_lines(snap: Snapshot, t_shown: float, rate: float | None, refused: st
             f"team layer held {snap.apart_interventions} robot-periods back from another robot"
         )
     )
-    paper = snap.controller == "paper"
+    paper = snap.decided_by == "paper"  # the last step's, which these lines are of
     for i in range(len(snap.sdp_ms)):
         fell = i < len(snap.fallback) and snap.fallback[i]
         reason = snap.fallback_reasons[i] if i < len(snap.fallback_reasons) else ""
-        state = f"fallback law: {reason}" if fell else "SDP solved" if paper else f"{snap.controller} law"
+        state = f"fallback law: {reason}" if fell else "SDP solved" if paper else f"{snap.decided_by} law"
         timing = f" ({snap.sdp_ms[i]:.0f} ms)" if paper else ""
         note = snap.team_notes[i] if i < len(snap.team_notes) else ""
         lines.append(StatusLine(f"robot {i + 1}: {state}{timing}{'; ' + note if note else ''}"))

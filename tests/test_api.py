@@ -57,6 +57,10 @@ def test_the_controller_is_changed_live_and_kept_by_reset(client):
     assert json.loads(client.get("/api/summary.json").content)["metrics"]["controller"] == "paper,lqr"
     status = client.get("/api/state").json()["status"]  # the scene panel's lines, as words
     assert "controller: lqr (a baseline)" in status and "robot 1: lqr law" in status
+    client.put("/api/controller", json={"kind": "kanayama"})  # the lines still tell of the last step's law
+    status = client.get("/api/state").json()["status"]
+    assert "controller: kanayama (a baseline)" in status and "robot 1: lqr law" in status
+    client.put("/api/controller", json={"kind": "lqr"})
     assert client.post("/api/reset").json()["controller"] == "lqr"
     client.post("/api/step")
     assert list(np.load(io.BytesIO(client.get("/api/log.npz").content))["controller"]) == ["lqr"]

@@ -195,7 +195,7 @@ def test_compare_on_a_random_setup(tmp_path):
 
 
 def test_compare_refuses_unknown_or_repeated_controllers(tmp_path):
-    for bad in ("paper,pid", "paper,paper", ","):
+    for bad in ("paper,pid", "paper,paper", ",", "lqr,,kanayama"):
         proc = subprocess.run(
             [*COMPARE, "example1", "--out", str(tmp_path), "--controllers", bad], capture_output=True, text=True
         )
@@ -272,3 +272,15 @@ def test_a_duration_shorter_than_a_period_is_one_period(tmp_path, command):
     assert proc.returncode == 0, proc.stderr
     log = np.load(next(tmp_path.rglob("log.npz")))
     assert len(log["t"]) == 1
+
+
+def test_compare_says_when_its_folders_cannot_be_made(tmp_path):
+    """An outside probe: a file named `scenario` in --out ended in a traceback, exit 1."""
+    (tmp_path / "scenario").write_text("in the way")
+    proc = subprocess.run(
+        [*COMPARE, "example1", "--out", str(tmp_path), "--controllers", "lqr", "--duration", "1"],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2 and "cannot write the runs there" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
