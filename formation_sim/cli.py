@@ -234,6 +234,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.seed is not None:
         overrides["seed"] = args.seed
     spec = parse_spec(base.sweep, overrides)
+    if spec.runs < len(spec.combinations):
+        print(
+            f"formation-sim sweep: {spec.runs} runs take only the first {spec.runs} of the "
+            f"{len(spec.combinations)} combinations of weights and controllers (--runs {len(spec.combinations)} "
+            "takes each once)",
+            file=sys.stderr,
+        )
     rows = run_sweep(
         base,
         spec,

@@ -34,6 +34,20 @@ COLUMNS = [name for name in RunRow(0, 0).as_dict() if name != "traceback"]
 """runs.csv's columns: a RunRow's fields, the weights flattened."""
 
 
+WORST_COLUMNS = [
+    "run",
+    "seed",
+    "controller",
+    "min_clearance",
+    "collided",
+    "hinf_ratio",
+    "formation_error",
+    "gamma",
+    "scenario_file",
+]
+"""The report's table of the worst runs."""
+
+
 def _local(jobs: list[tuple[str, int, int, float | None]], workers: int) -> Iterator[RunRow]:
     # Spawned workers: no threads or solver state inherited from this process.
     ctx = multiprocessing.get_context("spawn")
@@ -263,7 +277,7 @@ img{{max-width:48%;margin:4px}}</style></head><body>
 <h2>Summary</h2><table>{summary_rows}</table>
 {"".join(f'<img src="{f}" alt="{f}">' for f in figures)}
 <h2>Least clearance: the worst runs</h2>
-{table(worst, ["run", "seed", "min_clearance", "collided", "hinf_ratio", "formation_error", "gamma", "scenario_file"])}
+{table(worst, WORST_COLUMNS)}
 <h2>Failed runs</h2>{table(failed, ["run", "seed", "error"]) if failed else "<p>none</p>"}
 </body></html>"""
     write_atomic(out / "report.html", html)
