@@ -30,7 +30,7 @@ from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation, hbar
 from sim.robot import RobotParams, saturate
 from sim.sdp import WEIGHT_RANGES, SdpInput, SdpResult, Weights, compiled_sdp, solve_sdps
-from sim.tracking import tracking_torques
+from sim.tracking import fallback_torques
 
 T = TypeVar("T")
 COVER_ROUNDS = 3
@@ -323,10 +323,8 @@ class TeamController:
         u, u_tilde = self._law(inputs, results, u_place)
         reasons = [""] * n
         if fallback.any():
-            beta, u_max = self.params.beta_nominal, self.params.u_max_array
-            state = places_ahead[0] + e_tilde
-            u[fallback] = tracking_torques(
-                state[fallback], places_ahead[0, fallback], u_place[fallback] * beta, beta, self.period, u_max
+            u[fallback] = fallback_torques(
+                self.params, self.period, places_ahead[0, fallback], e_tilde[fallback], u_place[fallback]
             )
             u_tilde[fallback] = u[fallback] - u_place[fallback]
             failed = np.flatnonzero(fallback)

@@ -14,7 +14,7 @@ from sim.controller import ControlDecision, ControllerSettings
 from sim.formation import Formation
 from sim.robot import RobotParams
 from sim.sdp import Weights
-from sim.tracking import tracking_torques
+from sim.tracking import fallback_torques
 
 
 class KanayamaController:
@@ -31,9 +31,7 @@ class KanayamaController:
     def decide(
         self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray, weights: Weights
     ) -> ControlDecision:
-        beta = self.params.beta_nominal
-        place = places_ahead[0]
-        u = tracking_torques(place + e_tilde, place, u_place * beta, beta, self.period, self.params.u_max_array)
+        u = fallback_torques(self.params, self.period, places_ahead[0], e_tilde, u_place)
         return ControlDecision.of_law(u, u_place)
 
     def solves(self, e_tilde: np.ndarray, places_ahead: np.ndarray, u_place: np.ndarray, weights: Weights) -> bool:

@@ -23,7 +23,7 @@ from sim.error_model import a_matrix, b2_matrix
 from sim.formation import Formation
 from sim.robot import RobotParams, saturate
 from sim.sdp import Weights
-from sim.tracking import tracking_torques
+from sim.tracking import fallback_torques
 
 UNSTABILISABLE = "LQR: no stabilising Riccati solution (the reference at rest leaves the sideways error uncontrollable)"
 
@@ -67,10 +67,8 @@ class LqrController:
         u_max = self.params.u_max_array
         u = saturate(u_place + u_tilde, u_max)
         if fallback.any():
-            beta, place = self.params.beta_nominal, places_ahead[0]
-            u[fallback] = tracking_torques(
-                place[fallback] + e_tilde[fallback], place[fallback], u_place[fallback] * beta, beta, self.period, u_max
-            )
+            place = places_ahead[0, fallback]
+            u[fallback] = fallback_torques(self.params, self.period, place, e_tilde[fallback], u_place[fallback])
         reasons = tuple(UNSTABILISABLE if f else "" for f in fallback)
         return ControlDecision.of_law(u, u_place, fallback, reasons)
 

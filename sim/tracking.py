@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from sim.robot import RobotParams
+
 KX, KY, KTH = 0.5, 0.3, 1.0
 """Kanayama's gains: along-track (1/s), cross-track (1/m^2), heading (1/m)."""
 GAIN = 0.5
@@ -52,3 +54,13 @@ def tracking_torques(
     speed_error = np.stack([v_c - state[..., 3], w_c - state[..., 4]], axis=-1)
     u = desired_rates / beta + GAIN * speed_error / (period * beta)
     return np.clip(u, -u_max, u_max)
+
+
+def fallback_torques(
+    params: RobotParams, period: float, place: np.ndarray, e_tilde: np.ndarray, u_place: np.ndarray
+) -> np.ndarray:
+    """`tracking_torques` for robots at place + e_tilde (places (N, 5), shifted errors (N, 5))
+    whose places need the nominal torques u_place (N, 2): the fallback of every controller,
+    and the Kanayama baseline's whole law."""
+    beta = params.beta_nominal
+    return tracking_torques(place + e_tilde, place, u_place * beta, beta, period, params.u_max_array)
