@@ -3,6 +3,7 @@ console errors, the scene shows the robots, the log10 gamma slider moves the bac
 and a real mouse drag of an obstacle's gizmo moves the obstacle and triggers a replan.
 A screenshot is saved in test-artifacts/."""
 
+import dataclasses
 import json
 import os
 import re
@@ -78,6 +79,32 @@ def aims_at_look_at(report) -> bool:
     forward = tf.SO3(np.asarray(report.wxyz)).as_matrix()[:, 2]
     to = np.asarray(report.look_at) - np.asarray(report.position)
     return bool(forward @ to > 0.999 * np.linalg.norm(to))
+
+
+class PageReports:
+    """The camera reports a page sends, each copied as it comes in. This side's own puts
+    write client.camera too, so a read of it right after one shows what was sent, not what
+    the page has: a wait on it passed at once, a late report of the view before came in
+    after, and that was taken for the start (a CI run: "follow changed the zoom", 22 m
+    against 28.3 m, with the page in fact on 28.3 m all along)."""
+
+    def __init__(self, client) -> None:
+        self.seen: list = []
+
+        @client.camera.on_update
+        async def _(camera) -> None:  # on viser's event loop, as the report replaces the state
+            s = camera._state
+            self.seen.append(
+                dataclasses.replace(s, position=s.position.copy(), look_at=s.look_at.copy(), wxyz=s.wxyz.copy())
+            )
+
+    def last(self):
+        return self.seen[-1] if self.seen else None
+
+    def offset(self) -> np.ndarray | None:
+        """position - look_at of the last report, or None before any."""
+        last = self.last()
+        return None if last is None else last.position - last.look_at
 
 
 def project(camera, canvas: dict, point: np.ndarray) -> tuple[float, float]:
@@ -190,11 +217,23 @@ def test_scene_slider_and_drag(live, browser):
     page.close()
 
 
-def assert_team_in_view(loop, client, canvas: dict) -> None:
+def robots_off_view(loop, camera, canvas: dict) -> list[str]:
+    """The robots that project off the canvas through `camera` (a client's, or one report)."""
+    off = []
     for i, xy in enumerate(loop.snapshot.state[:, :2]):
-        x, y = project(client.camera, canvas, np.r_[xy, 0.12])
+        x, y = project(camera, canvas, np.r_[xy, 0.12])
         inside = canvas["x"] < x < canvas["x"] + canvas["width"] and canvas["y"] < y < canvas["y"] + canvas["height"]
-        assert inside, f"robot {i + 1} is off the view at ({x:.0f}, {y:.0f})"
+        if not inside:
+            off.append(f"robot {i + 1} is off the view at ({x:.0f}, {y:.0f})")
+    return off
+
+
+def wait_team_in_view(loop, client, canvas: dict, what: str, timeout: float = 30.0) -> None:
+    """Wait until the page's camera (one whole report) has every robot on the canvas."""
+    try:
+        wait_for(lambda: not robots_off_view(loop, camera_report(client.camera), canvas), timeout, what)
+    except AssertionError:
+        raise AssertionError(f"{what}: {robots_off_view(loop, camera_report(client.camera), canvas)}") from None
 
 
 def put(scene, client, position, look_at) -> None:
@@ -257,41 +296,40 @@ def test_follow_translates_and_a_late_page_sees_the_team(live, browser):
     team = loop.snapshot.state[:, :2].mean(axis=0)
     # Top-down, as the tab's button does it. Reports lag: right after it the tab still
     # reported the opening view, and the follow, translating that, turned it back (52.7°).
+    reports = PageReports(client)
     scene.set_view("top", [client])
 
-    def view():
-        direction = np.asarray(client.camera.look_at) - np.asarray(client.camera.position)
-        return np.asarray(client.camera.position).copy(), direction / np.linalg.norm(direction)
-
     direction = TOP_DOWN / np.linalg.norm(TOP_DOWN)
-    # The whole pose sent, not its direction only: on a loaded machine the page once sat
-    # looking straight down from the opening view's 22 m for over 0.5 s on its way to the
-    # top view's 28 m, and that halfway report was taken for the start ("follow changed
-    # the zoom" by 6.3 m when the page got there during the run).
     sent = scene._sent[client.client_id].offset
+    start_distance = float(np.linalg.norm(sent))
     wait_for(
-        lambda: np.allclose(client.camera.position - client.camera.look_at, sent, atol=0.05),
+        lambda: reports.offset() is not None and np.allclose(reports.offset(), sent, atol=0.05),
         30,
-        "the page to take the top view",
+        "the page to report the top view",
     )
-    assert view()[1] @ direction > np.cos(np.radians(0.5)), "the top view should look straight down"
-    settled(client)
-    start_distance = np.linalg.norm(np.asarray(client.camera.look_at) - np.asarray(client.camera.position))
+    assert -reports.offset() @ direction / start_distance > np.cos(np.radians(0.5)), "the top view looks straight down"
     loop.call(lambda: loop.set_speed(5.0))
     loop.call(lambda: loop.set_running(True))
-    time.sleep(6.0)
+    time.sleep(6.0)  # a run of some length, not a wait for a condition: nothing is read until it is over
     loop.call(lambda: loop.set_running(False))
-    time.sleep(1.0)
-    settled(client)
     moved = loop.snapshot.state[:, :2].mean(axis=0) - team
     assert np.linalg.norm(moved) > 5.0, "the team should have driven on"
-    new_position, new_direction = view()
-    angle = np.degrees(np.arccos(np.clip(direction @ new_direction, -1.0, 1.0)))
+    # The page's own report once the follow has caught up with the paused team.
+    centre = loop.snapshot.state[:, :2].mean(axis=0)
+    wait_for(
+        lambda: reports.last() is not None and np.linalg.norm(reports.last().look_at[:2] - centre) < 0.1,
+        30,
+        "the page to report a view on the team where it stopped",
+    )
+    offset = reports.offset()
+    angle = np.degrees(np.arccos(np.clip(-offset @ direction / np.linalg.norm(offset), -1.0, 1.0)))
     assert angle < 2.0, f"follow turned the view by {angle:.1f} degrees"
-    distance = np.linalg.norm(np.asarray(client.camera.look_at) - new_position)
-    assert abs(distance - start_distance) < 0.05 * distance, "follow changed the zoom"
+    distance = float(np.linalg.norm(offset))
+    assert abs(distance - start_distance) < 0.05 * start_distance, (
+        f"follow changed the zoom: {start_distance:.2f} m to {distance:.2f} m"
+    )
     canvas = page.locator("canvas").first.bounding_box()
-    assert_team_in_view(loop, client, canvas)
+    assert not robots_off_view(loop, reports.last(), canvas)
     page.close()
 
     # A page opened now starts where the team is: every robot within its canvas.
@@ -300,8 +338,7 @@ def test_follow_translates_and_a_late_page_sees_the_team(live, browser):
     late.goto(scene_url + "/")
     late.wait_for_selector("canvas", timeout=30000)
     late_client = newest_client(scene, known)
-    time.sleep(1.0)
-    assert_team_in_view(loop, late_client, late.locator("canvas").first.bounding_box())
+    wait_team_in_view(loop, late_client, late.locator("canvas").first.bounding_box(), "a page opened late on the team")
     late.screenshot(path=str(ARTIFACTS / "browser-late-open.png"))
     late.close()
 
@@ -373,7 +410,8 @@ def test_controls_plots_and_views_say_what_is_true(live, browser):
     home.close()
 
     def looks_down() -> bool:
-        direction = np.asarray(client.camera.look_at) - np.asarray(client.camera.position)
+        report = camera_report(client.camera)
+        direction = report.look_at - report.position
         return direction[2] / np.linalg.norm(direction) < -0.99
 
     assert not looks_down()
@@ -384,24 +422,22 @@ def test_controls_plots_and_views_say_what_is_true(live, browser):
     put(scene, client, (-60.0, -12.0, 12.0), (-50.0, 0.0, 0.0))
     wait_for(lambda: not looks_down(), 10, "the view to turn back")
     assert api("POST", "/api/view/top") == 204  # the same through the API
-    time.sleep(1.0)
-    assert looks_down()
+    wait_for(looks_down, 30, "the API's top view")
     canvas = page.locator("canvas").first.bounding_box()
-    assert_team_in_view(loop, client, canvas)
+    wait_team_in_view(loop, client, canvas, "the top view on the team")
 
     # Far away, then Reset: the view comes back to the team.
     put(scene, client, (200.0, 200.0, 30.0), (200.0, 210.0, 0.0))
-    time.sleep(0.5)
+    wait_for(lambda: robots_off_view(loop, camera_report(client.camera), canvas), 30, "the view far away")
     loop.call(loop.reset)
-    time.sleep(1.5)
-    assert_team_in_view(loop, client, canvas)
+    wait_team_in_view(loop, client, canvas, "Reset: the view back on the team")
 
     # Load a scenario: the dropdown shows it, the view is on its team.
     short = "example2"
     assert api("POST", "/api/scenario", {"name": short}) == 200
     page.wait_for_function(f"[...document.querySelectorAll('input')].some(i => i.value === '{short}')", timeout=10000)
-    time.sleep(1.0)
-    assert_team_in_view(loop, client, canvas)
+    wait_for(lambda: len(scene._robots) == len(loop.snapshot.radii), 30, "the scene to draw the loaded team")
+    wait_team_in_view(loop, client, canvas, "Load: the view on the new team")
     page.screenshot(path=str(ARTIFACTS / "browser-loaded.png"))
 
     # The run pauses at the scenario's end and the status says so.
