@@ -1,6 +1,6 @@
 """A link that rebuilds a set-up on any formation-sim server (issue 14): the scenario (by
-name when it is one the server ships, else its whole TOML), the weights, the obstacles
-and the seed, as JSON, deflated, in URL-safe base64 after "v1.".
+name when it is one the server ships, else its whole TOML), the weights, the obstacles,
+the controller and the seed, as JSON, deflated, in URL-safe base64 after "v1.".
 
 Opening `/?setup=TOKEN` shows what the set-up is and loads exactly it, from t = 0, once the
 person confirms on the page: a page elsewhere can send anyone to such an address, and one
@@ -23,10 +23,11 @@ from pydantic import ConfigDict, Field, ValidationError
 
 from server.schemas import Number, ObstacleCreate, ScenarioLoad
 from session.rules import MAX_OBSTACLES, RuleError, scenario_file, scenario_names
-from sim.obstacles import Obstacle, ObstacleError
+from sim.controllers import CONTROLLERS
+from sim.obstacles import ObstacleError
 from sim.scenario import Scenario, ScenarioError, check_budget
 from sim.scenario_file import load_scenario, parse_scenario, scenario_toml
-from sim.sdp import WEIGHT_RANGES, Weights
+from sim.sdp import WEIGHT_RANGES
 
 PREFIX = "v1."
 MAX_TOKEN = 400_000
@@ -47,6 +48,9 @@ class SetupLink(ScenarioLoad):
     weights: dict[str, Number]  # as PUT /api/weights takes them: "2.5" or true once passed here
     obstacles: list[ObstacleCreate] = Field(default_factory=list, max_length=MAX_OBSTACLES)
     seed: int = Field(0, ge=0, le=2**32 - 1)
+    controller: str | None = None
+    """`sim.controllers.CONTROLLERS`' name; a link made before it existed has none: the
+    scenario's own."""
 
 
 def _pack(data: dict) -> str:
@@ -76,22 +80,29 @@ def _unpack(token: str) -> dict:
     return data
 
 
-def make_link(scenario: Scenario, weights: Weights, obstacles: list[Obstacle], directory: Path) -> str:
-    """The set-up token of a run: the scenario by name when a shipped file gives exactly it
-    (weights, obstacles and seed aside), else its TOML."""
-    current = replace(scenario, weights=weights, obstacles=tuple(obstacles))
-    text = scenario_toml(current)
+def make_link(scenario: Scenario, directory: Path) -> str:
+    """The set-up token of a run as it stands (`SimulationLoop.scenario_now`): the scenario by
+    name when a shipped file gives exactly it (weights, obstacles, controller and seed
+    aside), else its TOML."""
+    text = scenario_toml(scenario)
     setup: dict = {
-        "weights": weights.as_dict(),
-        "obstacles": [ob.as_dict() for ob in obstacles],
+        "weights": scenario.weights.as_dict(),
+        "obstacles": [ob.as_dict() for ob in scenario.obstacles],
         "seed": int(scenario.seed),
+        "controller": scenario.controller.kind,
     }
     for name in scenario_names(directory):
         try:
             shipped = load_scenario(str(scenario_file(name, directory)))
         except (RuleError, ScenarioError):
             continue
-        same = replace(shipped, weights=weights, obstacles=tuple(obstacles), seed=scenario.seed)
+        same = replace(
+            shipped,
+            weights=scenario.weights,
+            obstacles=scenario.obstacles,
+            seed=scenario.seed,
+            controller=replace(shipped.controller, kind=scenario.controller.kind),
+        )
         if scenario_toml(same) == text:
             return _pack({"name": name, **setup})
     return _pack({"toml": text, **setup})
@@ -118,7 +129,12 @@ def scenario_of_link(token: str, directory: Path) -> Scenario:
         except (TypeError, ValueError) as exc:
             raise RuleError(str(exc)) from None
         obstacles = tuple(ob.to_obstacle(0.0) for ob in link.obstacles)
-        scenario = replace(scenario, weights=weights, obstacles=obstacles, seed=link.seed)
+        controller = scenario.controller
+        if link.controller is not None:
+            if link.controller not in CONTROLLERS:
+                raise RuleError(f"controller: expected one of {', '.join(CONTROLLERS)}, got {link.controller!r}")
+            controller = replace(controller, kind=link.controller)
+        scenario = replace(scenario, weights=weights, obstacles=obstacles, seed=link.seed, controller=controller)
         check_budget(scenario)
     except (RuleError, ScenarioError, ObstacleError) as exc:
         raise LinkError(f"the link's set-up is refused: {exc}") from None
@@ -134,4 +150,5 @@ def described(scenario: Scenario) -> dict:
         "duration": scenario.duration,
         "weights": scenario.weights.as_dict(),
         "seed": int(scenario.seed),
+        "controller": scenario.controller.kind,
     }

@@ -264,8 +264,7 @@ def load(body: ScenarioLoad, loop: LoopDep, request: Request) -> StatePublic:
 def read_link(loop: LoopDep, request: Request) -> LinkPublic:
     """A link to this set-up (scenario, weights, obstacles, seed): open it on any server."""
     directory: Path = request.app.state.settings.scenarios_dir
-    scenario, weights, obstacles = loop.call(lambda: (loop.scenario, loop.sim.weights, list(loop.obstacles.values())))
-    token = make_link(scenario, weights, obstacles, directory)
+    token = make_link(loop.call(loop.scenario_now), directory)
     return LinkPublic(setup=token, link=f"{str(request.base_url).rstrip('/')}/?setup={token}")
 
 

@@ -367,16 +367,21 @@ class SimulationLoop:
         taken.set_result(self._snapshot)
         return taken
 
-    def reset(self) -> Snapshot:
-        """Back to t = 0 with the scenario's robots, keeping the weights, obstacles and controller
-        now in force."""
+    def scenario_now(self) -> Scenario:
+        """The scenario with the weights, obstacles and controller now in force (what Reset
+        starts again from, and what a link carries)."""
         self._take_edits()
-        scenario = replace(
+        return replace(
             self.scenario,
             obstacles=tuple(self.obstacles.values()),
             weights=self.sim.weights,
             controller=self.sim.scenario.controller,
         )
+
+    def reset(self) -> Snapshot:
+        """Back to t = 0 with the scenario's robots, keeping the weights, obstacles and controller
+        now in force."""
+        scenario = self.scenario_now()
         self.sim.close()
         self._new_simulation(scenario)
         if self.formation_choice[0] != "scenario":

@@ -304,6 +304,25 @@ def test_link_rebuilds_the_set_up(client):
     assert obstacles[1]["velocity"] == [-0.1, 0.0]
 
 
+def test_link_carries_the_controller_chosen_live(client):
+    """A link is the set-up as it runs now: a controller picked live (PUT /api/controller, the
+    dropdown) once was lost, and the link opened on the scenario's own."""
+    assert client.put("/api/controller", json={"kind": "lqr"}).status_code == 200
+    token = client.get("/api/link").json()["setup"]
+    assert client.post("/api/scenario", json={"name": "example2"}).status_code == 200
+    assert client.get("/api/controller").json()["kind"] == "paper"  # a load takes the scenario's own
+    assert client.post("/api/link/preview", json={"setup": token}).json()["controller"] == "lqr"
+    assert client.post("/api/link", json={"setup": token}).status_code == 200
+    assert client.get("/api/controller").json()["kind"] == "lqr"
+    client.post("/api/step")
+    assert client.get("/api/summary.json").json()["metrics"]["controller"] == "lqr"
+    from server.links import _pack
+
+    bad = _pack({**_unpacked(token), "controller": "nope"})
+    r = client.post("/api/link", json={"setup": bad})
+    assert r.status_code == 422 and "controller: expected one of paper" in r.json()["detail"]
+
+
 def test_link_of_a_scenario_given_as_toml(client):
     from sim.scenario_file import BUNDLED_SCENARIOS
 
