@@ -260,8 +260,9 @@ class Metrics:
     sdp_fallbacks: int
     sdp_fallback_reasons: dict[str, int]
     sdp_not_optimal: int
-    sdp_time_median_ms: float
-    sdp_time_p95_ms: float
+    sdp_time_median_ms: float | None
+    sdp_time_p95_ms: float | None
+    """Of the SDPs solved (robot-steps); None where none was (a baseline's run)."""
     solver_time_median_ms: float | None
     sdp_solvers: dict[str, int]
     """Robot-steps by the solver that produced the SDP's answer ("structured", "clarabel")."""
@@ -291,7 +292,7 @@ def metrics(sim: Simulation, wall_time: float) -> Metrics:
     clear = float(np.min(log["clearance"]))
     apart = float(np.min(log["separation"]))
     last_state, last_place = sim.state, sim.places_ahead(sim.t, 0)[0][0]
-    times = log["sdp_time"].ravel() * 1e3
+    times = log["sdp_time"][log["sdp_status"] != ""] * 1e3  # a baseline's steps solve no SDP
     solver = log["solver_time"].ravel() * 1e3
     margins = log["certificate_margin"]
     return Metrics(
@@ -313,8 +314,8 @@ def metrics(sim: Simulation, wall_time: float) -> Metrics:
         sdp_fallbacks=int(np.sum(log["fallback"])),
         sdp_fallback_reasons=dict(Counter(str(x) for x in log["sdp_reason"].ravel() if x)),
         sdp_not_optimal=int(np.sum((log["sdp_status"] != "optimal") & (log["sdp_status"] != ""))),
-        sdp_time_median_ms=float(np.median(times)),
-        sdp_time_p95_ms=float(np.percentile(times, 95)),
+        sdp_time_median_ms=float(np.median(times)) if len(times) else None,
+        sdp_time_p95_ms=float(np.percentile(times, 95)) if len(times) else None,
         solver_time_median_ms=float(np.nanmedian(solver)) if np.any(np.isfinite(solver)) else None,
         sdp_solvers=dict(sorted(Counter(str(x) for x in log["sdp_solver"].ravel() if x).items())),
         certificate_worst=float(np.nanmin(margins)) if np.any(np.isfinite(margins)) else None,

@@ -108,6 +108,25 @@ def test_each_baseline_takes_example1_past_the_strip_to_its_places(example1, kin
     assert not np.allclose(log["input"][: len(paper)], paper, atol=1e-3)  # another law, not the paper's
 
 
+def test_sdp_times_are_of_the_sdps_solved_none_for_a_baseline(example1):
+    """A baseline solves no SDP: its summary once said "SDP median 0.0 ms", a time nobody
+    measured; a run switched live counts the paper's steps only."""
+    from sim.log import log_arrays, metrics
+    from sim.simulation import Simulation
+
+    baseline = run(replace(example1, controller=replace(example1.controller, kind="kanayama")), 2.0)[1]
+    assert baseline.sdp_time_median_ms is None and baseline.sdp_time_p95_ms is None
+    with Simulation(example1) as sim:
+        sim.run(2.0)
+        sim.set_controller("lqr")
+        sim.run(4.0)
+        m, log = metrics(sim, 1.0), log_arrays(sim)
+    solved = log["sdp_time"][log["sdp_status"] != ""] * 1e3
+    assert len(solved) == 4 * 3  # the paper's 4 steps (T = 0.5 s) of 3 robots
+    assert m.sdp_time_median_ms == pytest.approx(np.median(solved), rel=1e-12)
+    assert m.sdp_time_p95_ms == pytest.approx(np.percentile(solved, 95), rel=1e-12)
+
+
 def test_the_lqr_falls_back_with_its_reason_while_the_reference_rests(example1):
     from sim.reference import StraightLine
 
