@@ -568,9 +568,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
     ready_for(scenario)
     out = writable_dir(args.out)
     try:
-        runs = compare(scenario, kinds, out, args.corners, args.duration)
+        runs, removed = compare(scenario, kinds, out, args.corners, args.duration)
     except OSError as exc:  # a folder of its runs cannot be made (a file in the way): before any run
         raise UsageError(f"--out {out}: cannot write the runs there ({exc.strerror or exc}: {exc.filename})") from None
+    if removed:
+        print(f"removed {len(removed)} runs of an earlier compare in {out}, not in this one: {', '.join(removed)}")
     print(markdown_table(runs), end="")
     for name in ("compare.csv", "compare.md", "compare.html", "compare.png"):
         print(f"  wrote {out / name}")

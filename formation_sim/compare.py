@@ -24,6 +24,7 @@ import numpy as np
 from formation_sim.files import save_npz_atomic, write_atomic
 from formation_sim.plots import COLOURS
 from sim.comparison import COLUMNS, comparison_row, edge_errors
+from sim.controllers import CONTROLLERS
 from sim.log import log_arrays, summary, summary_json
 from sim.scenario import Scenario
 from sim.simulation import Simulation
@@ -56,21 +57,52 @@ class ComparedRun:
 
 
 def cases(scenario: Scenario, corners: bool) -> list[tuple[str, Scenario]]:
-    out = [("scenario", scenario)]
-    for signs in CORNERS if corners else ():
-        name = "corner" + "".join("+" if s > 0 else "-" for s in signs)
-        errors = np.tile(np.array(signs), (scenario.n_robots, 1))
+    out = []
+    for name, signs in cases_names() if corners else cases_names()[:1]:
+        errors = scenario.param_error if signs is None else np.tile(np.array(signs), (scenario.n_robots, 1))
         out.append((name, replace(scenario, param_error=errors)))
     return out
 
 
+RUN_FILES = ("log.npz", "summary.json")
+"""What compare writes in each run's folder."""
+
+
+def remove_earlier_runs(out: Path, keep: set[tuple[str, str]]) -> list[str]:
+    """Remove the runs an earlier compare wrote in `out` that this one does not make: its
+    files (RUN_FILES) in OUT/<case>/<controller>/, for compare's own case and controller
+    names only, and the folders they leave empty. A rerun with fewer controllers or without
+    --corners once left the old runs beside tables that did not list them. Nothing else in
+    `out` is touched. Returns "case/controller" of each run removed."""
+    names = [name for name, _ in cases_names()]
+    removed = []
+    for case, kind in itertools.product(names, CONTROLLERS):
+        folder = out / case / kind
+        if (case, kind) in keep or not any((folder / f).is_file() for f in RUN_FILES):
+            continue
+        for f in RUN_FILES:
+            (folder / f).unlink(missing_ok=True)
+        for empty in (folder, folder.parent):
+            if empty.is_dir() and not any(empty.iterdir()):
+                empty.rmdir()
+        removed.append(f"{case}/{kind}")
+    return removed
+
+
+def cases_names() -> list[tuple[str, tuple[float, float] | None]]:
+    """Each case's name and its corner's signs (None: the scenario's own errors)."""
+    return [("scenario", None)] + [("corner" + "".join("+" if s > 0 else "-" for s in c), c) for c in CORNERS]
+
+
 def compare(
     scenario: Scenario, controllers: list[str], out: Path, corners: bool = False, duration: float | None = None
-) -> list[ComparedRun]:
-    """Run every case with every controller and write each run's files and the tables."""
+) -> tuple[list[ComparedRun], list[str]]:
+    """Run every case with every controller and write each run's files and the tables.
+    Also returns the earlier runs removed from `out` (remove_earlier_runs)."""
     every = [(case, sc, kind) for case, sc in cases(scenario, corners) for kind in controllers]
     for case, _, kind in every:  # all of them first: an unwritable one (OSError) before any run
         (out / case / kind).mkdir(parents=True, exist_ok=True)
+    removed = remove_earlier_runs(out, {(case, kind) for case, _, kind in every})
     runs = []
     for case, sc, kind in every:
         folder = out / case / kind
@@ -84,7 +116,7 @@ def compare(
         runs.append(ComparedRun(case, kind, folder, comparison_row(log), log, collided))
     write_tables(runs, out)
     write_page(scenario.name, runs, out)
-    return runs
+    return runs, removed
 
 
 def cell(value: float | int | None) -> str:

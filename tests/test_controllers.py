@@ -303,3 +303,30 @@ def test_compare_says_when_its_folders_cannot_be_made(tmp_path):
     )
     assert proc.returncode == 2 and "cannot write the runs there" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_compare_again_in_the_same_folder_keeps_only_its_own_runs(tmp_path):
+    """An outside probe: a rerun with fewer controllers left the earlier runs (their log.npz
+    and summary.json) beside tables that did not list them. They are removed and said so;
+    nothing else in the folder is touched."""
+    (tmp_path / "notes.txt").write_text("mine")
+
+    def compare(kinds: str) -> subprocess.CompletedProcess:
+        command = [*COMPARE, "example1", "--out", str(tmp_path), "--controllers", kinds, "--duration", "1"]
+        proc = subprocess.run(command, capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+        return proc
+
+    assert "removed" not in compare("paper,lqr").stdout
+    proc = compare("lqr")
+    assert "removed 1 runs of an earlier compare" in proc.stdout and "scenario/paper" in proc.stdout
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*.*")) == [
+        "compare.csv",
+        "compare.html",
+        "compare.md",
+        "compare.png",
+        "notes.txt",
+        "scenario/lqr/log.npz",
+        "scenario/lqr/summary.json",
+    ]
+    check_table(tmp_path, ["scenario"], ["lqr"])
