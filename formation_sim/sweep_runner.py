@@ -228,6 +228,9 @@ def write_report(runs: list[RunRow], spec: SweepSpec, base: Scenario, out: Path)
     import matplotlib.pyplot as plt
 
     numbers = study_numbers(runs)
+    kinds = list(dict.fromkeys(r.controller for r in runs))
+    if len(kinds) > 1:  # pooled, the numbers mixed the controllers a sweep compares
+        numbers["by_controller"] = {k: study_numbers([r for r in runs if r.controller == k]) for k in kinds}
     numbers["measured_gain"] = measured_gains(base, [r for r in runs if r.status == "ok"])
     rows = [r.as_dict() for r in runs]  # the report reads the table's columns
     ok = [r for r in rows if r["status"] == "ok"]
@@ -266,7 +269,23 @@ def write_report(runs: list[RunRow], spec: SweepSpec, base: Scenario, out: Path)
         body = "".join("<tr>" + "".join(f"<td>{_fmt(r.get(k))}</td>" for k in keys) + "</tr>" for r in rs)
         return f"<table><tr>{head}</tr>{body}</table>"
 
-    summary_rows = "".join(f"<tr><th>{k}</th><td>{_fmt(v)}</td></tr>" for k, v in numbers.items())
+    pooled = {k: v for k, v in numbers.items() if k != "by_controller"}
+    summary_rows = "".join(f"<tr><th>{k}</th><td>{_fmt(v)}</td></tr>" for k, v in pooled.items())
+    by_kind = numbers.get("by_controller")
+    if by_kind:  # one column a controller, beside the pooled one
+        head = "<tr><th></th><th>all</th>" + "".join(f"<th>{html_text.escape(k)}</th>" for k in by_kind) + "</tr>"
+        keys = list(next(iter(by_kind.values())))
+        body = "".join(
+            f"<tr><th>{k}</th><td>{_fmt(numbers[k])}</td>"
+            + "".join(f"<td>{_fmt(v[k])}</td>" for v in by_kind.values())
+            + "</tr>"
+            for k in keys
+        )
+        summary_rows = (
+            head
+            + body
+            + "".join(f"<tr><th>{k}</th><td>{_fmt(v)}</td></tr>" for k, v in pooled.items() if k not in keys)
+        )
     html = f"""<!doctype html><html><head><meta charset="utf-8"><title>Sweep: {html_text.escape(base.name)}</title>
 <style>body{{font:14px system-ui,sans-serif;margin:24px;max-width:1100px}}
 table{{border-collapse:collapse;margin:8px 0 18px}} td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}

@@ -245,7 +245,17 @@ def test_a_sweep_takes_the_controllers_in_turn(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     with (tmp_path / "s" / "runs.csv").open() as f:
-        assert [r["controller"] for r in csv.DictReader(f)] == ["kanayama", "lqr"]
+        rows = list(csv.DictReader(f))
+    assert [r["controller"] for r in rows] == ["kanayama", "lqr"]
+    # The report's numbers, one set a controller (pooled, they once mixed the two).
+    report = json.loads((tmp_path / "s" / "report.json").read_text())
+    for row in rows:
+        numbers = report["by_controller"][row["controller"]]
+        assert numbers["runs"] == 1 and numbers["worst_clearance"] == pytest.approx(float(row["min_clearance"]))
+        assert numbers["max_input_ratio"] == pytest.approx(float(row["max_input_ratio"]))
+    assert report["runs"] == 2
+    page = (tmp_path / "s" / "report.html").read_text()
+    assert "<th>all</th><th>kanayama</th><th>lqr</th>" in page
     proc = subprocess.run([*sweep, "--vary", "controller=paper,pid"], capture_output=True, text=True)
     assert proc.returncode == 2 and "sweep.controller: expected distinct names" in proc.stderr
 
