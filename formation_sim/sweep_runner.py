@@ -26,9 +26,15 @@ import numpy as np
 
 from formation_sim.files import write_atomic
 from sim.scenario import Scenario, ScenarioError
-from sim.scenario_file import scenario_toml
+from sim.scenario_file import parse_scenario, scenario_toml
 from sim.sdp import Weights
 from sim.sweep import WEIGHT_NAMES, RunRow, SweepSpec, run_outcome, run_scenario
+
+
+def run_job(scenario_text: str, run: int, seed: int, duration: float | None = None) -> RunRow:
+    """One run on a worker: its scenario travels as TOML text (`run_outcome`)."""
+    return run_outcome(lambda: parse_scenario(scenario_text), run, seed, duration)
+
 
 COLUMNS = [name for name in RunRow(0, 0).as_dict() if name != "traceback"]
 """runs.csv's columns: a RunRow's fields, the weights flattened."""
@@ -56,7 +62,7 @@ def _local(jobs: list[tuple[str, int, int, float | None]], workers: int) -> Iter
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=quiet_solvers)
     futures = []
     try:
-        futures = [pool.submit(run_outcome, *job) for job in jobs]
+        futures = [pool.submit(run_job, *job) for job in jobs]
         for fut in as_completed(futures):
             yield fut.result()
     finally:
@@ -77,7 +83,7 @@ def _dask(jobs: list[tuple[str, int, int, float | None]], scheduler: Any) -> Ite
 
     client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
     try:
-        futures = [client.submit(run_outcome, *job, pure=False) for job in jobs]
+        futures = [client.submit(run_job, *job, pure=False) for job in jobs]
         for fut in dask_completed(futures):
             yield fut.result()
     finally:

@@ -21,6 +21,7 @@ import itertools
 import math
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -30,7 +31,6 @@ from sim.controllers import CONTROLLERS
 from sim.formation import stack_eta_sigma
 from sim.log import describe_collision, metrics
 from sim.scenario import Scenario, ScenarioError
-from sim.scenario_file import parse_scenario
 from sim.sdp import WEIGHT_RANGES
 from sim.simulation import Simulation
 
@@ -261,16 +261,17 @@ class RunRow:
         return RunRow(**{k: v for k, v in row.items() if k in known}, weights=weights)
 
 
-def run_outcome(scenario_text: str, run: int, seed: int, duration: float | None = None) -> RunRow:
-    """Run one scenario (as TOML text, so that it travels to any worker) and summarise it.
-    Never raises: a failure is a row with its error."""
+def run_outcome(scenario_of: Callable[[], Scenario], run: int, seed: int, duration: float | None = None) -> RunRow:
+    """Run one scenario and summarise it. `scenario_of` gives it (the sweep's workers read it
+    from TOML text, `formation_sim.sweep_runner.run_job`): a scenario that cannot be had is
+    a failed row like any other. Never raises: a failure is a row with its error."""
     import warnings
 
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
     start = time.perf_counter()
     row = RunRow(run, seed)
     try:
-        scenario = parse_scenario(scenario_text)
+        scenario = scenario_of()
         row.weights, row.controller = scenario.weights.as_dict(), scenario.controller.kind
         if scenario.param_error is not None:
             row.param_error_max = float(np.max(np.abs(scenario.param_error)))

@@ -55,6 +55,26 @@ def test_the_import_graph_has_no_cycle_and_no_upward_arrow():
     assert not upward, upward
 
 
+def readers_of_scenario_files(graph: dict[str, set[str]]) -> list[str]:
+    """Engine modules but the reader itself that import it (`sim.scenario_file`): the engine
+    takes Scenario values; reading files is the edge's (issue 24: sim.sweep once did)."""
+    return sorted(
+        m
+        for m, deps in graph.items()
+        if m.startswith("sim.") and m != "sim.scenario_file" and any(d.startswith("sim.scenario_file") for d in deps)
+    )
+
+
+def test_no_engine_module_reads_scenario_files(tmp_path):
+    assert readers_of_scenario_files(import_graph()) == []
+    # and the check can fail: a tree where the sweep reads TOML again
+    for pkg in PACKAGES:
+        (tmp_path / pkg).mkdir()
+    (tmp_path / "sim" / "scenario_file.py").write_text("")
+    (tmp_path / "sim" / "sweep.py").write_text("from sim.scenario_file import parse_scenario\n")
+    assert readers_of_scenario_files(import_graph(tmp_path)) == ["sim.sweep"]
+
+
 def test_the_cycle_check_can_fail(tmp_path):
     """The check above on a tree with the old cycle in it."""
     for pkg in PACKAGES:

@@ -10,9 +10,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from formation_sim.sweep_runner import run_sweep
+from formation_sim.sweep_runner import run_job, run_sweep
 from sim.scenario import ScenarioError
-from sim.sweep import SweepSpec, parse_spec, run_outcome
+from sim.sweep import SweepSpec, parse_spec
 from tests.conftest import SCENARIOS
 
 OUTCOMES = (
@@ -105,7 +105,7 @@ def interrupted_after(n):
 
     def runner(jobs):
         for job in jobs[:n]:
-            yield run_outcome(*job)
+            yield run_job(*job)
         raise KeyboardInterrupt
 
     return runner
@@ -116,7 +116,7 @@ def counting(ran):
 
     def runner(jobs):
         ran.extend(job[1] for job in jobs)
-        yield from (run_outcome(*job) for job in jobs)
+        yield from (run_job(*job) for job in jobs)
 
     return runner
 
@@ -141,7 +141,7 @@ def test_a_failing_run_is_recorded(example1, tmp_path):
 
     def one_breaks(jobs):
         for text, run, seed, duration in jobs:
-            yield run_outcome(
+            yield run_job(
                 text.replace("[[robots]]", "[[robots]]\nbroken = 1", 1) if run == 2 else text, run, seed, duration
             )
 
