@@ -336,17 +336,7 @@ def test_the_benchmark_teams_keep_apart_and_arrive(n_robots):
     sc = load_scenario(find_scenario("team50")) if n_robots == 50 else team_scenario(n_robots)
     _, m, _ = run(replace(sc, duration=40.0))
     assert m.min_separation > 0.0 and not m.collided, m.collisions
-    if n_robots == 50 and m.tracking_error >= 0.1:
-        # Known, issue 22 left open: robots rejoining from behind are held by the ones they
-        # must pass, again and again; the worst robot is still metres off its place at 40 s.
-        pytest.xfail(f"team50 not all at their places at 40 s (worst {m.tracking_error:.2f} m): issue 22")
     assert m.tracking_error < 0.1
-
-
-STRANDED = {29}
-"""Random set-ups where some robot does not reach its place (safe all the same): seed 29,
-8 robots, one 3-6 m off for the whole 51 s (with the layer off all arrive by 20 s, through
-each other)."""
 
 
 @pytest.mark.slow
@@ -370,9 +360,8 @@ def test_random_setups_keep_apart_and_arrive(seeds):
         outcomes = list(pool.map(check_setup, seeds))
     unsafe = [o for o in outcomes if not o.safe]
     assert not unsafe, unsafe
+    # Seed 29 (8 robots) once left one robot 2.4 m off its place at the end: rejoining from
+    # behind at 1 m/s faster than its place, it was held within about 2 m of it again and
+    # again by the robots it closed up on (sim.separation.CATCH_UP).
     stranded = [o for o in outcomes if not o.arrived]
-    assert all(o.seed in STRANDED for o in stranded), stranded
-    if stranded:
-        # Known, issue 22 left open: robots that must pass through the moving team to reach
-        # their places are held by it, again and again (with the layer off they arrive).
-        pytest.xfail(f"seeds {[o.seed for o in stranded]} do not all arrive: issue 22")
+    assert not stranded, stranded
