@@ -56,6 +56,11 @@ class ComparedRun:
     collided: bool
 
 
+def cases_names() -> list[tuple[str, tuple[float, float] | None]]:
+    """Each case's name and its corner's signs (None: the scenario's own errors)."""
+    return [("scenario", None)] + [("corner" + "".join("+" if s > 0 else "-" for s in c), c) for c in CORNERS]
+
+
 def cases(scenario: Scenario, corners: bool) -> list[tuple[str, Scenario]]:
     out = []
     for name, signs in cases_names() if corners else cases_names()[:1]:
@@ -87,11 +92,6 @@ def remove_earlier_runs(out: Path, keep: set[tuple[str, str]]) -> list[str]:
                 empty.rmdir()
         removed.append(f"{case}/{kind}")
     return removed
-
-
-def cases_names() -> list[tuple[str, tuple[float, float] | None]]:
-    """Each case's name and its corner's signs (None: the scenario's own errors)."""
-    return [("scenario", None)] + [("corner" + "".join("+" if s > 0 else "-" for s in c), c) for c in CORNERS]
 
 
 def compare(

@@ -275,23 +275,16 @@ def write_report(runs: list[RunRow], spec: SweepSpec, base: Scenario, out: Path)
         body = "".join("<tr>" + "".join(f"<td>{_fmt(r.get(k))}</td>" for k in keys) + "</tr>" for r in rs)
         return f"<table><tr>{head}</tr>{body}</table>"
 
-    pooled = {k: v for k, v in numbers.items() if k != "by_controller"}
-    summary_rows = "".join(f"<tr><th>{k}</th><td>{_fmt(v)}</td></tr>" for k, v in pooled.items())
-    by_kind = numbers.get("by_controller")
-    if by_kind:  # one column a controller, beside the pooled one
-        head = "<tr><th></th><th>all</th>" + "".join(f"<th>{html_text.escape(k)}</th>" for k in by_kind) + "</tr>"
-        keys = list(next(iter(by_kind.values())))
-        body = "".join(
-            f"<tr><th>{k}</th><td>{_fmt(numbers[k])}</td>"
-            + "".join(f"<td>{_fmt(v[k])}</td>" for v in by_kind.values())
-            + "</tr>"
-            for k in keys
-        )
-        summary_rows = (
-            head
-            + body
-            + "".join(f"<tr><th>{k}</th><td>{_fmt(v)}</td></tr>" for k, v in pooled.items() if k not in keys)
-        )
+    # One row a number; with more than one controller, a column each beside the pooled one.
+    by_kind = numbers.get("by_controller", {})
+    head = "<tr><th></th><th>all</th>" + "".join(f"<th>{html_text.escape(k)}</th>" for k in by_kind) + "</tr>"
+    summary_rows = (head if by_kind else "") + "".join(
+        f"<tr><th>{k}</th><td>{_fmt(v)}</td>"
+        + "".join(f"<td>{_fmt(b.get(k))}</td>" for b in by_kind.values())
+        + "</tr>"
+        for k, v in numbers.items()
+        if k != "by_controller"
+    )
     html = f"""<!doctype html><html><head><meta charset="utf-8"><title>Sweep: {html_text.escape(base.name)}</title>
 <style>body{{font:14px system-ui,sans-serif;margin:24px;max-width:1100px}}
 table{{border-collapse:collapse;margin:8px 0 18px}} td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}

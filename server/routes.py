@@ -262,7 +262,7 @@ def load(body: ScenarioLoad, loop: LoopDep, request: Request) -> StatePublic:
 
 @control_router.get("/link", response_model=LinkPublic)
 def read_link(loop: LoopDep, request: Request) -> LinkPublic:
-    """A link to this set-up (scenario, weights, obstacles, seed): open it on any server."""
+    """A link to this set-up (scenario, controller, weights, obstacles, seed): open it on any server."""
     directory: Path = request.app.state.settings.scenarios_dir
     token = make_link(loop.call(loop.scenario_now), directory)
     return LinkPublic(setup=token, link=f"{str(request.base_url).rstrip('/')}/?setup={token}")

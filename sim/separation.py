@@ -58,13 +58,11 @@ WAY_CLEARANCE = 0.1
 PASS_GAP = 0.4
 """m between the discs when a robot passes another on its right."""
 CATCH_UP = 0.75
-"""m/s faster than its place that a robot steering for a point goes at most (CATCH_UP_GAIN
-m/s per m from its place below that). At 1 m/s a robot rejoining from behind closed on the
+"""m/s faster than its place that a robot steering for a point goes at most (half a m/s per
+m from its place below that). At 1 m/s a robot rejoining from behind closed on the
 robots beside its place faster than the braking futures allowed: held within about 2 m of
 its place again and again, it ended 2.4 m off (random set-up 29); at 0.5 m/s another came
 too late (seed 6, 0.69 m off at the end). At 0.75 all 58 random set-ups of the tests arrive."""
-CATCH_UP_GAIN = 0.5
-"""1/s: see CATCH_UP."""
 CARROT = 3.0
 """m ahead on its place's path: where a robot rejoining its place aims."""
 TURN_GAIN = 0.8
@@ -323,7 +321,7 @@ def steer(
     follow = on_trail & (blocker < 0)
     target[follow] = pursuit_points(state[follow, :2], trail[:, follow], places[follow])
     out = u.copy()
-    speed = np.abs(places[steering, 3]) + np.minimum(CATCH_UP, CATCH_UP_GAIN * error[steering])
+    speed = np.abs(places[steering, 3]) + np.minimum(CATCH_UP, 0.5 * error[steering])
     out[steering] = pursuit_torques(state[steering], target[steering], speed, params, period)
     return out, memory
 
