@@ -64,9 +64,9 @@ def _cluster(scenario: Scenario, address: str, stack: contextlib.ExitStack) -> t
 
 def cmd_run(args: argparse.Namespace) -> int:
     from formation_sim.files import save_npz_atomic, write_atomic
+    from session.session import Session
     from sim.log import certificate_arrays, describe_collision, log_arrays, summary, summary_json
     from sim.scenario_file import find_scenario, load_scenario
-    from sim.simulation import Simulation
 
     scenario = load_scenario(find_scenario(args.scenario))
     ready_for(scenario)
@@ -79,9 +79,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.scheduler is not None:
             scenario, executor = _cluster(scenario, args.scheduler, stack)
         start = time.perf_counter()
-        sim = stack.enter_context(Simulation(scenario, executor=executor))
-        sim.run(args.duration)
-        wall = time.perf_counter() - start
+        run = stack.enter_context(Session(scenario, executor=executor))  # the live loop's, without threads
+        run.run(args.duration)
+        sim, wall = run.sim, time.perf_counter() - start
         log, info = log_arrays(sim), summary(sim, wall)
 
         def write(folder: Path) -> list[Path]:

@@ -23,11 +23,11 @@ import numpy as np
 
 from formation_sim.files import save_npz_atomic, write_atomic
 from formation_sim.plots import COLOURS
+from session.session import Session
 from sim.comparison import COLUMNS, comparison_row, edge_errors
 from sim.controllers import CONTROLLERS
 from sim.log import log_arrays, summary, summary_json
 from sim.scenario import Scenario
-from sim.simulation import Simulation
 
 CORNERS = tuple(itertools.product((1.0, -1.0), repeat=2))
 """(dbeta1, dbeta2) / dbeta_max at the box's corners."""
@@ -107,9 +107,9 @@ def compare(
     for case, sc, kind in every:
         folder = out / case / kind
         start = time.perf_counter()
-        with Simulation(replace(sc, controller=replace(sc.controller, kind=kind))) as sim:
-            sim.run(duration)
-            log, info = log_arrays(sim), summary(sim, time.perf_counter() - start)
+        with Session(replace(sc, controller=replace(sc.controller, kind=kind))) as run:
+            run.run(duration)
+            log, info = log_arrays(run.sim), summary(run.sim, time.perf_counter() - start)
         save_npz_atomic(folder / "log.npz", log)
         write_atomic(folder / "summary.json", summary_json(info))
         collided = bool(info["metrics"]["collided"])

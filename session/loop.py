@@ -1,8 +1,10 @@
-"""The one loop that owns the Simulation: a thread that applies commands and steps.
+"""The live loop: a thread that drives a `session.session.Session`, applies commands and steps.
 
 Everything else (HTTP handlers, viser callbacks, the scene updater) talks to it through
 `submit` / `call`, which queue a function to run on the loop's thread, and reads the
-immutable `Snapshot` it publishes after every change. Play, pause, the speed, the weights
+immutable `Snapshot` it publishes after every change. The run itself (the simulation, the
+obstacle registry and its rules, the totals) is the Session's, the same one `formation-sim
+run` drives headless; the loop adds the threads, the pacing and what the views draw. Play, pause, the speed, the weights
 and the obstacle registry are set directly from any thread, under the flags' lock (they
 are the loop's, not the simulation's; the loop takes the last two into the simulation
 between steps, `_take_edits`), so they never wait for a step. No other thread touches the
@@ -29,17 +31,16 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from session.rules import MAX_OBSTACLES, RuleError, check_speed
+from session.rules import RuleError, check_speed
+from session.session import Session, UnknownObstacleError
 from sim.avoidance import Need, ReplanEvent, solve_need
 from sim.bands import Band
-from sim.controllers import CONTROLLERS
-from sim.formation import FormationChange, FormationError
 from sim.log import collisions, formation_error, replan_counts
 from sim.obstacles import Obstacle
-from sim.scenario import COORDINATE_LIMIT, Scenario, ScenarioError, check_budget, leaves_the_limit
+from sim.scenario import Scenario
 from sim.sdp import WEIGHT_RANGES, Weights
 from sim.separation import team_note
-from sim.simulation import Simulation, StepRecord
+from sim.simulation import Simulation
 
 T = TypeVar("T")
 COMMAND_TIMEOUT = 10.0
@@ -52,8 +53,7 @@ IDLE_WAIT = 0.1
 """s the loop waits at most for a command before it looks at the clock again."""
 
 
-class UnknownObstacleError(RuleError):
-    """No obstacle by that id."""
+__all__ = ["LoopBusyError", "RuleError", "SimulationLoop", "Snapshot", "UnknownObstacleError"]
 
 
 class LoopBusyError(RuntimeError):
@@ -192,7 +192,6 @@ class SimulationLoop:
         self.speed = check_speed(speed)
         self.running = autoplay
         self.error: str | None = None
-        self._wall_stepping = 0.0
         self._next_step = time.monotonic()
         self._paces: deque[tuple[float, float]] = deque(maxlen=PACE_STEPS)
         """(wall, simulated) time of the latest steps while running: the achieved speed."""
@@ -215,6 +214,19 @@ class SimulationLoop:
     @property
     def alive(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
+
+    # The run's own parts are the Session's (replaced whole when a scenario is loaded).
+    @property
+    def sim(self) -> Simulation:
+        return self.session.sim
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.session.scenario
+
+    @property
+    def obstacles(self) -> dict[str, Obstacle]:
+        return self.session.obstacles
 
     # -- talking to the loop ---------------------------------------------------------
     def submit(self, fn: Callable[[], T]) -> Future[T]:
@@ -276,7 +288,7 @@ class SimulationLoop:
             if self._weights_wanted is not None:
                 self.sim.set_weights(self._weights_wanted)
                 self._weights_wanted = None
-            obstacles_edited, self._obstacles_edited = self._obstacles_edited, False
+            obstacles_edited, self.session.obstacles_edited = self.session.obstacles_edited, False
         if obstacles_edited:
             try:
                 self._apply_obstacles()
@@ -294,20 +306,13 @@ class SimulationLoop:
 
     def set_formation(self, shape: str, spacing: float) -> Snapshot:
         """The team takes another shape from now on (`sim.formation.SHAPES`); Reset keeps it."""
-        try:
-            self.sim.set_formation(shape, spacing)
-        except FormationError as exc:
-            raise RuleError(str(exc)) from None
-        self.formation_choice = (shape, float(spacing))
+        self.session.set_formation(shape, spacing)
         return self._publish()
 
     def set_controller(self, kind: str) -> Snapshot:
         """Another controller decides from the next step on (`sim.controllers.CONTROLLERS`);
         Reset keeps it, a load takes the scenario's own."""
-        try:
-            self.sim.set_controller(kind)
-        except KeyError:
-            raise RuleError(f"controller: expected one of {', '.join(CONTROLLERS)}, got {kind!r}") from None
+        self.session.set_controller(kind)
         return self._publish()
 
     # Play, pause and the speed may be called from any thread and apply at once: they only
@@ -371,28 +376,21 @@ class SimulationLoop:
         """The scenario with the weights, obstacles and controller now in force (what Reset
         starts again from, and what a link carries)."""
         self._take_edits()
-        return replace(
-            self.scenario,
-            obstacles=tuple(self.obstacles.values()),
-            weights=self.sim.weights,
-            controller=self.sim.scenario.controller,
-        )
+        return self.session.scenario_now()
 
     def reset(self) -> Snapshot:
         """Back to t = 0 with the scenario's robots, keeping the weights, obstacles and controller
         now in force."""
-        scenario = self.scenario_now()
-        self.sim.close()
-        self._new_simulation(scenario)
-        if self.formation_choice[0] != "scenario":
-            self.sim.set_formation(*self.formation_choice)
+        self._take_edits()
+        self.session.reset()
+        self._fresh_run()
         self.scenario_version = next(self._scenario_versions)  # the scene starts afresh: no old trails
         return self._publish()
 
     def load_scenario(self, scenario: Scenario) -> Snapshot:
         """A new scenario starts paused at 1x, whatever the old one was doing (the status says so).
         If it cannot be built, the old one goes on as it was."""
-        old, was = self.sim, (self.running, self.speed)
+        old, was = self.session, (self.running, self.speed)
         with self._flags:
             self.running, self.speed = False, 1.0
         try:
@@ -406,96 +404,65 @@ class SimulationLoop:
         return_memory()
         return self._snapshot
 
+    # The registry's rules are the Session's; here they are applied under the flags' lock
+    # (an edit may come from any thread) and shown at once.
     def add_obstacle(self, obstacle: Obstacle) -> str:
         with self._flags:
-            if len(self.obstacles) >= MAX_OBSTACLES:
-                raise RuleError(f"at most {MAX_OBSTACLES} obstacles")
-            try:
-                check_budget(replace(self.scenario, obstacles=(*self.obstacles.values(), obstacle)))
-            except ScenarioError as exc:
-                raise RuleError(str(exc)) from None
-            oid = f"obstacle-{next(self._obstacle_ids)}"
-            self._set_obstacles({**self.obstacles, oid: obstacle})
+            oid = self.session.add_obstacle(obstacle)
+            self._obstacles_shown()
         self._edited()
         return oid
 
     def obstacle(self, oid: str) -> Obstacle:
         """The obstacle by id; UnknownObstacleError (HTTP 404, a notice in the GUI) if none."""
-        if oid not in self.obstacles:
-            raise UnknownObstacleError(f"no obstacle {oid!r}")
-        return self.obstacles[oid]
+        return self.session.obstacle(oid)
 
     def move_obstacle(self, oid: str, delta: np.ndarray | None = None, position: np.ndarray | None = None) -> Obstacle:
         """Move by `delta`, or put the obstacle's centre at `position` (at the time shown)."""
         with self._flags:
-            ob, t = self.obstacle(oid), self._snapshot.t
-            if delta is None:
-                assert position is not None
-                delta = np.asarray(position, float) - ob.centre(t)
-            moved = ob.translated(np.asarray(delta, float))
-            # The API checks each move's numbers, not where moves add up to: a hundred `delta`
-            # moves walked a box to 1e7 m, and a gizmo drag took it to 5e6 (then a 500).
-            # One whose drawn centre lies just past it (a half-plane at the limit) may come back.
-            far, was = np.abs(moved.centre(t)).max(), np.abs(ob.centre(t)).max()
-            if not np.isfinite(far) or (far > COORDINATE_LIMIT and far > was):
-                raise RuleError(f"an obstacle must stay within {COORDINATE_LIMIT:g} m of the origin: not moved")
-            if (why := leaves_the_limit(moved, self.scenario.duration)) is not None:
-                raise RuleError(f"{why}: not moved")
-            self._set_obstacles({**self.obstacles, oid: moved})
+            moved = self.session.move_obstacle(oid, self._snapshot.t, delta, position)
+            self._obstacles_shown()
         self._edited()
         return moved
 
     def remove_obstacle(self, oid: str) -> None:
         with self._flags:
-            self.obstacle(oid)
-            self._set_obstacles({k: o for k, o in self.obstacles.items() if k != oid})
+            self.session.remove_obstacle(oid)
+            self._obstacles_shown()
         self._edited()
 
-    def _set_obstacles(self, obstacles: dict[str, Obstacle]) -> None:
-        """Under the flags' lock: the registry is replaced, never changed in place (readers on
-        other threads hold the old one whole), and shown at once."""
-        self.obstacles = obstacles
-        self._obstacles_edited = True
-        self._snapshot = replace(self._flags_shown(), obstacles=dict(obstacles))
+    def _obstacles_shown(self) -> None:
+        self._snapshot = replace(self._flags_shown(), obstacles=dict(self.obstacles))
 
     def log_view(self) -> tuple[Simulation, float]:
         """What the downloads are built from, off this thread: a view of the run so far and
         the wall time spent stepping."""
-        return self.sim.view(), self._wall_stepping
+        return self.sim.view(), self.session.wall_stepping
 
     # -- internals ---------------------------------------------------------------------
     def _load(self, scenario: Scenario) -> None:
-        # The new simulation first: if it cannot be built, the running one is left as it
-        # was (a scenario that failed there once left the loop half-switched, every
-        # command a 500 until another was loaded).
-        self._new_simulation(scenario)
-        self.scenario = scenario
-        self.formation_choice: tuple[str, float] = ("scenario", FormationChange.spacing)
-        self.scenario_version = next(self._scenario_versions)
+        # The new Session first: if it cannot be built, the running one is left as it was
+        # (a scenario that failed there once left the loop half-switched, every command a
+        # 500 until another was loaded).
+        keep = min(self.max_records, max(10, HISTORY_BYTES // record_bytes(scenario)))
+        session = Session(scenario, live=True, max_records=keep)
         with self._flags:  # an edit from another thread lands in the new registry, or is replaced
-            self._obstacle_ids = itertools.count(1)
-            self.obstacles = {f"obstacle-{next(self._obstacle_ids)}": o for o in scenario.obstacles}
-            self._obstacles_edited = False
+            self.session = session
+        self._fresh_run()
+        self.scenario_version = next(self._scenario_versions)
         self._apply_obstacles()
 
-    def _new_simulation(self, scenario: Scenario) -> None:
-        keep = min(self.max_records, max(10, HISTORY_BYTES // record_bytes(scenario)))
-        self.sim = Simulation(scenario, max_records=keep, live=True)  # nothing changed before it is built
+    def _fresh_run(self) -> None:
+        """The loop's own part of a run started afresh (a load or Reset)."""
         with self._flags:
             self._weights_wanted: Weights | None = None  # the new run has its own
         self._planning = None  # an answer for the old simulation is never adopted
         self.finished = False
         """The run has reached the scenario's duration (and paused there once)."""
-        self._wall_stepping = 0.0
         self._step_t = np.array([0.0])
         self._step_state = self.sim.state[None].copy()
         self._history: dict[str, list] = {"t": [], "u": [], "track": [], "formation": [], "sdp_ms": []}
-        # Counted as the run goes: the records are trimmed, these never are.
-        self._interventions = 0
-        self._apart_interventions = 0
-        self._min_clearance = np.full(scenario.n_robots, np.inf)
         self._paces.clear()
-        self._collision_steps: list[StepRecord] = []
         self.error = None
         self._plans_seen, self._plan_adopted_at = 0, 0.0
         for waiting in getattr(self, "_steps_wanted", ()):
@@ -504,7 +471,7 @@ class SimulationLoop:
         """Steps asked for while paused that wait for the plan due first."""
 
     def _apply_obstacles(self) -> None:
-        self.sim.set_obstacles(list(self.obstacles.values()))
+        self.session.take_obstacles()
         self._obstacle_version += 1  # a plan being made for the old obstacles is dropped
         if self.running:
             self._publish()  # the running loop asks for a plan at its next iteration, off this thread
@@ -588,14 +555,13 @@ class SimulationLoop:
 
     def _step(self, plan_inline: bool = False) -> bool:
         """One period, unless the plan due now is not in yet (False)."""
-        start = time.perf_counter()
         try:
             self._take_edits()  # before the look-ahead: a new obstacle is planned round from this step
             if plan_inline:
                 self._planning = None
             elif not self._plan_ahead():
                 return False  # the plan due now is not in yet: the simulated clock waits for it
-            rec = self.sim.step(plan=plan_inline)
+            rec = self.session.step(plan=plan_inline)
         except Exception as exc:  # never let one bad step end the loop: pause and say why
             with self._flags:
                 self.running = False
@@ -603,14 +569,7 @@ class SimulationLoop:
             traceback.print_exc()
             self._publish()
             return True
-        self._wall_stepping += time.perf_counter() - start
-        self._interventions += int(rec.safety_intervention.sum())
-        self._apart_interventions += int(rec.apart_intervention.sum())
-        self._min_clearance = np.minimum(self._min_clearance, rec.clearance)
         self._paces.append((time.monotonic(), self.sim.t))
-        if np.any(rec.clearance < 0.0) or np.any(rec.separation < 0.0):
-            self._collision_steps.append(rec)
-            del self._collision_steps[:-HISTORY]
         self._step_t = np.concatenate([[rec.t], rec.dense_t])
         self._step_state = np.concatenate([rec.state[None], rec.dense_state])
         h = self._history
@@ -629,7 +588,7 @@ class SimulationLoop:
             return self._published()
 
     def _published(self) -> Snapshot:
-        sim = self.sim
+        sim, run = self.sim, self.session
         t = sim.t
         look = np.arange(-10.0, 30.0, 0.25)
         ref = sim.reference.state(t + look)[:, :2]
@@ -666,9 +625,9 @@ class SimulationLoop:
             else np.zeros(len(last.u) if last else 0),
             controller=sim.scenario.controller.kind,
             decided_by=last.controller if last else sim.scenario.controller.kind,
-            safety_interventions=self._interventions,
-            apart_interventions=self._apart_interventions,
-            formation=sim.formation_history[-1][1:] if sim.formation_history else self.formation_choice,
+            safety_interventions=run.safety_interventions,
+            apart_interventions=run.apart_interventions,
+            formation=sim.formation_history[-1][1:] if sim.formation_history else run.formation_choice,
             formation_places=sim.scenario.formation.places,
             team_notes=tuple(
                 team_note(*args)
@@ -679,10 +638,10 @@ class SimulationLoop:
             if last
             else (),
             finished=self.finished,
-            collisions=tuple(collisions(self._collision_steps)),
-            real_time_factor=t / self._wall_stepping if self._wall_stepping > 0 else float("nan"),
+            collisions=tuple(collisions(run.collision_steps)),
+            real_time_factor=t / run.wall_stepping if run.wall_stepping > 0 else float("nan"),
             achieved_speed=self._achieved_speed(),
-            min_clearance=self._min_clearance.copy(),
+            min_clearance=run.min_clearance.copy(),
             replans=replans,
             replan_failures=failures,
             events=events,

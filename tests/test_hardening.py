@@ -628,7 +628,7 @@ def test_a_scenario_from_a_file_is_named_in_the_dropdown(tmp_path):
 def test_a_scenario_that_cannot_be_built_leaves_the_run_as_it_was(monkeypatch):
     """The old simulation was closed and the new scenario taken before the new simulation
     was built: a failure there left the loop half-switched, every command a 500."""
-    import session.loop
+    import session.session
     from session.loop import SimulationLoop
     from sim.scenario_file import find_scenario, load_scenario
 
@@ -640,7 +640,7 @@ def test_a_scenario_that_cannot_be_built_leaves_the_run_as_it_was(monkeypatch):
         def broken(*args, **kwargs):
             raise RuntimeError("cannot build this one")
 
-        monkeypatch.setattr(session.loop, "Simulation", broken)
+        monkeypatch.setattr(session.session, "Simulation", broken)
         with pytest.raises(RuntimeError, match="cannot build"):
             loop.load_scenario(load_scenario(find_scenario("circle")))
         monkeypatch.undo()
