@@ -204,17 +204,17 @@ def test_a_run_whose_out_goes_away_keeps_its_results(tmp_path, monkeypatch, caps
     import shutil
 
     from formation_sim.cli import main
-    from sim.simulation import Simulation
+    from session.session import Session
 
     out = tmp_path / "out"
-    real = Simulation.run
+    real = Session.run
 
     def run_then_lose_out(self, duration=None):
         real(self, duration)
         shutil.rmtree(out)
         out.write_text("not a folder any more")
 
-    monkeypatch.setattr(Simulation, "run", run_then_lose_out)
+    monkeypatch.setattr(Session, "run", run_then_lose_out)
     assert main(["run", "example1", "--out", str(out), "--duration", "0.5"]) == 2
     err = capsys.readouterr().err
     found = re.search(r"cannot write there now .*; the results are in (\S+) instead", err)
