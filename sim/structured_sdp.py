@@ -357,16 +357,23 @@ def _into_interior(v_nn, v_m, sizes):
 @njit(cache=True, nogil=True)
 def _cholesky(m):
     """Lower Cholesky factor of m, and False instead of an exception when m is not
-    positive definite (numba cannot catch LAPACK's)."""
+    positive definite (numba cannot catch LAPACK's). Scalar loops: with a slice sum per
+    entry, the 44x44 factor took 43 us an iteration, more than the Schur complement's build."""
     n = m.shape[0]
     chol = np.zeros((n, n))
     for j in range(n):
-        acc = m[j, j] - np.sum(chol[j, :j] ** 2)
+        acc = m[j, j]
+        for k in range(j):
+            acc -= chol[j, k] * chol[j, k]
         if not acc > 0.0:
             return False, chol
-        chol[j, j] = np.sqrt(acc)
+        diag = np.sqrt(acc)
+        chol[j, j] = diag
         for i in range(j + 1, n):
-            chol[i, j] = (m[i, j] - np.sum(chol[i, :j] * chol[j, :j])) / chol[j, j]
+            acc = m[i, j]
+            for k in range(j):
+                acc -= chol[i, k] * chol[j, k]
+            chol[i, j] = acc / diag
     return True, chol
 
 
@@ -375,8 +382,14 @@ def _cho_solve(chol, rhs):
     n = rhs.shape[0]
     y = np.empty(n)
     for i in range(n):
-        y[i] = (rhs[i] - np.sum(chol[i, :i] * y[:i])) / chol[i, i]
+        acc = rhs[i]
+        for k in range(i):
+            acc -= chol[i, k] * y[k]
+        y[i] = acc / chol[i, i]
     x = np.empty(n)
     for i in range(n - 1, -1, -1):
-        x[i] = (y[i] - np.sum(chol[i + 1 :, i] * x[i + 1 :])) / chol[i, i]
+        acc = y[i]
+        for k in range(i + 1, n):
+            acc -= chol[k, i] * x[k]
+        x[i] = acc / chol[i, i]
     return x
