@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from session.drawing import css_colour
+from session.status import moment_lines, recorded_moments
 from sim.avoidance import Action
 from sim.log import formation_error
 from sim.obstacles import Obstacle
@@ -157,8 +158,12 @@ def _obstacle_sets(log: Mapping[str, np.ndarray], summary: Mapping[str, Any]) ->
     return out
 
 
-def recording(log: Mapping[str, np.ndarray], summary: Mapping[str, Any], name: str = "") -> dict[str, Any]:
-    """What the page draws, JSON-able: states thinned to TRAIL_STEP, values rounded."""
+def recording(
+    log: Mapping[str, np.ndarray], summary: Mapping[str, Any], name: str = "", status: bool = True
+) -> dict[str, Any]:
+    """What the page draws, JSON-able: states thinned to TRAIL_STEP, values rounded; with
+    `status`, what its status says at every sample (the live timeline, whose scene says
+    its own, goes without)."""
     t, state, place = log["t"], log["state"], log["reference"]
     n = state.shape[1]
     dense_t, dense = log["dense_t"], log["dense_state"]
@@ -200,25 +205,36 @@ def recording(log: Mapping[str, np.ndarray], summary: Mapping[str, Any], name: s
             [formation_error(s[:, :2], p[:, :2], tuple(edges)) for s, p in zip(state, place, strict=True)]
         ),
         "sdp_ms": _rounded(sdp_ms),
-        "clearance": _rounded(log["clearance"]) if "clearance" in log else [],
-        "weights": _rounded(log["weights"]) if "weights" in log else [],
-        "weight_names": list(WEIGHT_RANGES),
-        "fallback": np.asarray(log.get("fallback", np.zeros((len(t), n), bool))).astype(int).tolist(),
-        "sdp_status": np.asarray(log.get("sdp_status", np.full((len(t), n), ""))).tolist(),
-        "controller": np.asarray(log.get("controller", np.full(len(t), "paper"))).tolist(),
-        "summary": {
-            key: metrics.get(key)
-            for key in (
-                "min_clearance",
-                "min_separation",
-                "max_input_ratio",
-                "formation_error",
-                "tracking_error",
-                "replans",
-                "collided",
-            )
-        },
+        "status": recorded_status(log, summary) if status else {"lines": [], "at": []},
+        "whole_run": whole_run(metrics),
     }
+
+
+def recorded_status(log: Mapping[str, np.ndarray], summary: Mapping[str, Any]) -> dict[str, list]:
+    """The status at every sample, as the live views render it (`session.status`): each
+    distinct line once ("lines"), and each sample's lines as indices into them ("at"). Most
+    lines stand for many samples, so a long run's status stays a fraction of its states."""
+    table: dict[str, int] = {}
+    at = [
+        [table.setdefault(line.words(), len(table)) for line in moment_lines(moment)]
+        for moment in recorded_moments(log, summary)
+    ]
+    return {"lines": list(table), "at": at}
+
+
+def whole_run(metrics: Mapping[str, Any]) -> list[str]:
+    """What the run came to, from its summary (none for a log on its own)."""
+    lines = []
+    if metrics.get("min_clearance") is not None:
+        lines.append(
+            f"whole run: least clearance {metrics['min_clearance']:.3f} m, max |u|/u_max "
+            f"{metrics.get('max_input_ratio') or 0.0:.3f}, replans {metrics.get('replans') or 0}"
+        )
+    if metrics.get("min_separation") is not None:
+        apart = metrics["min_separation"]
+        contact = " (COLLISION between robots)" if apart < 0 else ""
+        lines.append(f"whole run: least distance between two robots {apart:.3f} m{contact}")
+    return lines
 
 
 def page(rec: Mapping[str, Any]) -> str:

@@ -195,3 +195,45 @@ def test_a_tampered_log_is_refused_in_words(run_dir, tmp_path):
     cmd = [*RUN, "export", str(tmp_path), "--html", str(tmp_path / "a.html")]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 2 and "cannot be replayed" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("case", ["example2", "robots crossing"])
+def test_the_replay_page_says_what_the_live_status_said(example1, case):
+    """One renderer (issue 24): the replay page once put its own words together from the
+    recording. Now the status at each sample is `session.status`'s, from the log: the lines
+    the live status showed after that step (its time aside, and the SDP timings the log
+    keeps but the page leaves out). Example 2: the team layer and replans; robots 2 and 3
+    of Example 1 started on each other's side with the team layer off: a collision."""
+    from session.loop import SimulationLoop
+    from session.status import moment_lines, moment_of
+    from sim.scenario_file import find_scenario, load_scenario
+
+    if case == "example2":
+        sc, steps = load_scenario(find_scenario("example2")), 30
+    else:
+        start = example1.initial_states.copy()
+        start[[1, 2]] = start[[2, 1]]
+        sc = replace(example1, initial_states=start, controller=replace(example1.controller, keep_apart=False))
+        steps = 12
+    loop = SimulationLoop(sc, autoplay=False)
+    try:
+        live = []
+        for _ in range(steps):
+            loop.step_once()
+            rec_t = loop.sim.records[-1].t
+            live.append(
+                [line.words() for line in moment_lines(replace(moment_of(loop.snapshot), t=rec_t, sdp_ms=None))]
+            )
+        view, wall = loop.log_view()
+        rec = recording(log_arrays(view), summary(view, wall))
+    finally:
+        loop.stop()
+    replayed = [[rec["status"]["lines"][i] for i in at] for at in rec["status"]["at"]]
+    assert replayed == live
+    said = "\n".join(replayed[-1])
+    if case == "example2":
+        assert "team layer held 0 robot" not in said and "held back to keep apart from robot" in "\n".join(
+            "\n".join(lines) for lines in replayed
+        )
+    else:
+        assert "COLLISION (1): robot 2 overlapped robot 3 from t = " in said

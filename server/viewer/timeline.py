@@ -155,9 +155,9 @@ class Timeline:
         view, _ = self.loop.call(self.loop.log_view)
         if not view.records:
             return None
-        # No summary: its metrics (a collision check over every substep) are what the replay
-        # page's status shows for the whole run, not what the timeline draws.
-        return recording(log_arrays(view), {}, name=view.scenario.name)
+        # No summary and no status: the whole run's metrics (a collision check over every
+        # substep) and the status at every sample are the replay page's; the scene says its own.
+        return recording(log_arrays(view), {}, name=view.scenario.name, status=False)
 
     def close(self) -> None:
         self._builder.shutdown(wait=True, cancel_futures=True)
