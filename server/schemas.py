@@ -88,23 +88,28 @@ class FormationPublic(BaseModel):
 
 
 class ObstacleCreate(BaseModel):
-    """A convex polygon: `vertices` in order, or half-planes `normals` . p <= `offsets`;
-    optionally moving at `velocity`, as written at time `at_time` (default: now)."""
+    """A convex polygon: `vertices` in order, or half-planes `normals` . p <= `offsets`; or
+    a disc: `centre` and `radius`; optionally moving at `velocity`, as written at time
+    `at_time` (default: now)."""
 
     model_config = ConfigDict(extra="forbid")
     vertices: list[Point] | None = Field(None, max_length=MAX_CORNERS)
     normals: list[Point] | None = Field(None, max_length=MAX_CORNERS)
     offsets: list[Number] | None = Field(None, max_length=MAX_CORNERS)
+    centre: Point | None = None
+    radius: Number | None = Field(None, ge=1e-3, le=1e3)
     velocity: Point = (0.0, 0.0)
     at_time: Number | None = Field(None, ge=-TIME_LIMIT, le=TIME_LIMIT)
 
     @model_validator(mode="after")
     def _one_form(self) -> ObstacleCreate:
-        if (self.vertices is None) == (self.normals is None):
-            raise ValueError("give either vertices or normals with offsets")
+        if [self.vertices is None, self.normals is None, self.centre is None].count(False) != 1:
+            raise ValueError("give either vertices or normals with offsets, or a disc's centre and radius")
+        if (self.centre is None) != (self.radius is None):
+            raise ValueError("a disc needs its centre and its radius")
         if self.normals is not None and (self.offsets is None or len(self.offsets) != len(self.normals)):
             raise ValueError("give one offset per normal")
-        values = [*(self.vertices or []), *(self.normals or []), self.velocity]
+        values = [*(self.vertices or []), *(self.normals or []), *([self.centre] if self.centre else []), self.velocity]
         flat = [c for p in values for c in p] + list(self.offsets or [])
         if not all(math.isfinite(c) and abs(c) <= COORDINATE_LIMIT for c in flat):
             raise ValueError(f"coordinates must be finite and within {COORDINATE_LIMIT:g} m")
@@ -113,7 +118,9 @@ class ObstacleCreate(BaseModel):
     def to_obstacle(self, now: float) -> Obstacle:
         """Raises sim.obstacles.ObstacleError for a polygon that is not convex or empty."""
         at = now if self.at_time is None else self.at_time
-        return Obstacle.described(self.vertices, self.normals, self.offsets, self.velocity, at)
+        return Obstacle.described(
+            self.vertices, self.normals, self.offsets, self.velocity, at, self.centre, self.radius
+        )
 
 
 class ObstacleMove(BaseModel):
@@ -137,8 +144,12 @@ class ObstacleMove(BaseModel):
 class ObstaclePublic(BaseModel):
     id: str
     normals: list[Point]
+    """The half-planes at t = 0 (a disc's: the polygon round it that the planner sees)."""
     offsets: list[float]
     velocity: Point
+    centre: Point | None = None
+    """A disc's centre at t = 0 (None for a polygon)."""
+    radius: float | None = None
     vertices_now: list[Point]
     centre_now: Point
 
@@ -147,7 +158,7 @@ class ObstaclePublic(BaseModel):
         poly = ob.finite_polygon(now)
         return ObstaclePublic(
             id=oid,
-            **ob.as_dict(),
+            **{"normals": ob.normals.tolist(), "offsets": ob.offsets.tolist(), **ob.as_dict()},
             vertices_now=[tuple(p) for p in poly.tolist()],
             centre_now=tuple(ob.centre(now).tolist()),
         )

@@ -3,6 +3,11 @@
 O(t) = {p : a_p . (p - v t) <= r_p, p = 1..R}: half-planes with unit normals a_p and
 offsets r_p at t = 0, translating at a constant velocity v. An obstacle may be unbounded
 (Example 1's strip); distances use its polygon clipped to a large box.
+
+A shape is one class (issue 24, item 6): `Obstacle` is the polygon, and what the rest of
+the program asks of any shape is its interface (`Obstacle`'s docstring). `Disc` is the
+second shape: the planner keeps the team out of a polygon round it, the clearances are
+measured to the disc itself.
 """
 
 from __future__ import annotations
@@ -23,7 +28,14 @@ class ObstacleError(ValueError):
 
 @dataclass(frozen=True)
 class Obstacle:
-    """Half-planes normals (R, 2) . (p - velocity t) <= offsets (R,)."""
+    """Half-planes normals (R, 2) . (p - velocity t) <= offsets (R,).
+
+    The interface every shape gives, and all that the engine, the server and the views ask
+    of one: `velocity`; `normals` and `offsets_at(t)`, a convex polygon holding the shape
+    that Problem 3 keeps the team out of, (7)-(9) (also its cost: `len(normals)` binaries
+    a robot and sample); `signed_distance` and `swept_signed_distance`, the clearances
+    that decide safety and collisions; `finite_polygon` and `centre`, what is drawn and
+    dragged; `translated`; `as_dict`, read back by `described`."""
 
     normals: np.ndarray
     offsets: np.ndarray
@@ -72,12 +84,20 @@ class Obstacle:
         offsets: np.ndarray | None = None,
         velocity: np.ndarray | None = None,
         at_time: float = 0.0,
+        centre: np.ndarray | None = None,
+        radius: float | None = None,
     ) -> Obstacle:
-        """An obstacle as people write it (a scenario file, the API): corners in order, or
-        half-planes, as they stand at `at_time` while moving at `velocity`; stored as at
-        t = 0. The one place that time shift is made."""
+        """An obstacle as people write it (a scenario file, the API): corners in order,
+        half-planes, or a disc's centre and radius, as they stand at `at_time` while moving
+        at `velocity`; stored as at t = 0. The one place that time shift is made."""
         v = np.zeros(2) if velocity is None else np.asarray(velocity, float)
-        if vertices is not None:
+        if (centre is None) != (radius is None):
+            raise ObstacleError("a disc needs its centre and its radius")
+        if centre is not None and (vertices is not None or normals is not None):
+            raise ObstacleError("give vertices, normals and offsets, or a centre and radius: one of them")
+        if centre is not None and radius is not None:
+            ob: Obstacle = Disc.around(np.asarray(centre, float), float(radius), v)
+        elif vertices is not None:
             ob = Obstacle.from_vertices(np.asarray(vertices, float), v)
         elif normals is not None and offsets is not None:
             ob = Obstacle(np.asarray(normals, float), np.asarray(offsets, float), v)
@@ -183,6 +203,47 @@ class Obstacle:
             )
             out[meets] = np.minimum(pair.max(axis=(1, 2)), 0.0)
         return out.reshape(shape)
+
+
+DISC_FACES = 16
+"""Sides of the polygon round a disc that the planner keeps the team out of: its corners lie
+1/cos(pi/16) - 1 = 2% of the radius out, 16 binaries a robot and sample."""
+
+
+@dataclass(frozen=True)
+class Disc(Obstacle):
+    """A disc of `radius` round `middle` at t = 0, moving at `velocity`. Its half-planes
+    (what the planner sees, and how it is drawn) are the regular DISC_FACES-gon round it;
+    its distances are the disc's own, exactly."""
+
+    middle: np.ndarray
+    radius: float
+
+    @staticmethod
+    def around(centre: np.ndarray, radius: float, velocity: np.ndarray | None = None) -> Disc:
+        c = np.asarray(centre, float).reshape(2)
+        if not (np.all(np.isfinite(c)) and np.isfinite(radius) and radius > 0.0):
+            raise ObstacleError(f"a disc needs a finite centre and a radius > 0, got {radius!r}")
+        angles = 2.0 * np.pi * np.arange(DISC_FACES) / DISC_FACES
+        normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        v = np.zeros(2) if velocity is None else np.asarray(velocity, float)
+        return Disc(normals, normals @ c + radius, v, c, float(radius))
+
+    def as_dict(self) -> dict[str, list]:
+        return {"centre": self.middle.tolist(), "radius": self.radius, "velocity": self.velocity.tolist()}
+
+    def translated(self, delta: np.ndarray) -> Disc:
+        return Disc.around(self.middle + np.asarray(delta, float), self.radius, self.velocity)
+
+    def centre(self, t: float) -> np.ndarray:
+        return self.middle + self.velocity * t
+
+    def signed_distance(self, points: np.ndarray, t: float) -> np.ndarray:
+        return np.linalg.norm(np.asarray(points, float) - self.centre(t), axis=-1) - self.radius
+
+    def swept_signed_distance(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+        """The least signed distance to the disc at t = 0 along the segments q0 -> q1."""
+        return point_segment_distance(self.middle, np.asarray(q0, float), np.asarray(q1, float)) - self.radius
 
 
 def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

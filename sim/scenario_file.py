@@ -406,14 +406,20 @@ class _Parser:
         out = []
         for n, tbl in enumerate(self.tables(items, "obstacles", MAX_OBSTACLES)):
             path = f"obstacles[{n + 1}]"
-            self.keys(tbl, path, {"normals", "offsets", "vertices", "velocity", "at_time"})
+            self.keys(tbl, path, {"normals", "offsets", "vertices", "centre", "radius", "velocity", "at_time"})
             velocity = self.within(self.vector(tbl, "velocity", path, 2, [0.0, 0.0]), f"{path}.velocity", "m/s")
             at_time = self.number(tbl, "at_time", path, 0.0, lo=-TIME_LIMIT, hi=TIME_LIMIT)
             rows = tbl.get("vertices", tbl.get("normals"))
             if isinstance(rows, list) and len(rows) > MAX_CORNERS:  # before clipping: 7000 took a minute
                 raise ScenarioError(f"{path}: at most {MAX_CORNERS} corners or half-planes, got {len(rows)}")
             try:
-                if "vertices" in tbl:
+                if "centre" in tbl or "radius" in tbl:
+                    if "vertices" in tbl or "normals" in tbl or "offsets" in tbl:
+                        raise ScenarioError(f"{path}: give a disc's centre and radius, or a polygon, not both")
+                    centre = self.within(self.vector(tbl, "centre", path, 2), f"{path}.centre", "m")
+                    radius = self.number(tbl, "radius", path, lo=1e-3, hi=1e3)
+                    obs = Obstacle.described(centre=centre, radius=radius, velocity=velocity, at_time=at_time)
+                elif "vertices" in tbl:
                     if "normals" in tbl or "offsets" in tbl:
                         raise ScenarioError(f"{path}: give vertices or normals and offsets, not both")
                     vertices = self.within(self.matrix(tbl, "vertices", path, 2), f"{path}.vertices", "m")
