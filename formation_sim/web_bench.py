@@ -81,7 +81,7 @@ def run_web_bench(quick: bool = False) -> Iterator[str]:
                 box = Obstacle.from_vertices(centre + np.array([[-0.6, -0.6], [0.6, -0.6], [0.6, 0.6], [-0.6, 0.6]]))
                 made = loop.snapshot.plans_made
                 let_go = time.monotonic()
-                oid = loop.submit(lambda box=box: loop.add_obstacle(box)).result(timeout=30)
+                oid = loop.submit(lambda box=box: loop.session.add_obstacle(box)).result(timeout=30)
                 while loop.snapshot.plans_made == made:
                     time.sleep(0.002)
                 adopted.append(loop.snapshot.plan_adopted_at - let_go)
@@ -89,7 +89,7 @@ def run_web_bench(quick: bool = False) -> Iterator[str]:
                     time.sleep(0.002)
                 shown.append(scene.plan_latency)
                 replans.append(loop.snapshot.events[-1].solve_time)
-                loop.submit(lambda oid=oid: loop.remove_obstacle(oid)).result(timeout=30)
+                loop.submit(lambda oid=oid: loop.session.remove_obstacle(oid)).result(timeout=30)
             yield (
                 f"  obstacle let go in the way -> plan adopted after median {np.median(adopted) * 1e3:.0f} ms (its "
                 f"solve median {np.median(replans) * 1e3:.0f} ms; it is planned from where the team will be a few "
@@ -230,7 +230,7 @@ def run_command_bench(quick: bool = False) -> Iterator[str]:
         lead = loop.snapshot.state[0]
         box = Obstacle.from_vertices(lead[:2] + np.array([[6.0, -0.6], [7.5, -0.6], [7.5, 0.6], [6.0, 0.6]]))
         start = time.perf_counter()
-        loop.add_obstacle(box)
+        loop.session.add_obstacle(box)
         answered = time.perf_counter() - start
         while loop.snapshot.plans_made == 0 and time.perf_counter() - start < 60.0:
             time.sleep(0.002)
@@ -248,13 +248,13 @@ def _command_waits(loop, looks: int) -> dict[str, list[float]]:
     far = Obstacle.from_vertices(np.array([[500.0, 500.0], [501.0, 500.0], [501.0, 501.0]]))
 
     def added_and_removed() -> None:
-        oid = loop.add_obstacle(far)  # as the API does, from another thread
-        loop.remove_obstacle(oid)
+        oid = loop.session.add_obstacle(far)  # as the API does, from another thread
+        loop.session.remove_obstacle(oid)
 
     commands = {
         "pause/play": lambda: (loop.set_running(False), loop.set_running(True)),
         "speed": lambda: loop.set_speed(1.0),
-        "weights": lambda: loop.update_weights(gamma=loop.snapshot.weights.gamma),
+        "weights": lambda: loop.session.update_weights(gamma=loop.snapshot.weights.gamma),
         "an obstacle added and removed": added_and_removed,
     }
     waits: dict[str, list[float]] = {what: [] for what in commands}

@@ -153,8 +153,7 @@ async def read_weights(loop: LoopDep) -> WeightsModel:
 
 @weights_router.put("", response_model=WeightsModel)
 def update_weights(body: WeightsUpdate, loop: LoopDep) -> WeightsModel:
-    snap = loop.update_weights(**body.changes())  # at once, even beside a long step
-    return WeightsModel.of(snap.weights)
+    return WeightsModel.of(loop.session.update_weights(**body.changes()))  # at once, even beside a long step
 
 
 formation_router = APIRouter(prefix="/api/formation", tags=["formation"])
@@ -210,7 +209,7 @@ def add_obstacle(body: ObstacleCreate, loop: LoopDep) -> ObstaclePublic:
     except ObstacleError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
 
-    oid = loop.add_obstacle(ob)  # at once, even beside a long step
+    oid = loop.session.add_obstacle(ob)  # at once, even beside a long step
     return ObstaclePublic.of(oid, ob, loop.snapshot.t)
 
 
@@ -224,13 +223,13 @@ async def read_obstacle(oid: str, loop: LoopDep) -> ObstaclePublic:
 
 @obstacles_router.put("/{oid}", response_model=ObstaclePublic)
 def move_obstacle(oid: str, body: ObstacleMove, loop: LoopDep) -> ObstaclePublic:
-    moved = loop.move_obstacle(oid, body.delta, body.position)  # at once, even beside a long step
+    moved = loop.session.move_obstacle(oid, loop.snapshot.t, body.delta, body.position)  # at once
     return ObstaclePublic.of(oid, moved, loop.snapshot.t)
 
 
 @obstacles_router.delete("/{oid}", status_code=status.HTTP_204_NO_CONTENT)
 def remove_obstacle(oid: str, loop: LoopDep) -> Response:
-    loop.remove_obstacle(oid)  # at once, even beside a long step
+    loop.session.remove_obstacle(oid)  # at once, even beside a long step
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

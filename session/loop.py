@@ -256,27 +256,18 @@ class SimulationLoop:
     def snapshot(self) -> Snapshot:
         return self._snapshot
 
-    # -- commands (run on the loop thread, but for the weights, obstacles and flags) ----
-    # The weights and the obstacles, like Play, may be edited from any thread and are
-    # answered at once: a step of 64 robots takes about a second here, and an edit once
-    # waited for it (a slider 1.4-3.7 s on the heaviest set-up admitted, an obstacle added
-    # and removed up to 3.2 s). The loop takes the edits before its next step or command.
-    def update_weights(self, **changes: object) -> Snapshot:
-        """Some weights changed (`Weights.changed`, RuleError if one is refused), from those last
-        asked for: read, modify and write under the flags' lock, so two clients' partial
-        updates both land (the API and the GUI both come here)."""
-        with self._flags:
-            try:
-                self._weights_wanted = self._snapshot.weights.changed(**changes)
-            except (TypeError, ValueError) as exc:
-                raise RuleError(str(exc)) from None
-            self._snapshot = replace(self._flags_shown(), weights=self._weights_wanted)
-        self._edited()
-        return self._snapshot
-
+    # -- commands (run on the loop thread, but for the Session's edits and the flags) ----
+    # The weights and the obstacles are edited on the Session (`loop.session`) from any
+    # thread and answered at once: a step of 64 robots takes about a second here, and an
+    # edit once waited for it (a slider 1.4-3.7 s on the heaviest set-up admitted, an
+    # obstacle added and removed up to 3.2 s). The loop takes them before its next step or
+    # command.
     def _edited(self) -> None:
-        """An edit is taken at once on the loop's thread (or with none); from another, the
-        loop is woken to take it (paused, it would otherwise look only every IDLE_WAIT)."""
+        """After an edit of the Session's: shown at once; taken at once on the loop's thread
+        (or with none), or else the loop is woken to take it (paused, it would otherwise look
+        only every IDLE_WAIT)."""
+        with self._flags:
+            self._snapshot = replace(self._flags_shown(), weights=self.session.weights, obstacles=dict(self.obstacles))
         if not self.alive or threading.current_thread() is self._thread:
             self._take_edits()
         else:
@@ -284,18 +275,13 @@ class SimulationLoop:
 
     def _take_edits(self) -> None:
         """On the loop's thread, between steps: the weights and obstacles edited since."""
-        with self._flags:
-            if self._weights_wanted is not None:
-                self.sim.set_weights(self._weights_wanted)
-                self._weights_wanted = None
-            obstacles_edited, self.session.obstacles_edited = self.session.obstacles_edited, False
-        if obstacles_edited:
-            try:
-                self._apply_obstacles()
-            except Exception as exc:  # the edit was answered already: say so, never lose it
-                with self._flags:
-                    self.error = f"the obstacles edited could not be taken at t = {self.sim.t:.2f} s: {exc!r}"
-                traceback.print_exc()
+        try:
+            if self.session.take_edits():
+                self._obstacles_taken()
+        except Exception as exc:  # the edit was answered already: say so, never lose it
+            with self._flags:
+                self.error = f"the edits could not be taken at t = {self.sim.t:.2f} s: {exc!r}"
+            traceback.print_exc()
 
     def weight_bands(self) -> Future[tuple[float, dict[str, Band | None]]]:
         """For the present state (its time and, per weight, sim.bands' workable band): a few
@@ -404,36 +390,6 @@ class SimulationLoop:
         return_memory()
         return self._snapshot
 
-    # The registry's rules are the Session's; here they are applied under the flags' lock
-    # (an edit may come from any thread) and shown at once.
-    def add_obstacle(self, obstacle: Obstacle) -> str:
-        with self._flags:
-            oid = self.session.add_obstacle(obstacle)
-            self._obstacles_shown()
-        self._edited()
-        return oid
-
-    def obstacle(self, oid: str) -> Obstacle:
-        """The obstacle by id; UnknownObstacleError (HTTP 404, a notice in the GUI) if none."""
-        return self.session.obstacle(oid)
-
-    def move_obstacle(self, oid: str, delta: np.ndarray | None = None, position: np.ndarray | None = None) -> Obstacle:
-        """Move by `delta`, or put the obstacle's centre at `position` (at the time shown)."""
-        with self._flags:
-            moved = self.session.move_obstacle(oid, self._snapshot.t, delta, position)
-            self._obstacles_shown()
-        self._edited()
-        return moved
-
-    def remove_obstacle(self, oid: str) -> None:
-        with self._flags:
-            self.session.remove_obstacle(oid)
-            self._obstacles_shown()
-        self._edited()
-
-    def _obstacles_shown(self) -> None:
-        self._snapshot = replace(self._flags_shown(), obstacles=dict(self.obstacles))
-
     def log_view(self) -> tuple[Simulation, float]:
         """What the downloads are built from, off this thread: a view of the run so far and
         the wall time spent stepping."""
@@ -446,7 +402,8 @@ class SimulationLoop:
         # 500 until another was loaded).
         keep = min(self.max_records, max(10, HISTORY_BYTES // record_bytes(scenario)))
         session = Session(scenario, live=True, max_records=keep)
-        with self._flags:  # an edit from another thread lands in the new registry, or is replaced
+        session.on_edit = self._edited
+        with self._flags:  # an edit from another thread lands in the new Session, or is replaced
             self.session = session
         self._fresh_run()
         self.scenario_version = next(self._scenario_versions)
@@ -454,8 +411,6 @@ class SimulationLoop:
 
     def _fresh_run(self) -> None:
         """The loop's own part of a run started afresh (a load or Reset)."""
-        with self._flags:
-            self._weights_wanted: Weights | None = None  # the new run has its own
         self._planning = None  # an answer for the old simulation is never adopted
         self.finished = False
         """The run has reached the scenario's duration (and paused there once)."""
@@ -472,6 +427,11 @@ class SimulationLoop:
 
     def _apply_obstacles(self) -> None:
         self.session.take_obstacles()
+        self._obstacles_taken()
+
+    def _obstacles_taken(self) -> None:
+        """The simulation has new obstacles: a plan being made for the old ones is dropped,
+        and, paused, the way is checked at once."""
         self._obstacle_version += 1  # a plan being made for the old obstacles is dropped
         if self.running:
             self._publish()  # the running loop asks for a plan at its next iteration, off this thread
@@ -611,7 +571,7 @@ class SimulationLoop:
             speed=self.speed,
             state=sim.state.copy(),
             place=sim.places_ahead(t, 0)[0][0],
-            weights=sim.weights if self._weights_wanted is None else self._weights_wanted,
+            weights=run.weights,
             obstacles=dict(self.obstacles),
             radii=self.scenario.radii,
             margin=self.scenario.planner.safety_margin,

@@ -28,14 +28,6 @@ class RuleError(ValueError):
     """A request that the live simulation refuses; the message says why."""
 
 
-def from_log(log_value: object, what: str) -> float:
-    """What a log10 slider stands for, to 3 digits. The slider keeps its range, but a
-    websocket message can hold any number: 10**1e300 was an OverflowError and a traceback."""
-    if not isinstance(log_value, int | float) or not math.isfinite(log_value) or abs(log_value) > 300:
-        raise RuleError(f"{what}: the slider's log10 value must be a number from -300 to 300, got {log_value!r}")
-    return float(f"{10.0**log_value:.3g}")
-
-
 def typed_number(text: object, what: str) -> float:
     """The number a person typed in a box: any form Python reads (`1e3`, `2.5e1`, `.001`,
     `1e-3`), surrounding spaces ignored. Anything else is refused in words: a decimal comma

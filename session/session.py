@@ -1,17 +1,21 @@
 """One run of a scenario, live or headless: the Session (issue 24, item 1).
 
-A Session owns the Simulation, the obstacle registry with its ids and the rules an edit of
-it obeys, and the running totals (counted as the run goes: a live run trims its records,
-these never are). It has no threads and no clock of its own: `formation-sim run` drives it
-step by step (`run`), and `session.loop.SimulationLoop` drives the same class on its
-thread, pacing it, planning ahead on a worker and taking edits from other threads under
-its lock.
+A Session owns the Simulation, the edits a user makes (the weights, and the obstacle
+registry with its ids) and the rules they obey, and the running totals (counted as the run
+goes: a live run trims its records, these never are). It has no threads and no clock of its
+own: `formation-sim run` drives it step by step (`run`), and `session.loop.SimulationLoop`
+drives the same class on its thread, pacing it and planning ahead on a worker. An edit may
+come from any thread (the API, the scene's GUI) and is answered at once, under the
+Session's lock; the simulation takes it between steps (`take_edits`), so an edit never
+waits for a step (one of 64 robots takes about a second here).
 """
 
 from __future__ import annotations
 
 import itertools
+import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import replace
 
@@ -22,6 +26,7 @@ from sim.controllers import CONTROLLERS
 from sim.formation import FormationChange, FormationError
 from sim.obstacles import Obstacle
 from sim.scenario import COORDINATE_LIMIT, Scenario, ScenarioError, check_budget, leaves_the_limit
+from sim.sdp import Weights
 from sim.simulation import Simulation, StepRecord
 
 COLLISIONS_KEPT = 240
@@ -45,6 +50,10 @@ class Session:
         executor: Executor | None = None,
     ) -> None:
         self.live, self.max_records, self.executor = live, max_records, executor
+        self.lock = threading.RLock()
+        """Held while an edit is made or taken (edits come from any thread)."""
+        self.on_edit: Callable[[], None] = lambda: None
+        """Called after every edit, outside the lock (the live loop shows it and wakes)."""
         self.start(scenario)  # if it cannot be built, nothing of the Session exists yet
         self.scenario = scenario
         self.formation_choice: tuple[str, float] = ("scenario", FormationChange.spacing)
@@ -60,6 +69,8 @@ class Session:
     def start(self, scenario: Scenario) -> None:
         """A new Simulation of `scenario` at t = 0, and the totals from zero."""
         self.sim = Simulation(scenario, max_records=self.max_records, executor=self.executor, live=self.live)
+        self.weights_wanted: Weights | None = None
+        """Weights edited and not yet taken by the simulation (the new run has its own)."""
         self.wall_stepping = 0.0
         """Wall seconds spent in `step` (what the real-time factor is of)."""
         self.safety_interventions = 0
@@ -107,19 +118,20 @@ class Session:
         return replace(
             self.scenario,
             obstacles=tuple(self.obstacles.values()),
-            weights=self.sim.weights,
+            weights=self.weights,
             controller=self.sim.scenario.controller,
         )
 
     def reset(self) -> None:
         """Back to t = 0 with the scenario's robots, keeping the weights, obstacles,
         controller and formation now in force."""
-        scenario = self.scenario_now()
-        self.sim.close()
-        self.start(scenario)
+        with self.lock:
+            scenario = self.scenario_now()
+            self.sim.close()
+            self.start(scenario)
+            self.obstacles_edited = False
         if self.formation_choice[0] != "scenario":
             self.sim.set_formation(*self.formation_choice)
-        self.obstacles_edited = False
 
     def set_formation(self, shape: str, spacing: float) -> None:
         """The team takes another shape from now on (`sim.formation.SHAPES`)."""
@@ -136,6 +148,39 @@ class Session:
         except KeyError:
             raise RuleError(f"controller: expected one of {', '.join(CONTROLLERS)}, got {kind!r}") from None
 
+    # -- edits, from any thread --------------------------------------------------------
+    @property
+    def weights(self) -> Weights:
+        """The weights in force: those edited last, taken at the next step."""
+        wanted = self.weights_wanted
+        return self.sim.weights if wanted is None else wanted
+
+    def update_weights(self, **changes: object) -> Weights:
+        """Some weights changed (`Weights.changed`, RuleError if one is refused), from those
+        last asked for: read, modify and write under the lock, so that two clients' partial
+        updates both land (the API and the GUI both come here)."""
+        with self.lock:
+            try:
+                self.weights_wanted = self.weights.changed(**changes)
+            except (TypeError, ValueError) as exc:
+                raise RuleError(str(exc)) from None
+            wanted = self.weights_wanted
+        self.on_edit()
+        return wanted
+
+    def take_edits(self) -> bool:
+        """Between steps: the simulation takes the weights and obstacles edited since. True
+        when the obstacles changed (Step 4 then looks at them afresh)."""
+        with self.lock:
+            weights, self.weights_wanted = self.weights_wanted, None
+            edited, self.obstacles_edited = self.obstacles_edited, False
+            obstacles = list(self.obstacles.values())
+        if weights is not None:
+            self.sim.set_weights(weights)
+        if edited:
+            self.sim.set_obstacles(obstacles)
+        return edited
+
     # -- the obstacle registry ---------------------------------------------------------
     def _new_id(self) -> str:
         return f"obstacle-{next(self._obstacle_ids)}"
@@ -147,45 +192,53 @@ class Session:
         return self.obstacles[oid]
 
     def add_obstacle(self, obstacle: Obstacle) -> str:
-        if len(self.obstacles) >= MAX_OBSTACLES:
-            raise RuleError(f"at most {MAX_OBSTACLES} obstacles")
-        try:
-            check_budget(replace(self.scenario, obstacles=(*self.obstacles.values(), obstacle)))
-        except ScenarioError as exc:
-            raise RuleError(str(exc)) from None
-        oid = self._new_id()
-        self._set_obstacles({**self.obstacles, oid: obstacle})
+        with self.lock:
+            if len(self.obstacles) >= MAX_OBSTACLES:
+                raise RuleError(f"at most {MAX_OBSTACLES} obstacles")
+            try:
+                check_budget(replace(self.scenario, obstacles=(*self.obstacles.values(), obstacle)))
+            except ScenarioError as exc:
+                raise RuleError(str(exc)) from None
+            oid = self._new_id()
+            self._set_obstacles({**self.obstacles, oid: obstacle})
+        self.on_edit()
         return oid
 
     def move_obstacle(
         self, oid: str, t: float, delta: np.ndarray | None = None, position: np.ndarray | None = None
     ) -> Obstacle:
         """Move by `delta`, or put the obstacle's centre at `position` at time t (the time shown)."""
-        ob = self.obstacle(oid)
-        if delta is None:
-            assert position is not None
-            delta = np.asarray(position, float) - ob.centre(t)
-        moved = ob.translated(np.asarray(delta, float))
-        # The API checks each move's numbers, not where moves add up to: a hundred `delta`
-        # moves walked a box to 1e7 m, and a gizmo drag took it to 5e6 (then a 500).
-        # One whose drawn centre lies just past it (a half-plane at the limit) may come back.
-        far, was = np.abs(moved.centre(t)).max(), np.abs(ob.centre(t)).max()
-        if not np.isfinite(far) or (far > COORDINATE_LIMIT and far > was):
-            raise RuleError(f"an obstacle must stay within {COORDINATE_LIMIT:g} m of the origin: not moved")
-        if (why := leaves_the_limit(moved, self.scenario.duration)) is not None:
-            raise RuleError(f"{why}: not moved")
-        self._set_obstacles({**self.obstacles, oid: moved})
+        with self.lock:
+            ob = self.obstacle(oid)
+            if delta is None:
+                assert position is not None
+                delta = np.asarray(position, float) - ob.centre(t)
+            moved = ob.translated(np.asarray(delta, float))
+            # The API checks each move's numbers, not where moves add up to: a hundred `delta`
+            # moves walked a box to 1e7 m, and a gizmo drag took it to 5e6 (then a 500).
+            # One whose drawn centre lies just past it (a half-plane at the limit) may come back.
+            far, was = np.abs(moved.centre(t)).max(), np.abs(ob.centre(t)).max()
+            if not np.isfinite(far) or (far > COORDINATE_LIMIT and far > was):
+                raise RuleError(f"an obstacle must stay within {COORDINATE_LIMIT:g} m of the origin: not moved")
+            if (why := leaves_the_limit(moved, self.scenario.duration)) is not None:
+                raise RuleError(f"{why}: not moved")
+            self._set_obstacles({**self.obstacles, oid: moved})
+        self.on_edit()
         return moved
 
     def remove_obstacle(self, oid: str) -> None:
-        self.obstacle(oid)
-        self._set_obstacles({k: o for k, o in self.obstacles.items() if k != oid})
+        with self.lock:
+            self.obstacle(oid)
+            self._set_obstacles({k: o for k, o in self.obstacles.items() if k != oid})
+        self.on_edit()
 
     def _set_obstacles(self, obstacles: dict[str, Obstacle]) -> None:
         self.obstacles = obstacles
         self.obstacles_edited = True
 
     def take_obstacles(self) -> None:
-        """The simulation takes the registry as it is now (Step 4 then looks at it afresh)."""
-        self.obstacles_edited = False
-        self.sim.set_obstacles(list(self.obstacles.values()))
+        """The simulation takes the registry as it is now (a new Session's first look)."""
+        with self.lock:
+            self.obstacles_edited = False
+            obstacles = list(self.obstacles.values())
+        self.sim.set_obstacles(obstacles)

@@ -185,7 +185,7 @@ def test_scene_slider_and_drag(live, browser):
 
     # A real drag of an obstacle's gizmo: a box beside the path, pulled into it along -y.
     box = Obstacle.from_vertices(np.array([[-43.0, 4.0], [-41.5, 4.0], [-41.5, 5.5], [-43.0, 5.5]]))
-    oid = loop.call(lambda: loop.add_obstacle(box))
+    oid = loop.call(lambda: loop.session.add_obstacle(box))
     time.sleep(1.5)
     page.screenshot(path=str(ARTIFACTS / "browser-gizmo.png"))
     # The gizmo sits on the box's corner nearest the team, half a metre in, not at its centre.
@@ -541,7 +541,7 @@ def test_copy_link_and_open_it(live, browser):
     loads nothing)."""
     app, http, _ = live
     loop = app.state.loop
-    loop.call(lambda: loop.update_weights(gamma=3.0))
+    loop.call(lambda: loop.session.update_weights(gamma=3.0))
     context = browser.new_context(viewport={"width": 1200, "height": 800})
     context.grant_permissions(["clipboard-read", "clipboard-write"], origin=http)
     home = context.new_page()
@@ -550,7 +550,7 @@ def test_copy_link_and_open_it(live, browser):
     home.wait_for_function("document.getElementById('link').value.includes('?setup=v1.')", timeout=10000)
     link = home.locator("#link").input_value()
     assert home.evaluate("navigator.clipboard.readText()") == link
-    loop.call(lambda: loop.update_weights(gamma=1.2))
+    loop.call(lambda: loop.session.update_weights(gamma=1.2))
 
     # Opening it only offers it (a page elsewhere can send anyone to this address: it once
     # replaced the run at once); Dismiss loads nothing, Load it loads it.

@@ -151,7 +151,7 @@ def test_sustained_writes_do_not_starve_stepping(client):
         # Each writer waits for its answer, as a request does: eight that only queued
         # commands spun on the GIL, and on a loaded machine starved the loop themselves.
         while not stop.is_set():
-            loop.call(lambda: loop.update_weights(gamma=loop.sim.weights.gamma), timeout=30.0)
+            loop.call(lambda: loop.session.update_weights(gamma=loop.sim.weights.gamma), timeout=30.0)
 
     threads = [threading.Thread(target=writer) for _ in range(8)]
     for th in threads:

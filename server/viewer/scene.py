@@ -39,7 +39,6 @@ from session.rules import (
     SPEED_RANGE,
     RuleError,
     check_speed,
-    from_log,
     scenario_file,
     scenario_names,
     typed_number,
@@ -62,9 +61,18 @@ GIZMO_SCALE = 130.0
 CONTROL_WIDTH = 340
 """px of the docked control panel."""
 VIEW_ORDER = 35.0
+"""The View folder's place in the panel, after Status (each tab's own: see _add_view)."""
 INITIAL_OFFSET = np.array([-14.0, -12.0, 12.0])
 """The view a page opens with: from behind and to the right of the team, 22 m off."""
-"""The View folder's place in the panel, after Status (each tab's own: see _add_view)."""
+
+
+def from_log(log_value: object, what: str) -> float:
+    """What one of the scene's log10 sliders stands for, to 3 digits. The slider keeps its
+    range, but a websocket message can hold any number: 10**1e300 was an OverflowError and a
+    traceback."""
+    if not isinstance(log_value, int | float) or not math.isfinite(log_value) or abs(log_value) > 300:
+        raise RuleError(f"{what}: the slider's log10 value must be a number from -300 to 300, got {log_value!r}")
+    return float(f"{10.0**log_value:.3g}")
 
 
 def log_of(value: float) -> float:
@@ -412,7 +420,7 @@ class SceneView:
         @remove.on_click
         def _(_: object) -> None:
             oid = self.obstacle_choice.value
-            self._submit(lambda: loop.remove_obstacle(oid))
+            self._submit(lambda: loop.session.remove_obstacle(oid))
 
     def _add_view(self, client: viser.ClientHandle) -> None:
         """A new tab's View folder: its camera's follow and presets act on that tab only
@@ -450,7 +458,7 @@ class SceneView:
             return
         corners = 0.5 * size * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) + centre
         ob = Obstacle.from_vertices(corners, velocity if np.any(velocity) else None)
-        self._submit(lambda: self.loop.add_obstacle(ob))
+        self._submit(lambda: self.loop.session.add_obstacle(ob))
 
     def _slid(self, name: str, log_value: object) -> None:
         """A log10 slider moved: the weight it stands for, unless it sits at today's value."""
@@ -482,7 +490,7 @@ class SceneView:
             self._put_back = True  # `2e0` for 2: the box shows the value as it is
             return
         try:
-            loop.update_weights(**{name: value})  # at once, even beside a long step
+            loop.session.update_weights(**{name: value})  # at once, even beside a long step
         except RuleError as exc:
             self._refuse(str(exc))
             self._put_back = True  # by the next frame: a callback writing the box raced the next message
@@ -761,15 +769,13 @@ class SceneView:
             # The gizmo sits at the obstacle's centre plus its grip offset: the centre goes there.
             centre = position - self._grips.get(oid, np.zeros(2))
 
-            def refused(fut: Future) -> None:  # the gizmo goes back to the obstacle, which did not move
-                if fut.cancelled() or fut.exception() is None:
-                    return
-                self._refuse(str(fut.exception()))
+            try:  # at once, even beside a long step: the Session takes edits from any thread
+                loop.session.move_obstacle(oid, loop.snapshot.t, position=centre)
+            except RuleError as exc:  # the gizmo goes back to the obstacle, which did not move
+                self._refuse(str(exc))
                 node = self._obstacle_nodes.get(oid)
                 if node is not None:
                     node[0].position = self._grip(oid, node[1], loop.snapshot.t)
-
-            loop.submit(lambda: loop.move_obstacle(oid, position=centre)).add_done_callback(refused)
         else:
             self._dragging[oid] = time.monotonic()
 
