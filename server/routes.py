@@ -75,18 +75,7 @@ def state_of(snap: Snapshot, request: Request | None = None) -> StatePublic:
         min_clearance=[float(c) if np.isfinite(c) else None for c in snap.min_clearance],
         replans=snap.replans,
         replan_failures=snap.replan_failures,
-        events=[
-            ReplanEventModel(
-                t=e.t,
-                reason=e.reason,
-                status=e.status,
-                action=e.action,
-                solve_time_ms=1e3 * e.solve_time,
-                binaries=e.n_binaries,
-                steps=e.steps,
-            )
-            for e in snap.events
-        ],
+        events=[ReplanEventModel(**e.as_dict()) for e in snap.events],
         error=snap.error,
         planning=snap.planning,
         steps_wanted=snap.steps_wanted,

@@ -199,13 +199,17 @@ class SpeedModel(BaseModel):
 
 
 class ReplanEventModel(BaseModel):
+    """`sim.avoidance.ReplanEvent.as_dict`."""
+
     t: float
     reason: str
     status: str
     action: str
     solve_time_ms: float
+    iterations: int
     binaries: int
     steps: int
+    min_clearance: float | None
 
 
 class StatePublic(BaseModel):

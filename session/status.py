@@ -10,12 +10,13 @@ import html
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from session.loop import Snapshot
-from sim.log import collisions, describe_collision, replan_counts
+from sim.avoidance import ReplanEvent
+from sim.log import collisions, describe_collision, replan_counts, replan_events
 from sim.sdp import WEIGHT_RANGES, Weights
 from sim.separation import team_note
 from sim.simulation import robot_separation
@@ -38,17 +39,6 @@ class StatusLine:
 
     def words(self) -> str:
         return f"{self.lead} {self.text}".strip()
-
-
-class Event(NamedTuple):
-    """A replanning event as the status tells it (`sim.avoidance.ReplanEvent`'s words)."""
-
-    t: float
-    reason: str
-    status: str
-    action: str
-    solve_time: float
-    """s"""
 
 
 @dataclass(frozen=True)
@@ -79,7 +69,7 @@ class Moment:
     sdp_ms: np.ndarray | None
     """Per robot, its SDP's time at the last step (ms); None where not shown (a recording)."""
     team_notes: tuple[str, ...]
-    events: tuple[Event, ...]
+    events: tuple[ReplanEvent, ...]
     """The latest replanning events."""
 
 
@@ -139,8 +129,8 @@ def moment_lines(m: Moment, live: Live | None = None, refused: str = "") -> list
         timing = f" ({m.sdp_ms[i]:.0f} ms)" if paper and m.sdp_ms is not None and i < len(m.sdp_ms) else ""
         note = m.team_notes[i] if i < len(m.team_notes) else ""
         lines.append(StatusLine(f"robot {i + 1}: {state}{timing}{'; ' + note if note else ''}"))
-    for t, reason, status, action, solve_time in m.events[-3:]:
-        lines.append(StatusLine(f"t = {t:.1f} s: {reason}: {status}, {action} ({1e3 * solve_time:.0f} ms)"))
+    for e in m.events[-3:]:
+        lines.append(StatusLine(f"t = {e.t:.1f} s: {e.reason}: {e.status}, {e.action} ({1e3 * e.solve_time:.0f} ms)"))
     if live is not None and live.error:
         lines.append(StatusLine(live.error, "Error:"))
     return lines
@@ -195,7 +185,7 @@ def moment_of(snap: Snapshot) -> Moment:
         fallback_reasons=snap.fallback_reasons,
         sdp_ms=snap.sdp_ms,
         team_notes=snap.team_notes,
-        events=tuple(Event(e.t, e.reason, e.status, str(e.action), e.solve_time) for e in snap.events),
+        events=snap.events,
     )
 
 
@@ -251,14 +241,7 @@ def recorded_moments(log: Mapping[str, np.ndarray], summary: Mapping[str, Any]) 
     )
     controller = np.asarray(log.get("controller", np.full(k_steps, "paper")))
     weights = np.asarray(log["weights"]) if "weights" in log and len(log["weights"]) == k_steps else None
-    events = list(
-        map(
-            Event,
-            np.asarray(log.get("replan_t", []), float),
-            *(np.asarray(log.get(key, []), str) for key in ("replan_reason", "replan_status", "replan_action")),
-            np.asarray(log.get("replan_time", []), float),
-        )
-    )
+    events = replan_events(log)
     formation_changes = list(
         zip(log.get("formation_t", []), log.get("formation_shape", []), log.get("formation_spacing", []), strict=True)
     )

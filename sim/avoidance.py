@@ -137,6 +137,20 @@ class ReplanEvent:
     min_clearance: float
     """Of the adopted plan's places, densely (m)."""
 
+    def as_dict(self) -> dict[str, object]:
+        """The event as people read it: summary.json's `replan_events` and the API's."""
+        return {
+            "t": self.t,
+            "reason": self.reason,
+            "status": self.status,
+            "action": str(self.action),
+            "solve_time_ms": 1e3 * self.solve_time,
+            "iterations": self.iterations,
+            "binaries": self.n_binaries,
+            "steps": self.steps,
+            "min_clearance": float(self.min_clearance) if np.isfinite(self.min_clearance) else None,
+        }
+
 
 def predicted_conflict(
     reference: Reference,

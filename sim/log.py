@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -92,6 +92,30 @@ def log_arrays(sim: Simulation) -> dict[str, np.ndarray]:
     }
 
 
+def replan_events(log: Mapping[str, np.ndarray]) -> list[ReplanEvent]:
+    """The replanning events of a log (`replan_arrays`) back as the engine has them; an
+    older log's missing columns as zeros (and its plans' clearances as NaN)."""
+    times = np.asarray(log.get("replan_t", []), float)
+
+    def column(key: str, blank: Any) -> np.ndarray:
+        return np.asarray(log[key]) if key in log else np.full(len(times), blank)
+
+    columns = (
+        column("replan_reason", ""),
+        column("replan_status", ""),
+        column("replan_action", ""),
+        column("replan_time", 0.0),
+        column("replan_iterations", 0),
+        column("replan_binaries", 0),
+        column("replan_steps", 0),
+        column("replan_clearance", np.nan),
+    )
+    return [
+        ReplanEvent(float(t), str(r), str(s), Action(str(a)), float(dt), int(i), int(b), int(n), float(c))
+        for t, r, s, a, dt, i, b, n, c in zip(times, *columns, strict=True)
+    ]
+
+
 def per_solve(recs: Sequence[Any], n_robots: int, field: Callable[[Any], Any], blank: Any) -> list[list[Any]]:
     """A field of every robot's SDP result at every step; `blank` for a controller that
     solves no SDP (a baseline)."""
@@ -122,6 +146,7 @@ def replan_arrays(sim: Simulation) -> dict[str, np.ndarray]:
         "replan_iterations": np.array([e.iterations for e in ev], dtype=int),
         "replan_binaries": np.array([e.n_binaries for e in ev], dtype=int),
         "replan_steps": np.array([e.steps for e in ev], dtype=int),
+        "replan_clearance": np.array([e.min_clearance for e in ev]),
         "plan_t": np.concatenate([p.dense_t for p in plans]) if plans else np.zeros(0),
         "plan_state": np.concatenate([p.dense_states for p in plans]) if plans else np.zeros((0, 5)),
         "plan_index": np.concatenate([np.full(len(p.dense_t), n) for n, p in enumerate(plans)])
@@ -341,20 +366,7 @@ def replan_metrics(sim: Simulation) -> dict[str, Any]:
         "replan_failures": failures,
         "replan_time_median_ms": float(np.median(times)) if len(times) else None,
         "replan_time_p95_ms": float(np.percentile(times, 95)) if len(times) else None,
-        "replan_events": [
-            {
-                "t": e.t,
-                "reason": e.reason,
-                "status": e.status,
-                "action": e.action,
-                "solve_time_ms": 1e3 * e.solve_time,
-                "iterations": e.iterations,
-                "binaries": e.n_binaries,
-                "steps": e.steps,
-                "min_clearance": None if not np.isfinite(e.min_clearance) else e.min_clearance,
-            }
-            for e in ev
-        ],
+        "replan_events": [e.as_dict() for e in ev],
     }
 
 

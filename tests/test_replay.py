@@ -237,3 +237,15 @@ def test_the_replay_page_says_what_the_live_status_said(example1, case):
         )
     else:
         assert "COLLISION (1): robot 2 overlapped robot 3 from t = " in said
+
+
+def test_a_logs_replanning_events_read_back_as_the_engines(run_dir):
+    """One form of a replanning event (issue 24): the log's columns read back
+    (`sim.log.replan_events`) are the engine's ReplanEvents, and summary.json's and the API's
+    dicts are theirs (`ReplanEvent.as_dict`)."""
+    from sim.log import replan_events
+
+    log, info = load_run(run_dir)
+    events = replan_events(log)
+    assert events and [e.as_dict() for e in events] == info["metrics"]["replan_events"]
+    assert all(np.isfinite(e.min_clearance) for e in events if e.action == "new plan")

@@ -1,9 +1,11 @@
-"""The 3D scene and its GUI in viser: all viser code lives here.
+"""The 3D scene and its GUI in viser (with `plots` and `timeline` beside it, the viser
+adapter: no other code imports viser).
 
 A thread redraws the scene from the loop's latest Snapshot `scene_rate` times a second,
 interpolating each robot along the last period's integrator states so that motion is
 smooth whatever the sampling period. Nodes are made once and their properties updated.
-GUI callbacks and gizmo drags only submit commands to the loop; no solver runs here.
+GUI callbacks and gizmo drags edit the Session (weights, obstacles: answered at once) or
+submit commands to the loop; no solver runs here.
 """
 
 from __future__ import annotations
