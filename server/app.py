@@ -110,7 +110,7 @@ def create_app(settings: Settings | None = None, scenario: Scenario | None = Non
         loop.start()
         try:
             if settings.viser:
-                from server.viewer.scene import SceneView
+                from server.viewer import SceneView
 
                 app.state.scene = SceneView(loop, settings)
             yield

@@ -1,4 +1,4 @@
-"""What the scene draws, as geometry and colours: pure functions, no viser (`server.viewer.scene`
+"""What the scene draws, as geometry and colours: pure functions, no viser (`server.viewer`
 puts them on screen)."""
 
 from __future__ import annotations

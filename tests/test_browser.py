@@ -22,7 +22,7 @@ from server.app import create_app
 from server.camera import TOP_DOWN
 from server.local import CHROMIUM, CHROMIUM_FLAGS, free_port, serving
 from server.settings import Settings
-from server.viewer.scene import GIZMO_SCALE
+from server.viewer import GIZMO_SCALE
 from sim.obstacles import Obstacle
 
 pytestmark = pytest.mark.slow  # a real browser: tens of seconds

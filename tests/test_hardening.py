@@ -573,7 +573,7 @@ def test_a_move_of_the_timeline_is_not_lost_to_the_live_follow():
     import viser
     from viser import GuiEvent
 
-    from server.viewer.timeline import Timeline
+    from server.viewer import Timeline
     from session.loop import SimulationLoop
     from sim.scenario_file import find_scenario, load_scenario
 
@@ -766,7 +766,7 @@ def test_a_value_typed_is_not_lost_to_the_controls_following_the_run(monkeypatch
 
     from viser._messages import GuiUpdateMessage
 
-    from server.viewer.scene import shown_number
+    from server.viewer import shown_number
 
     class Later:
         def __init__(self):

@@ -149,9 +149,8 @@ def importers_of(library: str, root: Path = ROOT) -> set[str]:
 
 
 def test_only_the_viser_adapter_imports_viser(tmp_path):
-    """viser's API moves between releases: one package (`server/viewer/`) meets it."""
-    users = importers_of("viser")
-    assert users and all(m.startswith("server.viewer.") for m in users), sorted(users)
+    """viser's API moves between releases: one module (`server/viewer.py`) meets it."""
+    assert importers_of("viser") == {"server.viewer"}
     (tmp_path / "server").mkdir()
     for pkg in PACKAGES:
         (tmp_path / pkg).mkdir(exist_ok=True)

@@ -16,7 +16,7 @@ from server.camera import (
     initial_scale,
     translated_pose,
 )
-from server.viewer.timeline import event_time, plan_at
+from server.viewer import event_time, plan_at
 from session.rules import RuleError, typed_number
 
 
@@ -143,12 +143,12 @@ def test_a_new_tab_is_put_on_the_team_again_while_it_shows_the_default(monkeypat
     """A pose sent to a page before it could take it was lost, and the tab was never put
     on the team again (its camera stayed at viser's default); a report of the default just
     after the put is a late echo, not a lost pose; a user's own view is never overwritten."""
-    import server.viewer.scene
+    import server.viewer
     from server.camera import ECHO_WINDOW
-    from server.viewer.scene import SceneView
+    from server.viewer import SceneView
 
     now = [100.0]
-    monkeypatch.setattr(server.viewer.scene.time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(server.viewer.time, "monotonic", lambda: now[0])
     view = SceneView.__new__(SceneView)  # _open needs only where the team is
     view._team_centre, view._initial_scale, view._sent = np.array([-40.0, 2.0]), 1.0, {}
     page = _Client([3.0, -3.0, 3.0])  # viser's default, through the +z up direction
