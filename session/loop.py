@@ -3,11 +3,11 @@
 Everything else (HTTP handlers, viser callbacks, the scene updater) talks to it through
 `submit` / `call`, which queue a function to run on the loop's thread, and reads the
 immutable `Snapshot` it publishes after every change. The run itself (the simulation, the
-obstacle registry and its rules, the totals) is the Session's, the same one `formation-sim
-run` drives headless; the loop adds the threads, the pacing and what the views draw. Play, pause, the speed, the weights
-and the obstacle registry are set directly from any thread, under the flags' lock (they
-are the loop's, not the simulation's; the loop takes the last two into the simulation
-between steps, `_take_edits`), so they never wait for a step. No other thread touches the
+edits and their rules, the totals) is the Session's, the same class `formation-sim run`
+drives headless; the loop adds the threads, the pacing and what the views draw. The weights
+and the obstacles are edited on the Session from any thread (under its lock, taken into the
+simulation between steps), and Play, pause and the speed are the loop's flags, set from any
+thread under the flags' lock: none of them waits for a step. No other thread touches the
 simulation. Problem 3 is solved on one planner thread from a pure request
 (`sim.avoidance.Need`), so that a replan never stops the stepping (`_plan_ahead`) and,
 paused, never keeps a command waiting (`_plan_paused`): the loop's thread only steps and
