@@ -320,6 +320,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     for path in (args.html, args.mp4, args.gif):
         if path and not Path(path).resolve().parent.is_dir():
             raise UsageError(f"{path}: no such directory to write it in")
+        if path and Path(path).is_dir():  # once a traceback (IsADirectoryError), or "unknown extension"
+            raise UsageError(f"{path} is a directory: name the file to write, as in {Path(path) / 'run.html'}")
     rec = _recording(args.run)
     if args.html:
         from session.replay import page
@@ -408,6 +410,17 @@ def _positive(text: str) -> float:
     return value
 
 
+def _duration(text: str) -> float:
+    """Simulated seconds, within the limit a scenario file's `duration` has (TIME_LIMIT):
+    `--duration 1e9` once started a run that would never end."""
+    from sim.scenario import TIME_LIMIT
+
+    value = _positive(text)
+    if value > TIME_LIMIT:
+        raise argparse.ArgumentTypeError(f"expected at most {TIME_LIMIT:g} s, as a scenario's duration, got {text}")
+    return value
+
+
 def _natural(text: str) -> int:
     try:
         value = int(text)
@@ -433,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", required=True, help="output directory")
     run.add_argument("--certificates", action="store_true", help="also write certificates.npz")
     run.add_argument("--plots", action="store_true", help="also write PNG figures")
-    run.add_argument("--duration", type=_positive, default=None, help="simulated seconds (default: the scenario's)")
+    run.add_argument("--duration", type=_duration, default=None, help="simulated seconds (default: the scenario's)")
     run.add_argument(
         "--allow-collision",
         action="store_true",
@@ -471,7 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated, from: " + ", ".join(CONTROLLERS) + " (default: all)",
     )
     cmp.add_argument("--corners", action="store_true", help="also at the 4 corners of the parameter uncertainty box")
-    cmp.add_argument("--duration", type=_positive, default=None, help="simulated seconds (default: the scenario's)")
+    cmp.add_argument("--duration", type=_duration, default=None, help="simulated seconds (default: the scenario's)")
     cmp.set_defaults(fn=cmd_compare)
     sweep = sub.add_parser("sweep", help="Monte Carlo runs and parameter sweeps")
     sweep.add_argument("scenario")
@@ -488,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sweep.add_argument("--workers", type=lambda s: int(_positive(s)), default=None, help="local processes (all cores)")
     sweep.add_argument("--scheduler", default=None, help="a Dask scheduler address (instead of local processes)")
-    sweep.add_argument("--duration", type=_positive, default=None, help="simulated seconds per run")
+    sweep.add_argument("--duration", type=_duration, default=None, help="simulated seconds per run")
     sweep.add_argument("--resume", action="store_true", help="carry on an interrupted sweep in --out")
     sweep.set_defaults(fn=cmd_sweep)
     serve = sub.add_parser("serve", help="start the interactive simulator (web app)")
@@ -519,7 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(fn=cmd_bench)
     figures = sub.add_parser("figures", help="the paper's Figures 1-4 from our runs, with a page beside the paper's")
     figures.add_argument("--out", required=True, help="output directory")
-    figures.add_argument("--duration", type=_positive, default=None, help="simulated seconds (default: each example's)")
+    figures.add_argument("--duration", type=_duration, default=None, help="simulated seconds (default: each example's)")
     figures.set_defaults(fn=cmd_figures)
     warm = sub.add_parser("warm", help="compile the structured SDP solver now (the Dockerfile and CI do)")
     warm.set_defaults(fn=cmd_warm)
@@ -572,7 +585,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
     except OSError as exc:  # a folder of its runs cannot be made (a file in the way): before any run
         raise UsageError(f"--out {out}: cannot write the runs there ({exc.strerror or exc}: {exc.filename})") from None
     if removed:
-        print(f"removed {len(removed)} runs of an earlier compare in {out}, not in this one: {', '.join(removed)}")
+        runs_word = "run" if len(removed) == 1 else "runs"
+        print(
+            f"removed {len(removed)} {runs_word} of an earlier compare in {out}, not in this one: {', '.join(removed)}"
+        )
     print(markdown_table(runs), end="")
     for name in ("compare.csv", "compare.md", "compare.html", "compare.png"):
         print(f"  wrote {out / name}")

@@ -73,17 +73,28 @@ RUN_FILES = ("log.npz", "summary.json")
 """What compare writes in each run's folder."""
 
 
-def remove_earlier_runs(out: Path, keep: set[tuple[str, str]]) -> list[str]:
-    """Remove the runs an earlier compare wrote in `out` that this one does not make: its
-    files (RUN_FILES) in OUT/<case>/<controller>/, for compare's own case and controller
-    names only, and the folders they leave empty. A rerun with fewer controllers or without
-    --corners once left the old runs beside tables that did not list them. Nothing else in
-    `out` is touched. Returns "case/controller" of each run removed."""
-    names = [name for name, _ in cases_names()]
+def earlier_runs(out: Path) -> set[tuple[str, str]]:
+    """The (case, controller) runs an earlier compare's table in `out` lists (none without one)."""
+    try:
+        with open(out / "compare.csv", newline="") as f:
+            return {(row["case"], row["controller"]) for row in csv.DictReader(f) if "case" in row}
+    except (OSError, csv.Error, KeyError):
+        return set()
+
+
+def remove_earlier_runs(out: Path, listed: set[tuple[str, str]], keep: set[tuple[str, str]]) -> list[str]:
+    """Remove the runs an earlier compare's table listed (`earlier_runs`) that this one does
+    not make: their files (RUN_FILES) in OUT/<case>/<controller>/, for compare's own case
+    and controller names only, and the folders they leave empty. Called once this compare's
+    tables are written: a rerun with fewer controllers or without --corners once left the
+    old runs beside tables that did not list them, and an interrupted one, removing them
+    first, left the old tables listing runs that were gone. Nothing else in `out` is
+    touched. Returns "case/controller" of each run removed."""
+    names = {name for name, _ in cases_names()}
     removed = []
-    for case, kind in itertools.product(names, CONTROLLERS):
+    for case, kind in sorted(listed - keep):
         folder = out / case / kind
-        if (case, kind) in keep or not any((folder / f).is_file() for f in RUN_FILES):
+        if case not in names or kind not in CONTROLLERS or not any((folder / f).is_file() for f in RUN_FILES):
             continue
         for f in RUN_FILES:
             (folder / f).unlink(missing_ok=True)
@@ -102,7 +113,7 @@ def compare(
     every = [(case, sc, kind) for case, sc in cases(scenario, corners) for kind in controllers]
     for case, _, kind in every:  # all of them first: an unwritable one (OSError) before any run
         (out / case / kind).mkdir(parents=True, exist_ok=True)
-    removed = remove_earlier_runs(out, {(case, kind) for case, _, kind in every})
+    listed = earlier_runs(out)
     runs = []
     for case, sc, kind in every:
         folder = out / case / kind
@@ -116,7 +127,7 @@ def compare(
         runs.append(ComparedRun(case, kind, folder, comparison_row(log), log, collided))
     write_tables(runs, out)
     write_page(scenario.name, runs, out)
-    return runs, removed
+    return runs, remove_earlier_runs(out, listed, {(case, kind) for case, _, kind in every})
 
 
 def cell(value: float | int | None) -> str:

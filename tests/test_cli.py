@@ -288,3 +288,15 @@ def test_figures_draws_the_papers_four_and_says_what_differs(tmp_path, capsys):
     assert f"|u2| {np.abs(ex1['input'][..., 1]).max():.2f} N m" in cells[5]
     assert f"Lowest robot y {ex1['dense_state'][..., 1].min():.2f} m" in cells[2]
     assert figures.sign_changes(u2) == by_hand
+
+
+@pytest.mark.parametrize("command", [["run", "example1"], ["compare", "example1", "--controllers", "lqr"]])
+def test_a_duration_past_the_scenario_limit_is_refused(command, tmp_path, capsys):
+    """An outside probe: a scenario's `duration = 1e9` is refused, but `--duration 1e9` was
+    taken and the run went on for ever. The flag now has the file's limit."""
+    from formation_sim.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main([*command, "--duration", "1e9", "--out", str(tmp_path)])
+    assert stop.value.code == 2
+    assert "expected at most 100000 s" in capsys.readouterr().err

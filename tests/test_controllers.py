@@ -331,7 +331,7 @@ def test_compare_again_in_the_same_folder_keeps_only_its_own_runs(tmp_path):
 
     assert "removed" not in compare("paper,lqr").stdout
     proc = compare("lqr")
-    assert "removed 1 runs of an earlier compare" in proc.stdout and "scenario/paper" in proc.stdout
+    assert "removed 1 run of an earlier compare" in proc.stdout and "scenario/paper" in proc.stdout
     assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*.*")) == [
         "compare.csv",
         "compare.html",
@@ -342,3 +342,34 @@ def test_compare_again_in_the_same_folder_keeps_only_its_own_runs(tmp_path):
         "scenario/lqr/summary.json",
     ]
     check_table(tmp_path, ["scenario"], ["lqr"])
+
+
+def test_a_compare_cut_short_leaves_the_earlier_one_whole(tmp_path, monkeypatch, example1):
+    """An outside probe: the earlier compare's runs were removed before this one ran, so a
+    compare interrupted (or failing) midway left the old tables listing runs that were gone.
+    Now they are removed once the new tables are written, and only runs an earlier table
+    listed: a run the user put in a controller's folder is left alone."""
+    from formation_sim import compare as compare_module
+    from session.session import Session
+
+    compare_module.compare(example1, ["paper", "kanayama"], tmp_path, duration=1.0)
+    table = (tmp_path / "compare.csv").read_text()
+    mine = tmp_path / "corner++" / "lqr"
+    mine.mkdir(parents=True)
+    (mine / "summary.json").write_text("{}")
+    real = Session.run
+
+    def cut_short(self, duration=None):
+        if self.scenario.controller.kind == "lqr":
+            raise KeyboardInterrupt
+        real(self, duration)
+
+    monkeypatch.setattr(Session, "run", cut_short)
+    with pytest.raises(KeyboardInterrupt):
+        compare_module.compare(example1, ["paper", "lqr"], tmp_path, duration=1.0)
+    assert (tmp_path / "compare.csv").read_text() == table
+    assert (tmp_path / "scenario" / "kanayama" / "log.npz").is_file()
+    monkeypatch.setattr(Session, "run", real)
+    _, removed = compare_module.compare(example1, ["paper", "lqr"], tmp_path, duration=1.0)
+    assert removed == ["scenario/kanayama"] and not (tmp_path / "scenario" / "kanayama").exists()
+    assert (mine / "summary.json").read_text() == "{}"

@@ -249,3 +249,13 @@ def test_a_logs_replanning_events_read_back_as_the_engines(run_dir):
     events = replan_events(log)
     assert events and [e.as_dict() for e in events] == info["metrics"]["replan_events"]
     assert all(np.isfinite(e.min_clearance) for e in events if e.action == "new plan")
+
+
+@pytest.mark.parametrize("flag", ["--html", "--gif"])
+def test_export_onto_a_directory_says_so(run_dir, flag, capsys):
+    """An outside probe: `export RUN --html RUN` ended in IsADirectoryError's traceback, and
+    `--gif RUN` said "unknown file extension: .partial". Now exit 2, naming the mistake."""
+    from formation_sim.cli import main
+
+    assert main(["export", str(run_dir), flag, str(run_dir)]) == 2
+    assert f"{run_dir} is a directory: name the file to write" in capsys.readouterr().err
