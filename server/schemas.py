@@ -97,22 +97,28 @@ class ObstacleCreate(BaseModel):
     normals: list[Point] | None = Field(None, max_length=MAX_CORNERS)
     offsets: list[Number] | None = Field(None, max_length=MAX_CORNERS)
     centre: Point | None = None
-    radius: Number | None = Field(None, ge=1e-3, le=1e3)
+    radius: Number | None = None
+    """m, 0.001-1000 (checked in `_one_form`, so that NaN is told as not finite)."""
     velocity: Point = (0.0, 0.0)
     at_time: Number | None = Field(None, ge=-TIME_LIMIT, le=TIME_LIMIT)
 
     @model_validator(mode="after")
     def _one_form(self) -> ObstacleCreate:
-        if [self.vertices is None, self.normals is None, self.centre is None].count(False) != 1:
-            raise ValueError("give either vertices or normals with offsets, or a disc's centre and radius")
-        if (self.centre is None) != (self.radius is None):
+        disc = self.centre is not None or self.radius is not None
+        if [self.vertices is not None, self.normals is not None, disc].count(True) != 1:
+            raise ValueError("give either vertices or normals with offsets, or a disc's centre and radius: not both")
+        if disc and (self.centre is None or self.radius is None):
             raise ValueError("a disc needs its centre and its radius")
+        if self.radius is not None and not (math.isfinite(self.radius) and 1e-3 <= self.radius <= 1e3):
+            raise ValueError(f"a disc's radius must be a finite number from 0.001 to 1000 m, got {self.radius!r}")
         if self.normals is not None and (self.offsets is None or len(self.offsets) != len(self.normals)):
             raise ValueError("give one offset per normal")
-        values = [*(self.vertices or []), *(self.normals or []), *([self.centre] if self.centre else []), self.velocity]
+        values = [*(self.vertices or []), *(self.normals or []), *([self.centre] if self.centre else [])]
         flat = [c for p in values for c in p] + list(self.offsets or [])
         if not all(math.isfinite(c) and abs(c) <= COORDINATE_LIMIT for c in flat):
             raise ValueError(f"coordinates must be finite and within {COORDINATE_LIMIT:g} m")
+        if not all(math.isfinite(c) and abs(c) <= COORDINATE_LIMIT for c in self.velocity):
+            raise ValueError(f"velocity must be finite and within {COORDINATE_LIMIT:g} m/s")
         return self
 
     def to_obstacle(self, now: float) -> Obstacle:

@@ -205,21 +205,20 @@ def recording(
             [formation_error(s[:, :2], p[:, :2], tuple(edges)) for s, p in zip(state, place, strict=True)]
         ),
         "sdp_ms": _rounded(sdp_ms),
-        "status": recorded_status(log, summary) if status else {"lines": [], "at": []},
+        "status": recorded_status(log, summary) if status else {"lines": [], "at": [], "t": []},
         "whole_run": whole_run(metrics),
     }
 
 
 def recorded_status(log: Mapping[str, np.ndarray], summary: Mapping[str, Any]) -> dict[str, list]:
-    """The status at every sample, as the live views render it (`session.status`): each
-    distinct line once ("lines"), and each sample's lines as indices into them ("at"). Most
-    lines stand for many samples, so a long run's status stays a fraction of its states."""
+    """The status after every step, as the live views render it (`session.status`): each
+    distinct line once ("lines"), each step's lines as indices into them ("at") and the
+    time it was shown from, the step's end ("t"). Most lines stand for many steps, so a
+    long run's status stays a fraction of its states."""
     table: dict[str, int] = {}
-    at = [
-        [table.setdefault(line.words(), len(table)) for line in moment_lines(moment)]
-        for moment in recorded_moments(log, summary)
-    ]
-    return {"lines": list(table), "at": at}
+    moments = recorded_moments(log, summary)
+    at = [[table.setdefault(line.words(), len(table)) for line in moment_lines(m)] for m in moments]
+    return {"lines": list(table), "at": at, "t": [m.t for m in moments]}
 
 
 def whole_run(metrics: Mapping[str, Any]) -> list[str]:

@@ -218,9 +218,9 @@ class _LoggedStep:
 
 
 def recorded_moments(log: Mapping[str, np.ndarray], summary: Mapping[str, Any]) -> list[Moment]:
-    """Each sample of a log (`sim.log.log_arrays`) as the Moment a live view showed after
-    that step: the totals counted up to it. An older log's missing fields leave their
-    lines out (or say nothing happened)."""
+    """Each step of a log (`sim.log.log_arrays`) as the Moment a live view showed after it:
+    at the step's end (as the live status's time is), the totals counted up to it. An
+    older log's missing fields leave their lines out (or say nothing happened)."""
     t, state, place = log["t"], log["state"], log["reference"]
     k_steps, n = len(t), state.shape[1]
 
@@ -268,7 +268,7 @@ def recorded_moments(log: Mapping[str, np.ndarray], summary: Mapping[str, Any]) 
         moments.append(
             Moment(
                 name=name,
-                t=float(t[k]),
+                t=float(log["dense_t"][(k + 1) * substeps]),  # the step's end
                 weights=None
                 if weights is None
                 else Weights(**dict(zip(WEIGHT_RANGES, map(float, weights[k]), strict=True))),

@@ -99,6 +99,10 @@ def test_a_disc_over_the_api():
         moved = client.put(f"/api/obstacles/{oid}", json={"position": [6.0, 0.0]}).json()
         assert moved["centre_now"] == pytest.approx([6.0, 0.0]) and moved["radius"] == 0.8
         assert client.post("/api/step").status_code == 200
+        # An outside probe: NaN (which Python's JSON reads) was "less than or equal to 1000".
+        for text in ('{"centre": [0, 0], "radius": NaN}', '{"centre": [0, 0], "radius": Infinity}'):
+            bad = client.post("/api/obstacles", content=text, headers={"Content-Type": "application/json"})
+            assert bad.status_code == 422 and "radius must be a finite number" in bad.text, bad.text
 
 
 def test_the_disc_example_would_collide_without_its_replan(example1):

@@ -200,9 +200,9 @@ def test_a_tampered_log_is_refused_in_words(run_dir, tmp_path):
 @pytest.mark.parametrize("case", ["example2", "robots crossing"])
 def test_the_replay_page_says_what_the_live_status_said(example1, case):
     """One renderer (issue 24): the replay page once put its own words together from the
-    recording. Now the status at each sample is `session.status`'s, from the log: the lines
-    the live status showed after that step (its time aside, and the SDP timings the log
-    keeps but the page leaves out). Example 2: the team layer and replans; robots 2 and 3
+    recording. Now the status after each step is `session.status`'s, from the log: the lines
+    the live status showed after that step, its time included (but for the SDP timings the
+    log keeps and the page leaves out). Example 2: the team layer and replans; robots 2 and 3
     of Example 1 started on each other's side with the team layer off: a collision."""
     from session.loop import SimulationLoop
     from session.status import moment_lines, moment_of
@@ -220,10 +220,7 @@ def test_the_replay_page_says_what_the_live_status_said(example1, case):
         live = []
         for _ in range(steps):
             loop.step_once()
-            rec_t = loop.sim.records[-1].t
-            live.append(
-                [line.words() for line in moment_lines(replace(moment_of(loop.snapshot), t=rec_t, sdp_ms=None))]
-            )
+            live.append([line.words() for line in moment_lines(replace(moment_of(loop.snapshot), sdp_ms=None))])
         view, wall = loop.log_view()
         rec = recording(log_arrays(view), summary(view, wall))
     finally:
