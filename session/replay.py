@@ -211,10 +211,10 @@ def recording(
 
 
 def recorded_status(log: Mapping[str, np.ndarray], summary: Mapping[str, Any]) -> dict[str, list]:
-    """The status after every step, as the live views render it (`session.status`): each
-    distinct line once ("lines"), each step's lines as indices into them ("at") and the
-    time it was shown from, the step's end ("t"). Most lines stand for many steps, so a
-    long run's status stays a fraction of its states."""
+    """The status before the first step and after every step, as the live views render it
+    (`session.status`): each distinct line once ("lines"), each moment's lines as indices
+    into them ("at") and the time it is shown from ("t": the start, then each step's end).
+    Most lines stand for many steps, so a long run's status stays a fraction of its states."""
     table: dict[str, int] = {}
     moments = recorded_moments(log, summary)
     at = [[table.setdefault(line.words(), len(table)) for line in moment_lines(m)] for m in moments]

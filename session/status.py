@@ -56,8 +56,9 @@ class Moment:
     formation: tuple[str, float]
     collisions: tuple[dict, ...]
     """Every contact so far (`sim.log.collisions`)."""
-    errors: tuple[float, float] | None
-    """The formation error and the worst robot's tracking error now (m); None before a step."""
+    errors: tuple[float, float, float] | None
+    """The last step's start time (s), and its formation error and worst robot's tracking
+    error then (m): the errors its input was decided on. None before a step."""
     min_clearance: np.ndarray
     """Per robot, the least clearance so far (m; inf with no obstacle)."""
     replans: int
@@ -111,7 +112,10 @@ def moment_lines(m: Moment, live: Live | None = None, refused: str = "") -> list
         lines.append(StatusLine(f"({len(m.collisions)}): {describe_collision(m.collisions[-1])}", "COLLISION"))
     if m.errors is not None:
         lines.append(
-            StatusLine(f"errors now: formation {m.errors[0]:.3f} m, tracking (worst robot) {m.errors[1]:.3f} m")
+            StatusLine(
+                f"errors at t = {m.errors[0]:.1f} s: formation {m.errors[1]:.3f} m, "
+                f"tracking (worst robot) {m.errors[2]:.3f} m"
+            )
         )
     clear = ", ".join(f"{i + 1}: {c:.2f}" if np.isfinite(c) else f"{i + 1}: -" for i, c in enumerate(m.min_clearance))
     lines.append(StatusLine(f"least clearance so far (m) {clear}"))
@@ -175,7 +179,7 @@ def moment_of(snap: Snapshot) -> Moment:
         decided_by=snap.decided_by,
         formation=snap.formation,
         collisions=snap.collisions,
-        errors=(float(h["formation"][-1]), float(h["track"][-1].max())) if len(h["t"]) else None,
+        errors=(float(h["t"][-1]), float(h["formation"][-1]), float(h["track"][-1].max())) if len(h["t"]) else None,
         min_clearance=snap.min_clearance,
         replans=snap.replans,
         replan_failures=snap.replan_failures,
@@ -218,9 +222,10 @@ class _LoggedStep:
 
 
 def recorded_moments(log: Mapping[str, np.ndarray], summary: Mapping[str, Any]) -> list[Moment]:
-    """Each step of a log (`sim.log.log_arrays`) as the Moment a live view showed after it:
-    at the step's end (as the live status's time is), the totals counted up to it. An
-    older log's missing fields leave their lines out (or say nothing happened)."""
+    """The Moments a live view showed of a log's run (`sim.log.log_arrays`): before its first
+    step, then after each step, at the step's end (as the live status's time is) with the
+    totals counted up to it. An older log's missing fields leave their lines out (or say
+    nothing happened)."""
     t, state, place = log["t"], log["state"], log["reference"]
     k_steps, n = len(t), state.shape[1]
 
@@ -251,9 +256,43 @@ def recorded_moments(log: Mapping[str, np.ndarray], summary: Mapping[str, Any]) 
     formation = np.linalg.norm(off[:, i] - off[:, j], axis=2).max(axis=1, initial=0.0)
     tracking = np.linalg.norm(off, axis=2).max(axis=1)
     safety_so_far, apart_so_far = np.cumsum(safety.sum(axis=1)), np.cumsum(apart.sum(axis=1))
+
+    def weights_at(k: int) -> Weights | None:
+        return None if weights is None else Weights(**dict(zip(WEIGHT_RANGES, map(float, weights[k]), strict=True)))
+
+    def events_by(time: float) -> list[ReplanEvent]:
+        return [e for e in events if e.t <= time + 1e-9]
+
+    def shape_by(time: float) -> tuple[str, float]:
+        shapes = [(str(s), float(d)) for ts, s, d in formation_changes if ts <= time + 1e-9]
+        return shapes[-1] if shapes else ("scenario", 0.0)
+
     steps: list[_LoggedStep] = []
-    moments = []
     least = np.full(n, np.inf)
+    first = events_by(t[0])  # a plan made, paused, before the first step
+    replans, failures = replan_counts(first)
+    moments = [  # before the first step: what the live status says of a run not stepped yet
+        Moment(
+            name=name,
+            t=float(t[0]),
+            weights=weights_at(0),
+            controller=str(controller[0]),
+            decided_by=str(controller[0]),
+            formation=shape_by(t[0]),
+            collisions=(),
+            errors=None,
+            min_clearance=least.copy(),
+            replans=replans,
+            replan_failures=failures,
+            safety_interventions=0,
+            apart_interventions=0,
+            fallback=np.zeros(0, bool),
+            fallback_reasons=(),
+            sdp_ms=None,
+            team_notes=(),
+            events=tuple(first[-3:]),
+        )
+    ]
     for k in range(k_steps):
         dense = slice(k * substeps + 1, (k + 1) * substeps + 1)
         overlaps: tuple[tuple[int, int, float], ...] = ()
@@ -262,21 +301,18 @@ def recorded_moments(log: Mapping[str, np.ndarray], summary: Mapping[str, Any]) 
         if overlaps or np.any(clearance[k] < 0.0):
             steps.append(_LoggedStep(float(t[k]), clearance[k], overlaps, np.asarray(log["dense_t"][dense])))
         least = np.minimum(least, clearance[k])
-        seen = [e for e in events if e.t <= t[k] + 1e-9]
+        seen = events_by(t[k])
         replans, failures = replan_counts(seen)
-        shape = [(s, float(d)) for ts, s, d in formation_changes if ts <= t[k] + 1e-9]
         moments.append(
             Moment(
                 name=name,
                 t=float(log["dense_t"][(k + 1) * substeps]),  # the step's end
-                weights=None
-                if weights is None
-                else Weights(**dict(zip(WEIGHT_RANGES, map(float, weights[k]), strict=True))),
+                weights=weights_at(k),
                 controller=str(controller[k]),
                 decided_by=str(controller[k]),
-                formation=(str(shape[-1][0]), shape[-1][1]) if shape else ("scenario", 0.0),
+                formation=shape_by(t[k]),
                 collisions=tuple(collisions(steps)),
-                errors=(float(formation[k]), float(tracking[k])),
+                errors=(float(t[k]), float(formation[k]), float(tracking[k])),
                 min_clearance=least.copy(),
                 replans=replans,
                 replan_failures=failures,

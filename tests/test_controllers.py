@@ -276,8 +276,9 @@ def test_theorem_refuses_a_baseline_and_the_replay_names_the_controller(tmp_path
         sim.step()
         rec = recording(log_arrays(sim), summary(sim, 1.0))
     said = [[rec["status"]["lines"][i] for i in at] for at in rec["status"]["at"]]
-    assert "controller: paper (the paper's robust law)" in said[0] and "robot 1: SDP solved" in said[0]
-    assert "controller: kanayama (a baseline)" in said[1] and "robot 1: kanayama law" in said[1]
+    # said[0]: before the first step; then after each.
+    assert "controller: paper (the paper's robust law)" in said[1] and "robot 1: SDP solved" in said[1]
+    assert "controller: kanayama (a baseline)" in said[2] and "robot 1: kanayama law" in said[2]
 
 
 @pytest.mark.parametrize("command", ["run", "compare"])

@@ -217,7 +217,7 @@ def test_the_replay_page_says_what_the_live_status_said(example1, case):
         steps = 12
     loop = SimulationLoop(sc, autoplay=False)
     try:
-        live = []
+        live = [[line.words() for line in moment_lines(replace(moment_of(loop.snapshot), sdp_ms=None))]]
         for _ in range(steps):
             loop.step_once()
             live.append([line.words() for line in moment_lines(replace(moment_of(loop.snapshot), sdp_ms=None))])
