@@ -19,8 +19,9 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from server.guard import Guard
 from server.routes import ROUTERS
 from server.settings import Settings
-from session.loop import LoopBusyError, SimulationLoop, UnknownObstacleError
+from session.loop import LoopBusyError, SimulationLoop
 from session.rules import RuleError
+from session.session import UnknownObstacleError
 from sim.scenario import Scenario
 from sim.scenario_file import find_scenario, load_scenario
 

@@ -30,9 +30,10 @@ from server.schemas import (
     WeightsModel,
     WeightsUpdate,
 )
-from session.loop import SimulationLoop, Snapshot, UnknownObstacleError
+from session.loop import SimulationLoop, Snapshot
 from session.replay import page, recording
 from session.rules import RuleError, scenario_file, scenario_names
+from session.session import UnknownObstacleError
 from session.status import status_lines
 from sim.controllers import CONTROLLERS
 from sim.log import log_arrays, summary, summary_json

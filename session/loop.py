@@ -31,8 +31,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from session.rules import RuleError, check_speed
-from session.session import Session, UnknownObstacleError
+from session.rules import check_speed
+from session.session import Session
 from sim.avoidance import Need, ReplanEvent, solve_need
 from sim.bands import Band
 from sim.log import collisions, formation_error, replan_counts
@@ -51,9 +51,6 @@ PLAN_POLL = 0.02
 """s between looks at a plan that is due and not in yet."""
 IDLE_WAIT = 0.1
 """s the loop waits at most for a command before it looks at the clock again."""
-
-
-__all__ = ["LoopBusyError", "RuleError", "SimulationLoop", "Snapshot", "UnknownObstacleError"]
 
 
 class LoopBusyError(RuntimeError):
