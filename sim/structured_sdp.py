@@ -128,6 +128,20 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
     for j in range(n):
         for e in range(a_ptr[j], a_ptr[j + 1]):
             a[a_row[e], j] = a_val[e]
+    # A's nonzero entries by columns: the products with A and A^T at each iteration.
+    nz_ptr = np.zeros(n + 1, np.int64)
+    for j in range(n):
+        nz_ptr[j + 1] = nz_ptr[j]
+        for e in range(a_ptr[j], a_ptr[j + 1]):
+            if a_val[e] != 0.0:
+                nz_ptr[j + 1] += 1
+    nz_row, nz_val = np.empty(nz_ptr[n], np.int64), np.empty(nz_ptr[n])
+    for j in range(n):
+        at = nz_ptr[j]
+        for e in range(a_ptr[j], a_ptr[j + 1]):
+            if a_val[e] != 0.0:
+                nz_row[at], nz_val[at] = a_row[e], a_val[e]
+                at += 1
     h_m = _mat(b, p, row_block, row_i, row_j, row_w, nb, d)
     h_nn = b[:p].copy()
     m_deg = p + np.sum(sizes)
@@ -174,8 +188,8 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
     lam = np.ones((nb, d))
     x_almost = np.full(n, np.nan)
     for it in range(MAX_ITERATIONS):
-        r_x = q + a.T @ _vec(z_nn, z_m, p, row_block, row_i, row_j, rows)
-        ax = a @ x
+        r_x = q + _at_times(nz_ptr, nz_row, nz_val, _vec(z_nn, z_m, p, row_block, row_i, row_j, rows))
+        ax = _a_times(nz_ptr, nz_row, nz_val, x, rows)
         r_nn = ax[:p] + s_nn - h_nn
         r_m = _mat(ax, p, row_block, row_i, row_j, row_w, nb, d) + s_m - h_m
         gap = np.sum(s_nn * z_nn) + np.sum(s_m * z_m)
@@ -195,11 +209,21 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
             ok_z, lz = _cholesky(z_m[blk, :db, :db])
             if not (ok_s and ok_z):
                 return _stopped(2, it, x, x_almost)
-            u, sv, vt = np.linalg.svd(lz.T @ ls)
+            # V and Lambda^2 from the eigenvalues of G^T G = Ls^T Z Ls, G = Lz^T Ls, and
+            # R^-1 = Lambda^-1 R^T Z (as R^T Z R = Lambda), instead of G's SVD (CVXOPT's
+            # way): it squares G's conditioning, but the iterates keep near the central
+            # path, where Lambda's entries are of one size. LAPACK's SVD through numba took
+            # a quarter of an iteration; measured on 540 instances of five scenarios, the
+            # objectives agree with the SVD's to 5e-7 (6e-9 of their size), no instance
+            # more failed, and an iteration takes 0.71 of the time.
+            g = lz.T @ ls
+            w2, v = np.linalg.eigh(g.T @ g)
+            sv = np.sqrt(w2)
             isq = 1.0 / np.sqrt(sv)
             lam[blk, :db] = sv
-            r_mat[blk, :db, :db] = ls @ np.ascontiguousarray(vt.T) * isq[None, :]
-            r_inv[blk, :db, :db] = isq[:, None] * (np.ascontiguousarray(u.T) @ lz.T)
+            rm = ls @ v * isq[None, :]
+            r_mat[blk, :db, :db] = rm
+            r_inv[blk, :db, :db] = (1.0 / sv)[:, None] * (rm.T @ np.ascontiguousarray(z_m[blk, :db, :db]))
         w_nn = np.sqrt(s_nn / z_nn)
         lam_nn = np.sqrt(s_nn * z_nn)
         # Schur complement H = G^T (W^T W)^-1 G, H_ij = sum over blocks of tr(A_i Q A_j Q),
@@ -222,7 +246,10 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
         ok, h_chol = _cholesky(h_mat)
         if not ok:
             return _stopped(3, it, x, x_almost)
-        args = (a, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_inv, p, row_block, row_i, row_j, row_w, sizes, d)
+        args = (
+            nz_ptr, nz_row, nz_val, a_nn, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_inv, p, row_block, row_i,
+            row_j, row_w, sizes, d,
+        )  # fmt: skip
         rc_nn = -lam_nn * lam_nn
         rc_m = np.zeros((nb, d, d))
         for blk in range(nb):
@@ -266,55 +293,164 @@ def _stopped(code, it, x, x_almost):
 
 @njit(cache=True, nogil=True)
 def _newton(
-    rc_nn, rc_m, a, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_inv, p, row_block, row_i, row_j, row_w, sizes, d
-):
+    rc_nn, rc_m, nz_ptr, nz_row, nz_val, a_nn, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_inv, p, row_block,
+    row_i, row_j, row_w, sizes, d
+):  # fmt: skip
     """The direction of lambda o (W dz + W^-T ds) = rc, G dx + ds = -r_z, G^T dz = -r_x,
-    through the Schur complement; with W dz and W^-T ds, which the step length needs."""
-    rows, nb = a.shape[0], sizes.shape[0]
+    through the Schur complement; with W dz and W^-T ds, which the step length needs.
+    Each block's products in its own size (the stack's padding would be a 12x12 product
+    for a 3x3 block)."""
+    rows, nb = p + row_block.shape[0], sizes.shape[0]
     t_nn = rc_nn / lam_nn  # lambda \ rc
-    t_m = np.zeros((nb, d, d))
     winv = np.zeros((nb, d, d))  # (W^T W)^-1 r_z + W^-1 t
     for blk in range(nb):
         db = sizes[blk]
+        ri = np.ascontiguousarray(r_inv[blk, :db, :db])
+        t_b = np.empty((db, db))
         for k in range(db):
             for c in range(db):
-                t_m[blk, k, c] = 2.0 * rc_m[blk, k, c] / (lam[blk, k] + lam[blk, c])
-        ri = r_inv[blk]
-        winv[blk] = ri.T @ (ri @ r_m[blk] @ ri.T + t_m[blk]) @ ri
-    rhs = -r_x - a[:p].T @ (r_nn / (w_nn * w_nn) + t_nn / w_nn)
-    rhs -= a.T @ _vec(np.zeros(p), winv, p, row_block, row_i, row_j, rows)
+                t_b[k, c] = 2.0 * rc_m[blk, k, c] / (lam[blk, k] + lam[blk, c])
+        inner = ri @ np.ascontiguousarray(r_m[blk, :db, :db]) @ ri.T + t_b
+        winv[blk, :db, :db] = ri.T @ inner @ ri
+    rhs = -r_x - a_nn.T @ (r_nn / (w_nn * w_nn) + t_nn / w_nn)
+    rhs -= _at_times(nz_ptr, nz_row, nz_val, _vec(np.zeros(p), winv, p, row_block, row_i, row_j, rows))
     dx = _cho_solve(h_chol, rhs)
-    adx = a @ dx
+    adx = _a_times(nz_ptr, nz_row, nz_val, dx, rows)
     gdx_m = _mat(adx, p, row_block, row_i, row_j, row_w, nb, d)
     dz_nn = (adx[:p] + r_nn) / (w_nn * w_nn) + t_nn / w_nn
     # ds from the primal equation itself, not as W^T (t - W dz): the primal residual then
     # falls exactly as (1 - alpha) however ill-conditioned W has become.
     ds_nn = -r_nn - adx[:p]
     ds_m = -r_m - gdx_m
-    dz_m = np.empty((nb, d, d))
-    dzt_m = np.empty((nb, d, d))
-    dst_m = np.empty((nb, d, d))
+    dz_m = np.zeros((nb, d, d))
+    dzt_m = np.zeros((nb, d, d))
+    dst_m = np.zeros((nb, d, d))
     for blk in range(nb):
-        ri = r_inv[blk]
-        dz_m[blk] = ri.T @ (ri @ gdx_m[blk] @ ri.T) @ ri + winv[blk]
-        dzt_m[blk] = r_mat[blk].T @ dz_m[blk] @ r_mat[blk]
-        dst_m[blk] = ri @ ds_m[blk] @ ri.T
+        db = sizes[blk]
+        ri = np.ascontiguousarray(r_inv[blk, :db, :db])
+        rm = np.ascontiguousarray(r_mat[blk, :db, :db])
+        dz_b = ri.T @ (ri @ np.ascontiguousarray(gdx_m[blk, :db, :db]) @ ri.T) @ ri + winv[blk, :db, :db]
+        dz_m[blk, :db, :db] = dz_b
+        dzt_m[blk, :db, :db] = rm.T @ dz_b @ rm
+        dst_m[blk, :db, :db] = ri @ np.ascontiguousarray(ds_m[blk, :db, :db]) @ ri.T
     return dx, ds_nn, ds_m, dz_nn, dz_m, ds_nn / w_nn, dst_m, w_nn * dz_nn, dzt_m
+
+
+@njit(cache=True, nogil=True)
+def _a_times(nz_ptr, nz_row, nz_val, x, rows):
+    """A x, A by its nonzero entries in columns."""
+    out = np.zeros(rows)
+    for j in range(x.shape[0]):
+        xj = x[j]
+        for e in range(nz_ptr[j], nz_ptr[j + 1]):
+            out[nz_row[e]] += nz_val[e] * xj
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _at_times(nz_ptr, nz_row, nz_val, y):
+    """A^T y, A by its nonzero entries in columns."""
+    n = nz_ptr.shape[0] - 1
+    out = np.empty(n)
+    for j in range(n):
+        acc = 0.0
+        for e in range(nz_ptr[j], nz_ptr[j + 1]):
+            acc += nz_val[e] * y[nz_row[e]]
+        out[j] = acc
+    return out
 
 
 @njit(cache=True, nogil=True)
 def _max_step(lam_nn, lam, d_nn, d_m, sizes, cap):
     """The largest alpha <= cap with lambda + alpha d in the cone (scaled space, Lambda
-    diagonal): by the least eigenvalue of Lambda^-1/2 d Lambda^-1/2."""
-    least = 0.0
+    diagonal): by the least eigenvalue of Lambda^-1/2 d Lambda^-1/2, sought only below the
+    least found so far (`_below`)."""
+    least = -1.0 / cap
     for k in range(lam_nn.shape[0]):
         least = min(least, d_nn[k] / lam_nn[k])
+    d = d_m.shape[1]
+    scaled = np.empty((d, d))
     for blk in range(sizes.shape[0]):
         db = sizes[blk]
-        isq = 1.0 / np.sqrt(lam[blk, :db])
-        scaled = isq[:, None] * d_m[blk, :db, :db] * isq[None, :]
-        least = min(least, np.linalg.eigvalsh(0.5 * (scaled + scaled.T))[0])
+        for i in range(db):
+            isq_i = 1.0 / np.sqrt(lam[blk, i])
+            for j in range(db):
+                scaled[i, j] = 0.5 * (d_m[blk, i, j] + d_m[blk, j, i]) * isq_i / np.sqrt(lam[blk, j])
+        least = _below(scaled, db, least)
     return cap if least >= -1.0 / cap else -1.0 / least
+
+
+@njit(cache=True, nogil=True)
+def _below(m, n, bound):
+    """min(bound, the least eigenvalue of m's symmetric top-left n x n corner), m overwritten:
+    Householder's reduction to a tridiagonal matrix, then bisection on its Sturm sequence
+    (Golub and Van Loan, 8.3.1 and 8.4.1). LAPACK's eigvalsh through numba took 2-8 us a
+    block for these sizes, most of it the call's own work; this is a fraction of that, and
+    bisects only when an eigenvalue lies below the bound."""
+    diag, off = np.empty(n), np.zeros(n)
+    v, w = np.empty(n), np.empty(n)
+    for k in range(n - 2):
+        norm2 = 0.0
+        for i in range(k + 1, n):
+            norm2 += m[i, k] * m[i, k]
+        if norm2 == 0.0:
+            diag[k], off[k] = m[k, k], 0.0
+            continue
+        alpha = -np.sqrt(norm2) if m[k + 1, k] >= 0.0 else np.sqrt(norm2)
+        vv = 0.0
+        for i in range(k + 1, n):
+            v[i] = m[i, k]
+        v[k + 1] -= alpha
+        for i in range(k + 1, n):
+            vv += v[i] * v[i]
+        beta = 2.0 / vv
+        vp = 0.0
+        for i in range(k + 1, n):
+            acc = 0.0
+            for j in range(k + 1, n):
+                acc += m[i, j] * v[j]
+            w[i] = beta * acc
+            vp += v[i] * w[i]
+        half = 0.5 * beta * vp
+        for i in range(k + 1, n):
+            w[i] -= half * v[i]
+        for i in range(k + 1, n):
+            for j in range(k + 1, n):
+                m[i, j] -= v[i] * w[j] + w[i] * v[j]
+        diag[k], off[k] = m[k, k], alpha
+    if n >= 2:
+        diag[n - 2], off[n - 2] = m[n - 2, n - 2], m[n - 1, n - 2]
+    diag[n - 1] = m[n - 1, n - 1]
+    if _count_below(diag, off, n, bound) == 0:
+        return bound
+    lo = np.inf
+    for i in range(n):
+        radius = abs(off[i]) + (abs(off[i - 1]) if i > 0 else 0.0)
+        lo = min(lo, diag[i] - radius)
+    hi = bound
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if not (lo < mid < hi) or hi - lo <= 1e-13 * (abs(lo) + abs(hi)):
+            break
+        if _count_below(diag, off, n, mid) > 0:
+            hi = mid
+        else:
+            lo = mid
+    return lo
+
+
+@njit(cache=True, nogil=True)
+def _count_below(diag, off, n, x):
+    """How many eigenvalues of the tridiagonal matrix (diag, off) are below x (Sturm)."""
+    count = 0
+    q = 1.0
+    for i in range(n):
+        q = diag[i] - x - (off[i - 1] * off[i - 1] / q if i > 0 else 0.0)
+        if q == 0.0:
+            q = -1e-300
+        if q < 0.0:
+            count += 1
+    return count
 
 
 @njit(cache=True, nogil=True)

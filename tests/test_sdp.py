@@ -362,3 +362,22 @@ def test_a_closed_loop_on_the_structured_solver(example1):
     assert set(runs["clarabel"]["sdp_solver"].ravel()) == {"clarabel"}
     # The same first sample, the same torques to the solvers' agreement.
     assert np.abs(ours["input"][0] - runs["clarabel"]["input"][0]).max() < 1e-2
+
+
+def test_the_structured_solvers_least_eigenvalue_is_lapacks():
+    """`_below` (the step length's least eigenvalue, in place of LAPACK's eigvalsh) against
+    numpy's eigvalsh: every size of the solver's blocks, scales from 1e-8 to 1e8, nearly
+    singular matrices, and bounds below, between and above the eigenvalues."""
+    rng = np.random.default_rng(26)
+    for trial in range(3000):
+        n = int(rng.integers(1, 13))
+        a = rng.standard_normal((n, n)) * 10.0 ** rng.uniform(-8, 8)
+        if trial % 3 == 0:  # low rank and graded: eigenvalues near zero
+            a = a @ np.diag(10.0 ** rng.uniform(-6, 0, n)) @ a.T
+        sym = 0.5 * (a + a.T)
+        eigs = np.linalg.eigvalsh(sym)
+        bound = (0.0, 0.5 * eigs[0], 2.0 * eigs[0], eigs[-1] + 1.0)[trial % 4]
+        padded = np.zeros((12, 12))
+        padded[:n, :n] = sym
+        got = structured_sdp._below(padded, n, bound)
+        assert abs(got - min(bound, eigs[0])) <= 1e-12 * np.abs(eigs).max(), (n, got, eigs[0], bound)
