@@ -231,18 +231,21 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
         # tr((E_ab + E_ba) Q (E_cd + E_dc) Q) = 2 (Q_bc Q_ad + Q_bd Q_ac).
         a_nn = a[:p]
         h_mat = (a_nn.T / (w_nn * w_nn)) @ a_nn
+        # The blocks' part is h_half + h_half^T: each pair of entries written once, below the
+        # diagonal (a block's entries are in column order), a pair of one entry with itself
+        # halved. Writing each pair to both triangles cost a twentieth of the solve.
+        h_half = np.zeros((n, n))
         for blk in range(nb):
             db = sizes[blk]
             ri = np.ascontiguousarray(r_inv[blk, :db, :db])
             qm = ri.T @ ri
             for e in range(e_start[blk], e_start[blk + 1]):
                 ce, ke, le, ve = e_col[e], e_k[e], e_l[e], 2.0 * e_v[e]
-                for f in range(e, e_start[blk + 1]):
-                    cf, kf, lf = e_col[f], e_k[f], e_l[f]
-                    term = ve * e_v[f] * (qm[le, kf] * qm[ke, lf] + qm[le, lf] * qm[ke, kf])
-                    h_mat[ce, cf] += term
-                    if e != f:
-                        h_mat[cf, ce] += term
+                h_half[ce, ce] += 0.5 * ve * e_v[e] * (qm[le, ke] * qm[ke, le] + qm[le, le] * qm[ke, ke])
+                for f in range(e + 1, e_start[blk + 1]):
+                    kf, lf = e_k[f], e_l[f]
+                    h_half[e_col[f], ce] += ve * e_v[f] * (qm[le, kf] * qm[ke, lf] + qm[le, lf] * qm[ke, kf])
+        h_mat += h_half + h_half.T
         ok, h_chol = _cholesky(h_mat)
         if not ok:
             return _stopped(3, it, x, x_almost)
