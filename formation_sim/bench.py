@@ -222,18 +222,24 @@ def run_shell_bench(quick: bool = False) -> Iterator[str]:
         starts.append(time.perf_counter() - start)
     yield f"  process start and imports: {np.median(starts):.2f} s (medians of {REPEATS} runs)"
     ex1 = load_scenario(str(SCENARIOS / "example1.toml"))
-    wall = _shell_run("example1")
-    yield f"  Example 1 ({ex1.duration:.0f} s): {wall:.1f} s, {ex1.duration / wall:.1f}x real time (target >= 20x)"
-    with tempfile.TemporaryDirectory() as tmp:
-        twelve = Path(tmp) / "team12.toml"
-        twelve.write_text(scenario_toml(replace(team_scenario(12), name="team12")))
-        sim_s = 20.0 if quick else 40.0
-        wall = _shell_run(str(twelve), sim_s)
-        yield f"  12 robots ({sim_s:.0f} s): {wall:.1f} s, {sim_s / wall:.1f}x real time (target >= 10x)"
     team50 = load_scenario(str(SCENARIOS / "team50.toml"))
-    sim_s = 10.0 if quick else team50.duration
-    wall = _shell_run("team50", sim_s)
-    yield f"  50 robots, team50 ({sim_s:.0f} s): {wall:.1f} s, {sim_s / wall:.2f}x real time (target >= 1x)"
+    cases = [
+        ("Example 1", ex1, ex1.duration, 20.0),
+        ("12 robots", replace(team_scenario(12), name="team12"), 20.0 if quick else 40.0, 10.0),
+        ("50 robots, team50", team50, 10.0 if quick else team50.duration, 1.0),
+    ]
+    # Each case as a scenario file per solver, run in turn: the same process start, imports
+    # and log, only [controller] solver differs.
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, scenario, sim_s, target in cases:
+            figures = []
+            for solver in SOLVERS:
+                path = Path(tmp) / f"{scenario.name}-{solver}.toml"
+                settings = replace(scenario.controller, solver=solver)
+                path.write_text(scenario_toml(replace(scenario, controller=settings)))
+                wall = _shell_run(str(path), sim_s)
+                figures.append(f"{solver} {wall:.1f} s, {sim_s / wall:.1f}x")
+            yield f"  {label} ({sim_s:.0f} s): {'; '.join(figures)} real time (target >= {target:g}x)"
 
 
 def run_cluster_bench(quick: bool = False) -> Iterator[str]:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from formation_sim.quiet import quiet_solvers
+from formation_sim.quiet import prepare_solvers
 from sim.controllers import CONTROLLERS
 from sim.scenario import Scenario, ScenarioError
 
@@ -615,7 +615,7 @@ def cmd_warm(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    quiet_solvers()
+    prepare_solvers()
     try:
         return args.fn(args)
     except (ScenarioError, UsageError) as exc:

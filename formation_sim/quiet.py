@@ -1,5 +1,5 @@
-"""Process-wide quiet for the solvers: one home for what every process of the edge does
-at its start (the command line, and each sweep worker)."""
+"""Process-wide set-up for the solvers: one home for what every process of the edge does
+at its start (the command line, the server it starts, and each sweep worker)."""
 
 from __future__ import annotations
 
@@ -7,11 +7,24 @@ import os
 import sys
 import warnings
 
+from threadpoolctl import threadpool_limits
 
-def quiet_solvers() -> None:
-    """cvxpy warns on every "almost solved" step (the status is logged per solve instead),
+
+def prepare_solvers() -> None:
+    """One BLAS thread, and the solvers quiet.
+
+    The robots' SDPs run on the controller's own threads, and the structured solver's small
+    matrix products and eigenvalue calls go to OpenBLAS, which by default starts threads of
+    its own for each: they took the cores from each other, and two SDP threads solved no
+    faster than one (team50's 10 s: 16.6 s with the structured solver, 7.9 s with one BLAS
+    thread; Clarabel's 14.6 and 12.7 s). No matrix here is large enough to want more.
+
+    cvxpy warns on every "almost solved" step (the status is logged per solve instead),
     and HiGHS prints a banner on the first model a process makes: make that one here,
     with the standard output closed for a moment."""
+    import scipy.linalg  # noqa: F401  (the OpenBLAS numba's kernel calls: loaded, so that the limit reaches it)
+
+    threadpool_limits(1, user_api="blas")
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
     try:
         import highspy

@@ -57,9 +57,9 @@ WORST_COLUMNS = [
 def _local(jobs: list[tuple[str, int, int, float | None]], workers: int) -> Iterator[RunRow]:
     # Spawned workers: no threads or solver state inherited from this process.
     ctx = multiprocessing.get_context("spawn")
-    from formation_sim.quiet import quiet_solvers
+    from formation_sim.quiet import prepare_solvers
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=quiet_solvers)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=prepare_solvers)
     futures = []
     try:
         futures = [pool.submit(run_job, *job) for job in jobs]
@@ -81,8 +81,11 @@ def _dask(jobs: list[tuple[str, int, int, float | None]], scheduler: Any) -> Ite
     from distributed import Client
     from distributed import as_completed as dask_completed
 
+    from formation_sim.quiet import prepare_solvers
+
     client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
     try:
+        client.run(prepare_solvers)
         futures = [client.submit(run_job, *job, pure=False) for job in jobs]
         for fut in dask_completed(futures):
             yield fut.result()

@@ -2,6 +2,7 @@
 certificates let an independent check of (27a)-(27e) pass at every sample."""
 
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -300,3 +301,21 @@ def test_a_duration_past_the_scenario_limit_is_refused(command, tmp_path, capsys
         main([*command, "--duration", "1e9", "--out", str(tmp_path)])
     assert stop.value.code == 2
     assert "expected at most 100000 s" in capsys.readouterr().err
+
+
+def test_the_command_lines_processes_keep_blas_to_one_thread():
+    """OpenBLAS's own threads took the cores from the robots' SDP threads (two SDP threads
+    solved no faster than one): every process of the edge starts with one BLAS thread. In a
+    new process told to use 2, as a 2-core machine's default is, with both OpenBLAS builds
+    loaded (numpy's, and scipy's that numba's kernel calls)."""
+    probe = (
+        "import numpy, scipy.linalg\n"
+        "from threadpoolctl import threadpool_info\n"
+        "from formation_sim.quiet import prepare_solvers\n"
+        "before = sorted(i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas')\n"
+        "prepare_solvers()\n"
+        "print(before, sorted(i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'))\n"
+    )
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "2"}
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, check=True).stdout
+    assert out.split() == ["[2,", "2]", "[1,", "1]"], out
