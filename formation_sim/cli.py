@@ -57,6 +57,7 @@ def _cluster(scenario: Scenario, address: str, stack: contextlib.ExitStack) -> t
         client = stack.enter_context(Client(address, timeout="3s"))
     except (OSError, TimeoutError, ValueError) as exc:
         raise UsageError(f"--scheduler {address}: cannot reach a Dask scheduler there ({exc})") from exc
+    client.run(prepare_solvers)  # the workers solve the SDPs: one BLAS thread there too
     threads = max(1, sum(client.nthreads().values()))
     controller = replace(scenario.controller, workers=threads)
     return replace(scenario, controller=controller), client.get_executor()
