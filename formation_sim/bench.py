@@ -2,12 +2,14 @@
 
 Reports medians and p95s (machines are noisy; no timing is asserted anywhere):
 - the per-robot SDP (Example 1's, one at a time): median and p95 per vertex count, and
-  how many certificates pass the eigenvalue check of (27a)-(27e) (targets: <= 5 ms, <= 10 ms);
+  how many certificates pass the eigenvalue check of (27a)-(27e) (targets, issue 26: <= 5 ms,
+  <= 8 ms at 3 vertices);
 - the closed loop for 3, 6 and 12 robots on 1 and 2 cores (workers): real-time factors, the
   speed-up (target >= 1.8x for 6+ robots) and whether the inputs are identical;
 - `formation-sim run` as a new process: Example 1 (target >= 20x real time), 12 robots
-  (>= 10x), the 50 robots of team50.toml (>= 1x), and the process start alone;
-- 50 and 200 robots with their SDPs on a Dask LocalCluster against local threads;
+  (>= 10x), the 50 robots of team50.toml (>= 3x), and the process start alone;
+- 50 and 200 robots with their SDPs on a Dask LocalCluster against local threads (target:
+  200 robots >= 1x);
 - replanning (Problem 3, as the closed loop's trigger poses it): per case (Examples 1 and
   2, three obstacles, a box head-on), over 20 seeds of obstacle placements, the median and
   p95 time, how many planned, and the effort against the MILP's without blocking binaries
@@ -118,7 +120,7 @@ def run_sdp_bench(quick: bool = False) -> Iterator[str]:
     b1, b2 = sim.controller.b1, sim.controller.b2
     yield (
         f"Per-robot SDP (27), Example 1's {len(inputs)} of {duration:.0f} s, one at a time "
-        "(targets: median <= 5 ms, p95 <= 10 ms, every certificate valid)"
+        "(targets: median <= 5 ms, p95 <= 8 ms, every certificate valid)"
     )
     # Each instance solved by both, one after the other, so that the machine's drift moves
     # both alike: the speed-up is the median of the pairs' ratios.
@@ -226,7 +228,7 @@ def run_shell_bench(quick: bool = False) -> Iterator[str]:
     cases = [
         ("Example 1", ex1, ex1.duration, 20.0),
         ("12 robots", replace(team_scenario(12), name="team12"), 20.0 if quick else 40.0, 10.0),
-        ("50 robots, team50", team50, 10.0 if quick else team50.duration, 1.0),
+        ("50 robots, team50", team50, 10.0 if quick else team50.duration, 3.0),
     ]
     # Each case as a scenario file per solver, run in turn: the same process start, imports
     # and log, only [controller] solver differs.
@@ -246,22 +248,33 @@ def run_cluster_bench(quick: bool = False) -> Iterator[str]:
     """The robots' SDPs on a Dask LocalCluster (`run --scheduler`) against this process's threads."""
     from distributed import Client, LocalCluster
 
+    from formation_sim.quiet import prepare_solvers
+
     duration = 3.0 if quick else 10.0
-    yield f"Robots' SDPs on a Dask LocalCluster (2 worker processes) vs 2 local workers, {duration:.0f} s simulated"
+    yield (
+        f"Robots' SDPs on a Dask LocalCluster (2 worker processes) vs 2 local workers, {duration:.0f} s simulated "
+        "(target: 200 robots >= 1x)"
+    )
     with (
         LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
         Client(cluster) as client,
     ):
+        client.run(prepare_solvers)  # as `run --scheduler` does: one BLAS thread on the workers
         for n in (50, 200):
-            scenario = team_scenario(n)
-            rtf_local, local = _loop(scenario, duration)
-            remote_sc = replace(scenario, controller=replace(scenario.controller, workers=2))
-            with Simulation(remote_sc, executor=client.get_executor()) as sim:
-                start = time.perf_counter()
-                sim.run(duration)
-                rtf_remote = sim.t / (time.perf_counter() - start)
-            same = all(np.array_equal(a.u, b.u) for a, b in zip(local.records, sim.records, strict=True))
-            yield f"  {n:3d} robots: threads {rtf_local:.2f}x, cluster {rtf_remote:.2f}x real time; same inputs: {same}"
+            for solver in SOLVERS:
+                scenario = team_scenario(n)
+                scenario = replace(scenario, controller=replace(scenario.controller, solver=solver))
+                rtf_local, local = _loop(scenario, duration)
+                remote_sc = replace(scenario, controller=replace(scenario.controller, workers=2))
+                with Simulation(remote_sc, executor=client.get_executor()) as sim:
+                    start = time.perf_counter()
+                    sim.run(duration)
+                    rtf_remote = sim.t / (time.perf_counter() - start)
+                same = all(np.array_equal(a.u, b.u) for a, b in zip(local.records, sim.records, strict=True))
+                yield (
+                    f"  {n:3d} robots, {solver}: threads {rtf_local:.2f}x, cluster {rtf_remote:.2f}x real time; "
+                    f"same inputs: {same}"
+                )
 
 
 def run_property_bench(quick: bool = False) -> Iterator[str]:
