@@ -30,6 +30,7 @@ from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation, hbar
 from sim.robot import RobotParams, saturate
 from sim.sdp import WEIGHT_RANGES, SdpInput, SdpResult, Weights, compiled_sdp, solve_sdps
+from sim.structured_sdp import Iterate
 from sim.tracking import fallback_torques
 
 T = TypeVar("T")
@@ -62,8 +63,10 @@ class ControllerSettings:
     solver: str = "clarabel"
     """Who solves the SDPs: "clarabel", or "structured" (`sim.structured_sdp`, Clarabel
     behind it; `sim.sdp.SOLVERS`). Not yet the default: its slightly different inputs
-    leave one of the random set-ups' robots short of its place (seed 7, 3.7 m), where
-    Clarabel's arrive, a liveness fragility of the team layer (issue 22) it exposes."""
+    leave one of the 58 random set-ups' robots short of its place at the end (seed 29,
+    1.8 m; it arrives about 9 s later), where Clarabel's arrive: rejoining its place
+    straight for it, the robot swings across the place's line as it comes within 2 m and
+    falls back, again and again, a liveness fragility of the team layer (issue 22)."""
     cover_plant_turn: bool = True
     """Solve a robot's SDP again, over a wider Omega_i(k), where its input would turn it out
     of its Omega within the step (`next_heading_errors`): Theorem 1's proof needs
@@ -188,6 +191,10 @@ class TeamController:
         self.b1 = b1_matrix(period, params.dbeta_max, settings.model)
         self.b2 = b2_matrix(period, params.beta_nominal, settings.model)
         self._executor = executor
+        self._warm_starts: dict[int, Iterate] = {}
+        """Per robot, the structured solver's iterate of its last sample's solve, where its
+        next starts (`RobotSdp.solve`): 0.6 of the iterations. Kept here, not by the solving
+        threads or workers, so that which thread or worker solves a robot changes nothing."""
         n = formation.n_robots
         # One thread per robot when there are at most twice as many robots as workers: the
         # solves release the GIL and share the cores, so 3 robots on 2 cores take 1.5 solve
@@ -233,23 +240,47 @@ class TeamController:
         """Whether every robot's SDP (27) solves at these weights (no fallback, no diagnosis)."""
         inputs = self.sdp_inputs(e_tilde, places_ahead, u_place, weights)
         q_i = self.formation.q_scalar(weights.q1, weights.q2)
-        return all(solved(res) for res in self._solve_all(inputs, weights, q_i))
+        return all(solved(res) for res in self._solve_all(inputs, weights, q_i, list(range(len(inputs)))))
 
-    def _solve_all(self, inputs: list[SdpInput], weights: Weights, q_i: float) -> list[SdpResult]:
+    def _solve_all(
+        self, inputs: list[SdpInput], weights: Weights, q_i: float, robots: list[int], keep: bool = False
+    ) -> list[SdpResult]:
+        """The SDPs of inputs, those of `robots`, each started from its robot's warm start;
+        keep: the new iterates become the robots' warm starts. Results without iterates."""
+        starts = [self._warm_starts.get(i) for i in robots]
         if self._executor is None:
             # Built here, once, not by two threads at a time.
             sdps = {n: compiled_sdp(self.b1, self.b2, n) for n in {d.vertices.shape[0] for d in inputs}}
-            return self._map(
-                lambda i: sdps[inputs[i].vertices.shape[0]].solve(inputs[i], weights, q_i, self.settings.solver),
+            results = self._map(
+                lambda i: sdps[inputs[i].vertices.shape[0]].solve(
+                    inputs[i], weights, q_i, self.settings.solver, starts[i]
+                ),
                 range(len(inputs)),
             )
-        batches = [list(b) for b in np.array_split(np.arange(len(inputs)), min(self.settings.workers, len(inputs)))]
-        k = len(batches)
-        work = [[inputs[i] for i in b] for b in batches]
-        tasks = self._executor.map(
-            solve_sdps, [self.b1] * k, [self.b2] * k, work, [weights] * k, [q_i] * k, [self.settings.solver] * k
-        )
-        return [res for batch in tasks for res in batch]
+        else:
+            parts = np.array_split(np.arange(len(inputs)), min(self.settings.workers, len(inputs)))
+            batches = [list(b) for b in parts]
+            k = len(batches)
+            work = [[inputs[i] for i in b] for b in batches]
+            work_starts = [[starts[i] for i in b] for b in batches]
+            tasks = self._executor.map(
+                solve_sdps,
+                [self.b1] * k,
+                [self.b2] * k,
+                work,
+                [weights] * k,
+                [q_i] * k,
+                [self.settings.solver] * k,
+                work_starts,
+            )
+            results = [res for batch in tasks for res in batch]
+        if keep:
+            for i, res in zip(robots, results, strict=True):
+                if res.iterate is None:
+                    self._warm_starts.pop(i, None)
+                else:
+                    self._warm_starts[i] = res.iterate
+        return [res if res.iterate is None else replace(res, iterate=None) for res in results]
 
     def diagnose(
         self, i: int, data: SdpInput, result: SdpResult, place: np.ndarray, e3: float, weights: Weights
@@ -293,7 +324,7 @@ class TeamController:
         ranges = heading_error_range(e_tilde, self.period, self.settings.e3_margin)
         inputs = self.sdp_inputs(e_tilde, places_ahead, u_place, weights, ranges)
         n = len(inputs)
-        results = self._solve_all(inputs, weights, q_i)
+        results = self._solve_all(inputs, weights, q_i, list(range(n)), keep=True)
         beta2 = self.params.beta_nominal[1]
         beta2_box = (beta2 - self.params.dbeta_max[1], beta2 + self.params.dbeta_max[1])
         kept = np.zeros(n, dtype=bool)
@@ -312,7 +343,7 @@ class TeamController:
             wider[outside, 1] = np.maximum(ranges[outside, 1], reach[outside, 1] + self.settings.e3_margin)
             again = np.flatnonzero(outside)
             widened = self.sdp_inputs(e_tilde, places_ahead, u_place, weights, wider)
-            retried = self._solve_all([widened[i] for i in again], weights, q_i)
+            retried = self._solve_all([widened[i] for i in again], weights, q_i, list(again))
             for i, res in zip(again, retried, strict=True):
                 if solved(res):
                     inputs[i], results[i], ranges[i] = widened[i], res, wider[i]

@@ -21,7 +21,9 @@ the thread's Clarabel solver, and one call of Clarabel, which releases the GIL.
 Retuning needs no rebuild. With solver "structured" the same data go first to `structured_sdp`, an
 interior-point method for this one cone program (numba, also without the GIL); its answer
 is used only after the eigenvalue check of (27a)-(27e), and Clarabel solves whatever it
-does not finish or whose certificate fails (`RobotSdp.solve`, `SdpResult.solver`).
+does not finish or whose certificate fails (`RobotSdp.solve`, `SdpResult.solver`). Each
+robot's solve starts from an early iterate of its last one (`SdpResult.iterate`, kept per
+robot by the controller): 12 iterations instead of 19-20 on Example 1, the same optimum.
 
 Numerics (docs/method.md 2): as the error vanishes alpha2 and Z go to zero and the SDP degenerates.
 The SDP is homogeneous in the error: replacing e by e/s and the bounds by lo/s, hi/s
@@ -171,6 +173,9 @@ class SdpResult:
     certificate_margin: float = np.nan
     """The least of `lmi_margins` (NaN when the solve failed): at least -LMI_TOLERANCE, with
     (27c) > 0, for every structured solution returned (it is checked before it is used)."""
+    iterate: structured_sdp.Iterate | None = None
+    """The structured solver's point for the same robot's next solve (`warm_start`), 5 kB:
+    the controller takes it out before the result is kept."""
 
     @property
     def p(self) -> np.ndarray:
@@ -421,13 +426,22 @@ class RobotSdp:
         )
         return theta, scale
 
-    def solve(self, data: SdpInput, weights: Weights, q_i: float, solver: str = "clarabel") -> SdpResult:
+    def solve(
+        self,
+        data: SdpInput,
+        weights: Weights,
+        q_i: float,
+        solver: str = "clarabel",
+        warm_start: structured_sdp.Iterate | None = None,
+    ) -> SdpResult:
         """Solve (27) for one robot at one sample; q_i is the scalar of Q_i = q_i I.
 
         solver "structured": `structured_sdp` first, its solution used only when its
         certificate passes the eigenvalue check (`lmi_margins`: every LMI's least eigenvalue
         >= -LMI_TOLERANCE, (27c) > 0); otherwise, or when it does not converge, Clarabel
-        solves the same instance. "clarabel": Clarabel alone."""
+        solves the same instance. "clarabel": Clarabel alone. warm_start: the `iterate` of
+        the robot's last result, where the structured solver starts (the problem is solved
+        at unit error scale, so consecutive samples' problems are near one another)."""
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
         theta, scale = self.parameters(data, weights, q_i)
@@ -435,14 +449,18 @@ class RobotSdp:
         ones = np.append(theta, 1.0)
         start = time.perf_counter()
         a_values, b = prog.a_values @ ones, prog.b_values @ ones
+        iterate = None
         if solver == "structured" and prog.layout is not None:
-            found = structured_sdp.solve_cone_program(prog.layout, prog.q, a_values, prog.a_indices, prog.a_indptr, b)
+            found = structured_sdp.solve_cone_program(
+                prog.layout, prog.q, a_values, prog.a_indices, prog.a_indptr, b, warm_start
+            )
+            iterate = found.iterate
             if found.converged:
                 status = cp.OPTIMAL if found.reason == "solved" else cp.OPTIMAL_INACCURATE
                 res = self._result(status, found.x, scale, start, time.perf_counter() - start, "structured")
                 res, holds = self._checked(res, data, weights, q_i)
                 if holds:
-                    return res
+                    return replace(res, iterate=iterate)
         try:
             clarabel_solver = getattr(self._solvers, "solver", None)
             if clarabel_solver is None:
@@ -459,9 +477,9 @@ class RobotSdp:
             status, solver_time = f"solver_error: {exc}", np.nan
         if status not in OK_STATUSES:
             nan = np.full(self._size, np.nan)
-            return replace(self._result(status, nan, scale, start, solver_time, "clarabel"), ok=False)
+            return replace(self._result(status, nan, scale, start, solver_time, "clarabel"), ok=False, iterate=iterate)
         res = self._result(status, np.asarray(solution.x), scale, start, solver_time, "clarabel")
-        return self._checked(res, data, weights, q_i)[0]
+        return replace(self._checked(res, data, weights, q_i)[0], iterate=iterate)
 
     def _result(self, status: str, x: np.ndarray, scale: float, start: float, own: float, solver: str) -> SdpResult:
         """The SdpResult of a solution x of the normalised problem, scaled back."""
@@ -504,7 +522,18 @@ def _compiled(b1: bytes, b1_shape: tuple, b2: bytes, b2_shape: tuple, n_vertices
 
 
 def solve_sdps(
-    b1: np.ndarray, b2: np.ndarray, batch: list[SdpInput], weights: Weights, q_i: float, solver: str = "clarabel"
+    b1: np.ndarray,
+    b2: np.ndarray,
+    batch: list[SdpInput],
+    weights: Weights,
+    q_i: float,
+    solver: str = "clarabel",
+    warm_starts: list[structured_sdp.Iterate | None] | None = None,
 ) -> list[SdpResult]:
-    """Several robots' SDPs, one after another: the task a process pool or a cluster runs."""
-    return [compiled_sdp(b1, b2, data.vertices.shape[0]).solve(data, weights, q_i, solver) for data in batch]
+    """Several robots' SDPs, one after another: the task a process pool or a cluster runs
+    (warm_starts: each robot's, see `RobotSdp.solve`)."""
+    starts = warm_starts or [None] * len(batch)
+    return [
+        compiled_sdp(b1, b2, data.vertices.shape[0]).solve(data, weights, q_i, solver, start)
+        for data, start in zip(batch, starts, strict=True)
+    ]

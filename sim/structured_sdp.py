@@ -25,12 +25,22 @@ from numba import njit
 MAX_ITERATIONS = 40
 """Seen: 16-24 iterations on Example 1 (median 20), up to 36 on curved 12-vertex random
 cases; past this, Clarabel solves the instance."""
+WARM_MAX_ITERATIONS = 30
+"""A warm-started solve (see WARM_ITERATION) that has not converged by then starts again
+from CVXOPT's point: seen converging within 26 on the shipped scenarios, where a few
+never did (6 of Example 2's 240 hit MAX_ITERATIONS, 3 with a singular Newton system)."""
 TOL_FEAS = 1e-8
 """Primal and dual residuals, relative to the data's size."""
 TOL_GAP = 1e-7
 """Duality gap s^T z, absolute or relative to the objective (the problem is solved at unit
 error scale, so the objective is of order 1)."""
 STEP_FRACTION = 0.99
+WARM_ITERATION, WARM_GAP = 3, 3.0
+"""The iterate a solve keeps for the same robot's next one (`Iterate`): the first after
+this many iterations whose gap s^T z is below WARM_GAP (the problem is at unit error scale).
+Consecutive samples' problems differ little, and such an early iterate is well inside the
+cone and near the new problem's central path: on Example 1's 240 SDPs of 40 s, 20 -> 12
+iterations (median); an iterate from near the optimum (gap 1e-3) saved one."""
 
 
 @dataclass(frozen=True)
@@ -69,14 +79,26 @@ def cone_layout(n_nonneg: int, block_sizes: tuple[int, ...]) -> ConeLayout:
 
 
 @dataclass(frozen=True)
+class Iterate:
+    """An interior point of one solve to start the next from: x, and s and z in the rows
+    of the cone program (svec, as b)."""
+
+    x: np.ndarray
+    s: np.ndarray
+    z: np.ndarray
+
+
+@dataclass(frozen=True)
 class StructuredSolution:
     """x (Clarabel's variable order), the iterations and why they stopped; converged
-    False means the caller must not use x."""
+    False means the caller must not use x. iterate: the point kept for a next solve (see
+    WARM_ITERATION; None when the iteration stopped before it)."""
 
     converged: bool
     x: np.ndarray
     iterations: int
     reason: str
+    iterate: Iterate | None = None
 
 
 REASONS = (
@@ -95,17 +117,38 @@ ALMOST = 10.0
 
 
 def solve_cone_program(
-    layout: ConeLayout, q: np.ndarray, a_values: np.ndarray, a_rows: np.ndarray, a_ptr: np.ndarray, b: np.ndarray
+    layout: ConeLayout,
+    q: np.ndarray,
+    a_values: np.ndarray,
+    a_rows: np.ndarray,
+    a_ptr: np.ndarray,
+    b: np.ndarray,
+    warm_start: Iterate | None = None,
 ) -> StructuredSolution:
-    """min q^T x s.t. A x + s = b, s in the layout's cone; A in compressed columns."""
+    """min q^T x s.t. A x + s = b, s in the layout's cone; A in compressed columns.
+    warm_start: a previous solve's iterate to start from (any interior point will do, as
+    the method starts infeasible anyway; one of other shapes is ignored), else CVXOPT's."""
     x = np.zeros(q.shape[0])
     if not (np.all(np.isfinite(a_values)) and np.all(np.isfinite(b))):
         return StructuredSolution(False, x, 0, REASONS[4])
-    code, iterations = _ipm(
-        q, a_values, a_rows, a_ptr, b, layout.n_nonneg, layout.blocks, layout.i, layout.j, layout.weight,
-        np.array(layout.block_sizes, dtype=np.int64), layout.size, x,
-    )  # fmt: skip
-    return StructuredSolution(code in (0, 5), x, int(iterations), REASONS[code])
+    w = warm_start
+    use = w is not None and w.x.shape == q.shape and w.s.shape == w.z.shape == b.shape
+    total = 0
+    for warm in (True, False) if use else (False,):
+        start = (w.x, w.s, w.z) if warm and w is not None else (x, b, b)
+        kept_x, kept_s, kept_z = np.zeros(q.shape[0]), np.zeros(b.shape[0]), np.zeros(b.shape[0])
+        kept = np.zeros(1, np.int64)
+        cap = WARM_MAX_ITERATIONS if warm else MAX_ITERATIONS
+        code, iterations = _ipm(
+            q, a_values, a_rows, a_ptr, b, layout.n_nonneg, layout.blocks, layout.i, layout.j, layout.weight,
+            np.array(layout.block_sizes, dtype=np.int64), layout.size, x, cap, warm, *start, kept_x, kept_s, kept_z,
+            kept,
+        )  # fmt: skip
+        total += int(iterations)
+        if code in (0, 5):
+            break
+    iterate = Iterate(kept_x, kept_s, kept_z) if kept[0] else None
+    return StructuredSolution(code in (0, 5), x, total, REASONS[code], iterate)
 
 
 def warm() -> StructuredSolution:
@@ -119,10 +162,15 @@ def warm() -> StructuredSolution:
 
 
 @njit(cache=True, nogil=True)
-def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d, x):
+def _ipm(
+    q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d, x, max_iterations, warm, warm_x, warm_s,
+    warm_z, kept_x, kept_s, kept_z, kept
+):  # fmt: skip
     """The iteration, in place on x; returns (reason code, iterations). Rows >= p of A and b
     are svec entries; row r's (row_block, row_i, row_j, row_w) place it in a stack of
-    d x d matrices, block k in its top-left sizes[k] x sizes[k] corner (the rest unused)."""
+    d x d matrices, block k in its top-left sizes[k] x sizes[k] corner (the rest unused).
+    At most max_iterations. warm: start from (warm_x, warm_s, warm_z); the iterate for a next solve is written to
+    kept_x, kept_s, kept_z, and kept[0] set to 1."""
     n, rows, nb = q.shape[0], b.shape[0], sizes.shape[0]
     a = np.zeros((rows, n))
     for j in range(n):
@@ -168,18 +216,23 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
             e_col[at], e_k[at], e_l[at] = j, row_i[r - p], row_j[r - p]
             e_v[at] = a_val[e] * row_w[r - p] * (0.5 if row_i[r - p] == row_j[r - p] else 1.0)
 
-    # Start (CVXOPT's): x least squares in A x ~ b, s = b - A x; z least norm with A^T z = -q;
-    # each moved into the cone's interior by a multiple of the identity.
-    ok, chol = _cholesky(a.T @ a)
-    if not ok:
-        return 3, 0
-    x[:] = _cho_solve(chol, a.T @ b)
-    ax = a @ x
-    s_nn, s_m = h_nn - ax[:p], h_m - _mat(ax, p, row_block, row_i, row_j, row_w, nb, d)
-    ay = a @ _cho_solve(chol, -q)
-    z_nn, z_m = ay[:p].copy(), _mat(ay, p, row_block, row_i, row_j, row_w, nb, d)
-    _into_interior(s_nn, s_m, sizes)
-    _into_interior(z_nn, z_m, sizes)
+    if warm:
+        x[:] = warm_x
+        s_nn, s_m = warm_s[:p].copy(), _mat(warm_s, p, row_block, row_i, row_j, row_w, nb, d)
+        z_nn, z_m = warm_z[:p].copy(), _mat(warm_z, p, row_block, row_i, row_j, row_w, nb, d)
+    else:
+        # Start (CVXOPT's): x least squares in A x ~ b, s = b - A x; z least norm with
+        # A^T z = -q; each moved into the cone's interior by a multiple of the identity.
+        ok, chol = _cholesky(a.T @ a)
+        if not ok:
+            return 3, 0
+        x[:] = _cho_solve(chol, a.T @ b)
+        ax = a @ x
+        s_nn, s_m = h_nn - ax[:p], h_m - _mat(ax, p, row_block, row_i, row_j, row_w, nb, d)
+        ay = a @ _cho_solve(chol, -q)
+        z_nn, z_m = ay[:p].copy(), _mat(ay, p, row_block, row_i, row_j, row_w, nb, d)
+        _into_interior(s_nn, s_m, sizes)
+        _into_interior(z_nn, z_m, sizes)
 
     h_norm = max(1.0, np.sqrt(np.sum(b * b)))
     q_norm = max(1.0, np.sqrt(np.sum(q * q)))
@@ -187,7 +240,7 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
     r_mat = np.zeros((nb, d, d))
     lam = np.ones((nb, d))
     x_almost = np.full(n, np.nan)
-    for it in range(MAX_ITERATIONS):
+    for it in range(max_iterations):
         r_x = q + _at_times(nz_ptr, nz_row, nz_val, _vec(z_nn, z_m, p, row_block, row_i, row_j, rows))
         ax = _a_times(nz_ptr, nz_row, nz_val, x, rows)
         r_nn = ax[:p] + s_nn - h_nn
@@ -202,6 +255,11 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
         if p_res < tol_p and d_res < tol_p and (gap < tol_g or gap < tol_g * abs(pcost)):
             x_almost[:] = x
         mu = gap / m_deg
+        if kept[0] == 0 and it >= WARM_ITERATION and gap < WARM_GAP:
+            kept[0] = 1
+            kept_x[:] = x
+            kept_s[:] = _vec(s_nn, s_m, p, row_block, row_i, row_j, rows)
+            kept_z[:] = _vec(z_nn, z_m, p, row_block, row_i, row_j, rows)
         # Nesterov-Todd scaling: W z = W^-T s = lambda, R^T Z R = R^-1 S R^-T = Lambda.
         for blk in range(nb):
             db = sizes[blk]
@@ -282,7 +340,7 @@ def _ipm(q, a_val, a_row, a_ptr, b, p, row_block, row_i, row_j, row_w, sizes, d,
         for blk in range(nb):
             s_m[blk] = 0.5 * (s_m[blk] + s_m[blk].T)
             z_m[blk] = 0.5 * (z_m[blk] + z_m[blk].T)
-    return _stopped(1, MAX_ITERATIONS, x, x_almost)
+    return _stopped(1, max_iterations, x, x_almost)
 
 
 @njit(cache=True, nogil=True)

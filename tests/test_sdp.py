@@ -216,21 +216,29 @@ def test_direct_clarabel_call_solves_the_modelled_problem():
         assert res.alpha1 + res.alpha2 == pytest.approx(scale**2 * (x[0] + x[1]), rel=1e-4)
 
 
-def test_threads_give_the_serial_decisions():
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_threads_give_the_serial_decisions(solver):
+    """On threads, or in batches on an executor (a cluster's stand-in), the serial decisions:
+    with the structured solver, each robot's solve starts from its own last iterate, which
+    the controller keeps, wherever the robot was solved."""
     formation = Formation(3, ((0, 1), (0, 2)), np.array([[-2.0, -1.5], [-2.0, 1.5]]))
     rng = np.random.default_rng(4)
     places = np.zeros((2, 3, 5))
     places[..., 3] = 1.0
     errors = rng.normal(size=(4, 3, 5)) * 0.3
     decisions = []
-    for workers in (1, 3):
-        ctl = TeamController(P, formation, T, ControllerSettings(workers=workers))
-        try:
-            decisions.append([ctl.decide(e, places, np.zeros((3, 2)), Weights()) for e in errors])
-        finally:
-            ctl.close()
-    for serial, threaded in zip(*decisions, strict=True):
-        assert np.array_equal(serial.u, threaded.u)
+    with ThreadPoolExecutor(2) as executor:
+        for workers, on in ((1, None), (3, None), (2, executor)):
+            ctl = TeamController(P, formation, T, ControllerSettings(workers=workers, solver=solver), on)
+            try:
+                decisions.append([ctl.decide(e, places, np.zeros((3, 2)), Weights()) for e in errors])
+            finally:
+                ctl.close()
+    for serial, *others in zip(*decisions, strict=True):
+        assert all(r.iterate is None for r in serial.results)  # 5 kB each: not kept in the records
+        for other in others:
+            assert np.array_equal(serial.u, other.u)
+            assert [r.solver for r in serial.results] == [r.solver for r in other.results]
 
 
 def test_the_benchmarks_certificate_check_agrees_with_the_tests():
@@ -381,3 +389,62 @@ def test_the_structured_solvers_least_eigenvalue_is_lapacks():
         padded[:n, :n] = sym
         got = structured_sdp._below(padded, n, bound)
         assert abs(got - min(bound, eigs[0])) <= 1e-12 * np.abs(eigs).max(), (n, got, eigs[0], bound)
+
+
+def test_a_warm_started_solve_is_a_cold_ones_answer_in_fewer_iterations(example1, monkeypatch):
+    """Each robot's solve starts from its last one's early iterate (structured_sdp.WARM_ITERATION):
+    over Example 1's first 10 s, the same optimum (within the solver's tolerances; every
+    certificate checked by tests/lmi.py) in a median 12 iterations instead of 19-20."""
+    from sim.simulation import Simulation
+
+    with Simulation(replace(example1, duration=10.0)) as sim:
+        sim.run()
+        robots = [[rec.decision.inputs[i] for rec in sim.records] for i in range(3)]
+        weights = sim.weights
+        q_i = example1.formation.q_scalar(weights.q1, weights.q2)
+    counted: list[int] = []
+    solve = structured_sdp.solve_cone_program
+
+    def counting(*args):
+        found = solve(*args)
+        counted.append(found.iterations)
+        return found
+
+    monkeypatch.setattr(structured_sdp, "solve_cone_program", counting)
+    sdp = RobotSdp(B1, B2, 3)
+    cold_its, warm_its = [], []
+    for inputs in robots:
+        start = None
+        for data in inputs:
+            cold = sdp.solve(data, weights, q_i, "structured")
+            cold_its.append(counted[-1])
+            warm = sdp.solve(data, weights, q_i, "structured", start)
+            warm_its.append(counted[-1])
+            start = warm.iterate
+            assert cold.solver == warm.solver == "structured" and start is not None
+            eigs = certificate_eigs(warm, data, weights)
+            assert min(eigs.values()) > -LMI_TOLERANCE and eigs["27c"] > 0, eigs
+            s2 = error_scale(data) ** 2
+            assert warm.alpha1 + warm.alpha2 == pytest.approx(cold.alpha1 + cold.alpha2, rel=1e-5, abs=1e-7 * s2)
+            assert np.linalg.norm(warm.u - cold.u) < 1e-2 * np.sqrt(s2)
+    assert len(warm_its) == 60
+    assert np.median(warm_its) <= 0.7 * np.median(cold_its), (np.median(warm_its), np.median(cold_its))
+
+
+def test_a_warm_start_of_another_shape_or_outside_the_cone_changes_nothing():
+    """A 6-vertex problem's iterate given to a 3-vertex one is ignored; one outside the cone
+    (or that never converges: WARM_MAX_ITERATIONS) is given up for CVXOPT's start: the
+    cold answer to the bit, by the structured solver, not Clarabel."""
+    rng = np.random.default_rng(12)
+    data = random_case(rng, curved=False)
+    sdp = RobotSdp(B1, B2, len(data.vertices))
+    cold = sdp.solve(data, Weights(), Q_I, "structured")
+    assert cold.solver == "structured" and cold.iterate is not None
+    other = random_case(rng, curved=True)
+    assert len(other.vertices) != len(data.vertices)
+    foreign = RobotSdp(B1, B2, len(other.vertices)).solve(other, Weights(), Q_I, "structured").iterate
+    outside = replace(cold.iterate, s=-cold.iterate.s)
+    for start in (foreign, outside):
+        res = sdp.solve(data, Weights(), Q_I, "structured", start)
+        assert res.solver == "structured"
+        assert np.array_equal(res.u, cold.u) and np.array_equal(res.z, cold.z)
