@@ -64,7 +64,7 @@ class ControllerSettings:
     """Who solves the SDPs: "clarabel", or "structured" (`sim.structured_sdp`, Clarabel
     behind it; `sim.sdp.SOLVERS`). Not yet the default: its slightly different inputs
     leave one of the 58 random set-ups' robots short of its place at the end (seed 29,
-    1.8 m; it arrives about 9 s later), where Clarabel's arrive: rejoining its place
+    1.8-2.1 m; it arrives about 9 s later), where Clarabel's arrive: rejoining its place
     straight for it, the robot swings across the place's line as it comes within 2 m and
     falls back, again and again, a liveness fragility of the team layer (issue 22)."""
     cover_plant_turn: bool = True
