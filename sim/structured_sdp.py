@@ -26,9 +26,10 @@ MAX_ITERATIONS = 40
 """Seen: 16-24 iterations on Example 1 (median 20), up to 36 on curved 12-vertex random
 cases; past this, Clarabel solves the instance."""
 WARM_MAX_ITERATIONS = 30
-"""A warm-started solve (see WARM_ITERATION) that has not converged by then starts again
-from CVXOPT's point: seen converging within 26 on the shipped scenarios, where a few
-never did (6 of Example 2's 240 hit MAX_ITERATIONS, 3 with a singular Newton system)."""
+"""A warm-started solve (see WARM_ITERATION) that has not converged by then, or stops
+otherwise, starts again from CVXOPT's point. Warm solves that converge took at most 26
+iterations on Example 1, the circle and Example 2; without the restart 6 of Example 2's 240
+ran to MAX_ITERATIONS and went to Clarabel."""
 TOL_FEAS = 1e-8
 """Primal and dual residuals, relative to the data's size."""
 TOL_GAP = 1e-7
@@ -169,8 +170,8 @@ def _ipm(
     """The iteration, in place on x; returns (reason code, iterations). Rows >= p of A and b
     are svec entries; row r's (row_block, row_i, row_j, row_w) place it in a stack of
     d x d matrices, block k in its top-left sizes[k] x sizes[k] corner (the rest unused).
-    At most max_iterations. warm: start from (warm_x, warm_s, warm_z); the iterate for a next solve is written to
-    kept_x, kept_s, kept_z, and kept[0] set to 1."""
+    At most max_iterations. warm: start from (warm_x, warm_s, warm_z) instead of CVXOPT's
+    point. The iterate for a next solve goes to kept_x, kept_s, kept_z, with kept[0] = 1."""
     n, rows, nb = q.shape[0], b.shape[0], sizes.shape[0]
     a = np.zeros((rows, n))
     for j in range(n):
