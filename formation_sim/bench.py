@@ -30,6 +30,7 @@ from pathlib import Path
 import cvxpy as cp
 import numpy as np
 
+from sim import structured_sdp
 from sim.avoidance import Avoidance, Need, plan_request, solve_need
 from sim.controller import ControllerSettings
 from sim.formation import Formation
@@ -148,6 +149,38 @@ def run_sdp_bench(quick: bool = False) -> Iterator[str]:
     ratio = np.median([pair[ours].solve_time / pair[theirs].solve_time for pair in pairs])
     du = max(float(np.max(np.abs(p[ours].u - p[theirs].u))) for p in pairs if p[ours].ok and p[theirs].ok)
     yield f"  structured / clarabel, median of the paired times: {ratio:.2f}; inputs differ by at most {du:.1e} N m"
+    yield from _warm_sequence_figures(ex1, sim, "Example 1")
+    circle = load_scenario(str(SCENARIOS / "circle.toml"))
+    circle = replace(circle, obstacles=(), planner=replace(circle.planner, enabled=False))
+    yield from _warm_sequence_figures(circle, _loop(circle, duration)[1], "the circle")
+
+
+def _warm_sequence_figures(scenario: Scenario, sim: Simulation, label: str) -> Iterator[str]:
+    """The structured solver as a closed loop calls it: each robot's SDPs in their order,
+    each started from the robot's last iterate (cold where there is none), against cold
+    starts of the same instances, interleaved; per vertex count."""
+    q_i = scenario.formation.q_scalar(scenario.weights.q1, scenario.weights.q2)
+    b1, b2 = sim.controller.b1, sim.controller.b2
+    inputs = [(i, d) for r in sim.records for i, d in enumerate(r.decision.inputs)]
+    starts: dict[int, structured_sdp.Iterate | None] = {}
+    warm, cold = [], []
+    for i, d in inputs:
+        sdp = compiled_sdp(b1, b2, d.vertices.shape[0])
+        started = sdp.solve(d, scenario.weights, q_i, "structured", starts.get(i))
+        cold.append(sdp.solve(d, scenario.weights, q_i, "structured").solve_time)
+        starts[i] = started.iterate
+        warm.append(started)
+    for n_vertices in sorted({d.vertices.shape[0] for _, d in inputs}):
+        rows = [k for k, (_, d) in enumerate(inputs) if d.vertices.shape[0] == n_vertices]
+        ms = np.array([warm[k].solve_time for k in rows]) * 1e3
+        ratio = np.median([warm[k].solve_time / cold[k] for k in rows])
+        by = sum(warm[k].solver == "structured" for k in rows)
+        target = "median <= 5 ms, p95 <= 8 ms" if n_vertices <= 3 else "median <= 6 ms"
+        yield (
+            f"  structured, warm-started in each robot's order as a run solves them ({label}, "
+            f"{n_vertices} vertices, {len(rows)} solves): {_percentiles(ms)} (target {target}); "
+            f"answered by it {by}/{len(rows)}; warm / cold, median of the pairs: {ratio:.2f}"
+        )
 
 
 def run_team_bench(quick: bool = False) -> Iterator[str]:
