@@ -63,10 +63,11 @@ class ControllerSettings:
     solver: str = "clarabel"
     """Who solves the SDPs: "clarabel", or "structured" (`sim.structured_sdp`, Clarabel
     behind it; `sim.sdp.SOLVERS`). Not yet the default: its slightly different inputs
-    leave one of the 58 random set-ups' robots short of its place at the end (seed 29,
-    1.8-2.1 m; it arrives about 9 s later), where Clarabel's arrive: rejoining its place
-    straight for it, the robot swings across the place's line as it comes within 2 m and
-    falls back, again and again, a liveness fragility of the team layer (issue 22)."""
+    leave one of the 58 random set-ups' teams short of its places at the end (seed 29:
+    five robots beyond 0.1 m, the farthest 2.1 m; in place 11.5 s later), where Clarabel's
+    arrive: rejoining its place straight for it, a robot swings across the place's line as
+    it comes within 2 m and falls back, again and again, a liveness fragility of the team
+    layer (issue 22)."""
     cover_plant_turn: bool = True
     """Solve a robot's SDP again, over a wider Omega_i(k), where its input would turn it out
     of its Omega within the step (`next_heading_errors`): Theorem 1's proof needs
