@@ -13,6 +13,7 @@ Qf = blkdiag(q1 D^T D, q2 I) in the ordering (eta_1..eta_Na, sigma_1..sigma_Na) 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -57,11 +58,14 @@ class Formation:
         """d of (15): the d_ij stacked, then zero for the leader row, shape (2(m + 1),)."""
         return np.concatenate([self.offsets.ravel(), np.zeros(2)])
 
-    @property
+    @cached_property
     def places(self) -> np.ndarray:
-        """c_i, each robot's place relative to the leader: eta_c of D eta_c = -d, (Na, 2)."""
+        """c_i, each robot's place relative to the leader: eta_c of D eta_c = -d, (Na, 2).
+        Solved once (read-only; at 200 robots the solve took 22 ms of every sample)."""
         sol, *_ = np.linalg.lstsq(self.d_matrix, -self.d_vector, rcond=None)
-        return sol.reshape(self.n_robots, 2)
+        out = sol.reshape(self.n_robots, 2)
+        out.flags.writeable = False
+        return out
 
     def neighbours(self, i: int) -> list[int]:
         """N_i: robots sharing an edge with robot i."""
@@ -77,8 +81,17 @@ class Formation:
         return out
 
     def q_scalar(self, q1: float, q2: float) -> float:
-        """q_i with Q_i = q_i I5 = lambda_max(Qf) I5 (docs/method.md 4 [reading])."""
-        return float(np.linalg.eigvalsh(self.qf(q1, q2)).max())
+        """q_i with Q_i = q_i I5 = lambda_max(Qf) I5 (docs/method.md 4 [reading]), worked out
+        once per pair of weights: at 200 robots the 1000 x 1000 eigenvalues took 70 ms of
+        every sample (the controller asks each sample, the log each record)."""
+        key = (float(q1), float(q2))
+        if key not in self._q_scalars:
+            self._q_scalars[key] = float(np.linalg.eigvalsh(self.qf(q1, q2)).max())
+        return self._q_scalars[key]
+
+    @cached_property
+    def _q_scalars(self) -> dict[tuple[float, float], float]:
+        return {}
 
 
 def validate(f: Formation) -> None:

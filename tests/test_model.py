@@ -126,6 +126,11 @@ def test_formation_matrices_for_example_1():
     np.testing.assert_allclose(qf[6:, 6:], np.eye(9))
     # lambda_max(D^T D) = 2 + sqrt(3) (characteristic polynomial by hand), times q1 = 2.
     assert f.q_scalar(2.0, 1.0) == pytest.approx(2 * (2 + np.sqrt(3)))
+    # Worked out once per pair of weights (and places once): new weights, new answers.
+    assert f.q_scalar(1.0, 9.0) == 9.0 and f.q_scalar(3.0, 1.0) == pytest.approx(3 * (2 + np.sqrt(3)))
+    assert f.q_scalar(2.0, 1.0) == pytest.approx(2 * (2 + np.sqrt(3)))
+    with pytest.raises(ValueError):
+        f.places[1] = 0.0  # shared, so read-only
 
 
 def test_hbar_sums_to_the_global_cost():
