@@ -60,20 +60,19 @@ class ControllerSettings:
     keep_apart: bool = True
     """Keep every pair of robots apart, and let a robot with another in its way pass it on
     its right (`sim.separation`)."""
-    solver: str = "clarabel"
-    """Who solves the SDPs: "clarabel", or "structured" (`sim.structured_sdp`, Clarabel
-    behind it; `sim.sdp.SOLVERS`). Not yet the default: its slightly different inputs
-    leave one of the 58 random set-ups' teams short of its places at the end (seed 29:
-    five robots beyond 0.1 m, the farthest 2.1 m; in place 11.5 s later), where Clarabel's
-    arrive: rejoining its place straight for it, a robot swings across the place's line as
-    it comes within 2 m and falls back, again and again, a liveness fragility of the team
-    layer (issue 22)."""
+    solver: str = "structured"
+    """Who solves the SDPs: "structured" (`sim.structured_sdp`; Clarabel solves every
+    instance it does not finish or whose certificate fails the eigenvalue check), or
+    "clarabel" alone (`sim.sdp.SOLVERS`). The two agree to the solvers' tolerances, but the
+    team layer's choices are sensitive to such differences: with the structured solver one
+    of the 58 random set-ups (seed 29) is in place 21.5 s after its reference's arrival,
+    where Clarabel's is within 10 s, a liveness fragility of the team layer (issue 22)."""
     cover_plant_turn: bool = True
     """Solve a robot's SDP again, over a wider Omega_i(k), where its input would turn it out
     of its Omega within the step (`next_heading_errors`): Theorem 1's proof needs
     A(theta(k + 1)) in Omega_i(k) for the plant's next state, not the Euler model's. About
-    1% more solves on the random set-ups, all still safe, arriving as without it (seed 29
-    strands either way, issue 22)."""
+    1% more solves on the random set-ups, all still safe, arriving as without it (issue
+    22)."""
     kind: str = "paper"
     """Which controller decides the inputs: the paper's robust law (32), or a baseline to
     compare it with (`sim.controllers.CONTROLLERS`). The team layer and the obstacle filter

@@ -90,8 +90,8 @@ scale (tests/lmi.py) is at least -LMI_TOLERANCE. Measured: -5.1e-6 over Example 
 
 
 SOLVERS = ("clarabel", "structured")
-"""`[controller] solver`: "clarabel" alone (the default), or "structured"
-(`sim.structured_sdp`, with Clarabel behind every solve it does not finish or whose
+"""`[controller] solver`: "clarabel" alone, or "structured" (the default;
+`sim.structured_sdp`, with Clarabel behind every solve it does not finish or whose
 certificate fails the eigenvalue check)."""
 
 

@@ -159,10 +159,10 @@ def test_an_obstacle_round_trips_through_its_one_serialisation():
 
 
 def test_the_sdp_solver_is_chosen_in_the_file_and_written_back():
-    sc = parse_scenario(GOOD + '[controller]\nsolver = "structured"\n')
-    assert sc.controller.solver == "structured"
-    assert parse_scenario(scenario_toml(sc)).controller.solver == "structured"
-    assert parse_scenario(GOOD).controller.solver == "clarabel"
+    sc = parse_scenario(GOOD + '[controller]\nsolver = "clarabel"\n')
+    assert sc.controller.solver == "clarabel"
+    assert parse_scenario(scenario_toml(sc)).controller.solver == "clarabel"
+    assert parse_scenario(GOOD).controller.solver == "structured"  # the default (issue 26)
 
 
 def test_the_plant_and_the_controllers_model_are_chosen_in_the_file_and_written_back():
