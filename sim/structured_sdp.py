@@ -224,13 +224,16 @@ def _ipm(
     else:
         # Start (CVXOPT's): x least squares in A x ~ b, s = b - A x; z least norm with
         # A^T z = -q; each moved into the cone's interior by a multiple of the identity.
-        ok, chol = _cholesky(a.T @ a)
+        # Not through BLAS: OpenBLAS splits products of this size between its threads, and
+        # their sums' rounding then depends on how many it has (a run's log did, by 7e-6 m
+        # on Example 1's states after 8 s, between one BLAS thread and two).
+        ok, chol = _cholesky(_gram(a))
         if not ok:
             return 3, 0
-        x[:] = _cho_solve(chol, a.T @ b)
-        ax = a @ x
+        x[:] = _cho_solve(chol, _at_times(nz_ptr, nz_row, nz_val, b))
+        ax = _a_times(nz_ptr, nz_row, nz_val, x, rows)
         s_nn, s_m = h_nn - ax[:p], h_m - _mat(ax, p, row_block, row_i, row_j, row_w, nb, d)
-        ay = a @ _cho_solve(chol, -q)
+        ay = _a_times(nz_ptr, nz_row, nz_val, _cho_solve(chol, -q), rows)
         z_nn, z_m = ay[:p].copy(), _mat(ay, p, row_block, row_i, row_j, row_w, nb, d)
         _into_interior(s_nn, s_m, sizes)
         _into_interior(z_nn, z_m, sizes)
@@ -407,6 +410,25 @@ def _a_times(nz_ptr, nz_row, nz_val, x, rows):
         for e in range(nz_ptr[j], nz_ptr[j + 1]):
             out[nz_row[e]] += nz_val[e] * xj
     return out
+
+
+@njit(cache=True, nogil=True)
+def _gram(a):
+    """A^T A, summed over A's rows in order, each row's nonzero entries only."""
+    rows, n = a.shape
+    g = np.zeros((n, n))
+    cols = np.empty(n, np.int64)
+    for r in range(rows):
+        m = 0
+        for j in range(n):
+            if a[r, j] != 0.0:
+                cols[m] = j
+                m += 1
+        for u in range(m):
+            v = a[r, cols[u]]
+            for w in range(m):
+                g[cols[u], cols[w]] += v * a[r, cols[w]]
+    return g
 
 
 @njit(cache=True, nogil=True)

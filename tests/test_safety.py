@@ -362,3 +362,20 @@ def test_every_pair_of_overlapping_robots_is_a_collision(example1):
     _, m, _ = run(replace(example1, initial_states=start, obstacles=()), 1.0)
     pairs = {(c["robot"], c["other_robot"]) for c in m.collisions}
     assert {(1, 2), (1, 3)} <= pairs and (2, 3) not in pairs
+
+
+def test_a_run_is_the_same_with_one_blas_thread_or_two(example1):
+    """The structured solver's first point once came from BLAS products large enough for
+    OpenBLAS to split between its threads: Example 1's states after 8 s differed by 7e-6 m
+    between a process with one BLAS thread (the command line's) and one with two (a
+    notebook's, a test's). Now the same to the bit."""
+    import scipy.linalg  # noqa: F401  (the OpenBLAS the kernel calls, loaded so the limit reaches it)
+    from threadpoolctl import threadpool_limits
+
+    logs = []
+    for threads in (1, 2):
+        with threadpool_limits(threads, user_api="blas"):
+            logs.append(run(example1, 8.0)[2])
+    assert (logs[0]["sdp_solver"] == "structured").any()
+    for key in ("state", "input", "dense_state"):
+        np.testing.assert_array_equal(logs[0][key], logs[1][key], err_msg=key)
