@@ -32,7 +32,7 @@ SETTLE = 30.0
 """s the run goes on after the reference has passed x = 20 m: a team held back by a replan
 late in the run closes up then (seed 6 of the benchmark's 8 was 0.126 m off at the
 reference's arrival and 0.007 m one second later), and so does one the team layer kept
-rejoining: with the structured solver seed 29's team of 8 is in place for good 21.5 s after
+rejoining: with the structured solver seed 29's team of 8 is in place for good 20.5 s after
 the reference's arrival (10 s were given until the structured solver became the default;
 every other seed is in place by 10 s with either solver). What the property asks is that
 no robot is stranded, not a deadline."""

@@ -65,7 +65,7 @@ class ControllerSettings:
     instance it does not finish or whose certificate fails the eigenvalue check), or
     "clarabel" alone (`sim.sdp.SOLVERS`). The two agree to the solvers' tolerances, but the
     team layer's choices are sensitive to such differences: with the structured solver one
-    of the 58 random set-ups (seed 29) is in place 21.5 s after its reference's arrival,
+    of the 58 random set-ups (seed 29) is in place 20.5 s after its reference's arrival,
     where Clarabel's is within 10 s, a liveness fragility of the team layer (issue 22)."""
     cover_plant_turn: bool = True
     """Solve a robot's SDP again, over a wider Omega_i(k), where its input would turn it out

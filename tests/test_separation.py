@@ -363,6 +363,6 @@ def test_random_setups_keep_apart_and_arrive(seeds):
     # Seed 29 (8 robots) once left one robot 2.4 m off its place at the end: rejoining from
     # behind at 1 m/s faster than its place, it was held within about 2 m of it again and
     # again by the robots it closed up on (sim.separation.CATCH_UP). With the structured
-    # solver its team is in place 21.5 s after the reference's arrival (random_setups.SETTLE).
+    # solver its team is in place 20.5 s after the reference's arrival (random_setups.SETTLE).
     stranded = [o for o in outcomes if not o.arrived]
     assert not stranded, stranded
