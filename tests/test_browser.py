@@ -57,8 +57,11 @@ def live():
         yield app, f"http://127.0.0.1:{http_port}", f"http://127.0.0.1:{viser_port}"
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def browser():
+    """A new chromium for each test: in one for the whole module, the page of the test after
+    the six whole runs found no canvas on its third tab (software GL), and each test after it
+    failed too, whereas each passed on its own."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
