@@ -251,14 +251,18 @@ def pursuit_points(positions: np.ndarray, trail: np.ndarray, places: np.ndarray)
     nearest to the robot; for a robot within CARROT of its place (places (B, 5)), the point
     CARROT ahead of the place along its heading (aimed at the place itself, a robot a metre
     behind it weaved about its path)."""
-    heading = np.stack([np.cos(places[:, 2]), np.sin(places[:, 2])], axis=1)
-    out = places[:, :2] + CARROT * heading
+    out = ahead_of(places)
     for b, path in enumerate(np.swapaxes(trail, 0, 1)):
         gone = np.linalg.norm(path - positions[b], axis=1)
         ahead = np.flatnonzero((np.arange(len(path)) > np.argmin(gone)) & (gone >= CARROT))
         if len(ahead):
             out[b] = path[ahead[0]]
     return out
+
+
+def ahead_of(places: np.ndarray) -> np.ndarray:
+    """The points (B, 2) CARROT ahead of places (B, 5) along their headings."""
+    return places[:, :2] + CARROT * np.stack([np.cos(places[:, 2]), np.sin(places[:, 2])], axis=1)
 
 
 def pursuit_torques(
@@ -301,11 +305,12 @@ def steer(
     passes clear of (Example 1's robot 2 behind the leader at the start), keeps the paper's
     input. An engaged robot with another in its way (`give_way`) passes it on its right,
     while it is in the way. An engaged robot more than REJOIN_FAR from its place rejoins it
-    until it is within REJOIN_NEAR: straight for it while that way is WAY_CLEAR of the
-    obstacles and the obstacle filter has not braked it, else along the path its place took
-    (which the planner kept clear of them). Far behind its place and turned round by the
-    layer, the paper's SDP and its fallback took turns with saturated torques and the robot
-    circled for good (random set-up 2: 44 m behind after 56 s)."""
+    until it is within REJOIN_NEAR: straight for it (within REJOIN_FAR of it, for the point
+    CARROT ahead of it) while that way is WAY_CLEAR of the obstacles and the obstacle filter
+    has not braked it, else along the path its place took (which the planner kept clear of
+    them). Far behind its place and turned round by the layer, the paper's SDP and its
+    fallback took turns with saturated torques and the robot circled for good (random set-up
+    2: 44 m behind after 56 s)."""
     blocker, target = give_way(state[:, :2], places[:, :2], radii)
     blocker = np.where(engaged | (last.giving_way >= 0), blocker, -1)
     error = np.linalg.norm(places[:, :2] - state[:, :2], axis=1)
@@ -320,6 +325,12 @@ def steer(
         return u, memory
     follow = on_trail & (blocker < 0)
     target[follow] = pursuit_points(state[follow, :2], trail[:, follow], places[follow])
+    # Straight for a place within REJOIN_FAR of it: CARROT ahead of the place, as on the
+    # trail. Aimed at the place itself, a robot behind it weaved about the place's path
+    # 1.0-1.45 m off, never within REJOIN_NEAR, rejoining for good (random set-up 2's robot
+    # 3). Within CARROT instead, set-ups 18 and 29 ended 6.7 m and 1.0 m short.
+    near = rejoining & ~on_trail & (blocker < 0) & (error < REJOIN_FAR)
+    target[near] = ahead_of(places[near])
     out = u.copy()
     speed = np.abs(places[steering, 3]) + np.minimum(CATCH_UP, 0.5 * error[steering])
     out[steering] = pursuit_torques(state[steering], target[steering], speed, params, period)
@@ -411,15 +422,8 @@ def keep_apart(
         out = []
         for j in neighbours[i]:
             theirs, s = chosen.get(j, (braking, slot[j]))
-            need_ij = _required(state[:, :2], radii, np.array([i]), np.array([j]))[0]
-            far = box_gaps(mine, rows, theirs, np.array([s]))[0] - need_ij
-            # Boxes apart: every row keeps apart (a crowd's robots have many neighbours, few near).
-            gap = (
-                np.full(len(rows), far)
-                if far >= 0.0
-                else least_gaps(mine, rows, theirs, np.full(len(rows), s)) - need_ij
-            )
-            out.append(gap)
+            need_ij = _required(state[:, :2], radii, np.array([i]), np.array([j]))
+            out.append(checked_gaps(mine, rows, theirs, np.full(len(rows), s), np.repeat(need_ij, len(rows))))
         return np.stack(out)
 
     while True:
