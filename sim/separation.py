@@ -419,12 +419,22 @@ def keep_apart(
     def gaps_to_neighbours(i: int, mine: Futures, rows: np.ndarray, chosen: dict[int, tuple[Futures, int]]):
         """(neighbours, len(rows)): robot i's futures `rows` of `mine` against the futures
         chosen so far, and the braking futures of the robots still to choose, less r + delta."""
-        out = []
-        for j in neighbours[i]:
+        js = np.array(neighbours[i])
+        need = _required(state[:, :2], radii, np.full(len(js), i), js)
+        # One call per set of futures checked against (the chosen, the braking), not one per
+        # neighbour: the pairs' numbers are the same, the loop was half of team50's layer.
+        groups: dict[int, tuple[Futures, list[int], list[int]]] = {}
+        for k, j in enumerate(neighbours[i]):
             theirs, s = chosen.get(j, (braking, slot[j]))
-            need_ij = _required(state[:, :2], radii, np.array([i]), np.array([j]))
-            out.append(checked_gaps(mine, rows, theirs, np.full(len(rows), s), np.repeat(need_ij, len(rows))))
-        return np.stack(out)
+            _, ks, ss = groups.setdefault(id(theirs), (theirs, [], []))
+            ks.append(k)
+            ss.append(int(s))
+        out = np.empty((len(js), len(rows)))
+        for theirs, ks, ss in groups.values():
+            r = len(rows)
+            gaps = checked_gaps(mine, np.tile(rows, len(ks)), theirs, np.repeat(ss, r), np.repeat(need[ks], r))
+            out[ks] = gaps.reshape(len(ks), r)
+        return out
 
     while True:
         chosen: dict[int, tuple[Futures, int]] = {k: (nominal, slot[k]) for k in neighbours if k not in conflicted}
