@@ -422,7 +422,7 @@ def keep_apart(
         js = np.array(neighbours[i])
         need = _required(state[:, :2], radii, np.full(len(js), i), js)
         # One call per set of futures checked against (the chosen, the braking), not one per
-        # neighbour: the pairs' numbers are the same, the loop was half of team50's layer.
+        # neighbour: the pairs' numbers are the same, and team50's layer takes 0.84 of the time.
         groups: dict[int, tuple[Futures, list[int], list[int]]] = {}
         for k, j in enumerate(neighbours[i]):
             theirs, s = chosen.get(j, (braking, slot[j]))
