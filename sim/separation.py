@@ -429,9 +429,8 @@ def keep_apart(
             _, ks, ss = groups.setdefault(id(theirs), (theirs, [], []))
             ks.append(k)
             ss.append(int(s))
-        out = np.empty((len(js), len(rows)))
+        out, r = np.empty((len(js), len(rows))), len(rows)
         for theirs, ks, ss in groups.values():
-            r = len(rows)
             gaps = checked_gaps(mine, np.tile(rows, len(ks)), theirs, np.repeat(ss, r), np.repeat(need[ks], r))
             out[ks] = gaps.reshape(len(ks), r)
         return out
