@@ -413,8 +413,8 @@ def test_random_setups_keep_apart_and_arrive(seeds):
     """The bench's quick set-ups (seeds 0-7: 6 of 8 had robots overlapping, up to 0.52 m
     deep) and 49 more (seed 56 below): no two discs touch, nothing touches an obstacle, no
     torque beyond a limit, every robot within 0.1 m of its place at the end where there is
-    room. Seed 50's
-    first plan once never ended in HiGHS (a RINS/RENS sub-MIP: 26+ minutes; now 116 s in all)."""
+    room. Seed 50's first plan once never ended in HiGHS (a RINS/RENS sub-MIP: 26+ minutes;
+    now 116 s in all)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
