@@ -13,10 +13,12 @@ its regenerated references.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+
+if TYPE_CHECKING:
+    from scipy.interpolate import CubicSpline
 
 
 class Reference(Protocol):
@@ -141,6 +143,10 @@ class WaypointPath:
     speed: float = 1.0
 
     def _spline(self) -> CubicSpline:
+        # Imported here: scipy.interpolate is a tenth of a second of every process's start,
+        # and only this kind of reference needs it.
+        from scipy.interpolate import CubicSpline
+
         pts = np.asarray(self.points, float)
         chord = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         times = np.concatenate([[0.0], np.cumsum(chord)]) / self.speed

@@ -15,15 +15,17 @@ with P = alpha2 Z^-1, K = Y Z^-1 and the worst disturbance (29)
 w* = g^-2 (r I - g^-2 B1^T P B1)^-1 B1^T P (A e + B2 u).
 
 Each problem is modelled once per vertex count in cvxpy, with the data, the weights and
-the vertices as one parameter vector (DPP), and its Clarabel data read once as an
-affine map of that vector (`_compile`); a solve is a matrix product, the data replaced in
-the thread's Clarabel solver, and one call of Clarabel, which releases the GIL.
-Retuning needs no rebuild. With solver "structured" the same data go first to `structured_sdp`, an
-interior-point method for this one cone program (numba, also without the GIL); its answer
-is used only after the eigenvalue check of (27a)-(27e), and Clarabel solves whatever it
-does not finish or whose certificate fails (`RobotSdp.solve`, `SdpResult.solver`). Each
-robot's solve starts from an early iterate of its last one (`SdpResult.iterate`, kept per
-robot by the controller): 12 iterations instead of 19-20 on Example 1, the same optimum.
+the vertices as one parameter vector (DPP), and its Clarabel data read once as an affine
+map of that vector (`cone_program`); a solve is a matrix product, the data replaced in
+the thread's Clarabel solver, and one call of Clarabel, which releases the GIL. Retuning
+needs no rebuild. The edge may keep those data between processes (a `ProgramStore`): a
+process that finds them there never imports cvxpy. With solver "structured" the same
+data go first to `structured_sdp`, an interior-point method for this one cone program
+(numba, also without the GIL); its answer is used only after the eigenvalue check of
+(27a)-(27e), and Clarabel solves whatever it does not finish or whose certificate fails
+(`RobotSdp.solve`, `SdpResult.solver`). Each robot's solve starts from an early iterate
+of its last one (`SdpResult.iterate`, kept per robot by the controller): 12 iterations
+instead of 19-20 on Example 1, the same optimum.
 
 Numerics (docs/method.md 2): as the error vanishes alpha2 and Z go to zero and the SDP degenerates.
 The SDP is homogeneous in the error: replacing e by e/s and the bounds by lo/s, hi/s
@@ -43,16 +45,15 @@ status, and the caller decides the fallback.
 from __future__ import annotations
 
 import functools
+import hashlib
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
+from typing import Any, Protocol
 
 import clarabel
-import cvxpy as cp
 import numpy as np
-from cvxpy.lin_ops.lin_op import CONSTANT_ID
-from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
-from cvxpy.reductions.solvers.conic_solvers.conic_solver import ConicSolver
 from scipy import sparse
 
 from sim import structured_sdp
@@ -62,7 +63,23 @@ STRICT_EPS = 1e-7
 BOUND_CAP = 1e4
 SCALE_FLOOR = 1e-6
 """Errors below this (m, rad, ...) are solved at this scale: 1e-9 made Clarabel fail."""
-OK_STATUSES = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+OPTIMAL, OPTIMAL_INACCURATE, SOLVER_ERROR = "optimal", "optimal_inaccurate", "solver_error"
+OK_STATUSES = (OPTIMAL, OPTIMAL_INACCURATE)
+CLARABEL_STATUSES = {
+    "Solved": OPTIMAL,
+    "PrimalInfeasible": "infeasible",
+    "DualInfeasible": "unbounded",
+    "AlmostSolved": OPTIMAL_INACCURATE,
+    "AlmostPrimalInfeasible": "infeasible_inaccurate",
+    "AlmostDualInfeasible": "unbounded_inaccurate",
+    "MaxIterations": "user_limit",
+    "MaxTime": "user_limit",
+    "NumericalError": SOLVER_ERROR,
+    "InsufficientProgress": SOLVER_ERROR,
+    "Unsolved": SOLVER_ERROR,
+}
+"""A solve's status in cvxpy's words (cvxpy's own map of Clarabel's statuses, the same
+strings: tests/test_sdp.py checks it against cvxpy's), so that a solve needs no cvxpy."""
 SOLVER_OPTS: dict = {
     "tol_gap_abs": 1e-6,
     "tol_gap_rel": 1e-6,
@@ -254,8 +271,10 @@ def worst_disturbance(p: np.ndarray, b1: np.ndarray, x_next: np.ndarray, weights
     return g2 * np.linalg.solve(m, b1.T @ p @ x_next)
 
 
-def _symmetric(vec: cp.Expression, n: int) -> cp.Expression:
-    """The n x n symmetric matrix whose lower triangle, column by column, is vec."""
+def _symmetric(vec: Any, n: int) -> Any:
+    """The n x n symmetric matrix whose lower triangle, column by column, is vec (cvxpy)."""
+    import cvxpy as cp
+
     rows, cols = _lower_triangle(n)
     place = np.zeros((n * n, len(rows)))
     place[rows + n * cols, np.arange(len(rows))] = 1.0
@@ -273,9 +292,10 @@ def _lower_triangle(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclass(frozen=True)
-class _ConeProgram:
+class ConeProgram:
     """Clarabel's data of the SDP as an affine function of the parameter vector theta:
-    A(theta) = csc(a_values @ [theta, 1], a_indices, a_indptr), b(theta) = b_values @ [theta, 1]."""
+    A(theta) = csc(a_values @ [theta, 1], a_indices, a_indptr), b(theta) = b_values @ [theta, 1],
+    with the cones' sizes (zero, nonneg, soc, psd) as cvxpy made them."""
 
     q: np.ndarray
     a_values: np.ndarray
@@ -283,13 +303,138 @@ class _ConeProgram:
     a_indptr: np.ndarray
     a_shape: tuple[int, int]
     b_values: np.ndarray
-    cones: list
-    layout: structured_sdp.ConeLayout | None
-    """The cones' shape for `structured_sdp`; None if cvxpy ever made other cones."""
+    zero: int
+    nonneg: int
+    soc: tuple[int, ...]
+    psd: tuple[int, ...]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """These data as named arrays (what a `ProgramStore` keeps)."""
+        fields = {name: np.asarray(getattr(self, name)) for name in self.__dataclass_fields__}
+        return {**fields, "soc": np.array(self.soc, np.int64), "psd": np.array(self.psd, np.int64)}
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> ConeProgram:
+        """The inverse of `arrays`; ValueError (or KeyError) if they do not make a program."""
+        program = cls(
+            q=np.asarray(arrays["q"], float),
+            a_values=np.asarray(arrays["a_values"], float),
+            a_indices=np.asarray(arrays["a_indices"], np.int64),
+            a_indptr=np.asarray(arrays["a_indptr"], np.int64),
+            a_shape=(int(arrays["a_shape"][0]), int(arrays["a_shape"][1])),
+            b_values=np.asarray(arrays["b_values"], float),
+            zero=int(arrays["zero"]),
+            nonneg=int(arrays["nonneg"]),
+            soc=tuple(int(k) for k in arrays["soc"]),
+            psd=tuple(int(k) for k in arrays["psd"]),
+        )
+        rows, cols = program.a_shape
+        width = program.b_values.shape[1] if program.b_values.ndim == 2 else -1
+        cone_rows = program.zero + program.nonneg + sum(program.soc) + sum(k * (k + 1) // 2 for k in program.psd)
+        if not (
+            program.q.shape == (cols,)
+            and program.a_indptr.shape == (cols + 1,)
+            and program.a_values.shape == (program.a_indices.shape[0], width)
+            and program.a_indptr[-1] == program.a_indices.shape[0]
+            and program.b_values.shape[0] == rows == cone_rows
+            and np.all((program.a_indices >= 0) & (program.a_indices < rows))
+        ):
+            raise ValueError("the arrays do not make one cone program")
+        return program
+
+    @functools.cached_property
+    def cones(self) -> list:
+        """Clarabel's cones."""
+        cones = [clarabel.ZeroConeT(self.zero)] if self.zero else []
+        cones += [clarabel.NonnegativeConeT(self.nonneg)] if self.nonneg else []
+        cones += [clarabel.SecondOrderConeT(k) for k in self.soc]
+        return cones + [clarabel.PSDTriangleConeT(k) for k in self.psd]
+
+    @functools.cached_property
+    def layout(self) -> structured_sdp.ConeLayout | None:
+        """The cones' shape for `structured_sdp`; None if cvxpy ever made other cones."""
+        return None if self.zero or self.soc else structured_sdp.cone_layout(self.nonneg, self.psd)
 
 
-def _compile(problem: cp.Problem, theta: cp.Parameter) -> _ConeProgram:
-    """Clarabel's (q, A, b) of `problem` as affine maps of theta, read from cvxpy once.
+class ProgramStore(Protocol):
+    """Where compiled cone programs are kept between processes (the edge's, on disk:
+    `formation_sim.program_store`); this package only asks and hands over arrays."""
+
+    def load(self, key: str) -> Mapping[str, np.ndarray] | None: ...
+
+    def save(self, key: str, arrays: Mapping[str, np.ndarray]) -> None: ...
+
+
+@dataclass(frozen=True)
+class SdpModel:
+    """The cvxpy model of (27) for one vertex count: the parameter vector theta and the
+    variable vector x (see `RobotSdp`)."""
+
+    problem: Any
+    theta: Any
+    x: Any
+
+
+def sdp_model(b1: np.ndarray, b2: np.ndarray, n_vertices: int) -> SdpModel:
+    """(27a)-(27e) in cvxpy, with the data, weights and vertices as one parameter vector
+    (DPP). cvxpy is imported here, not at the module's top: importing it takes 0.5-0.9 s
+    of a process's start, and a run whose programs come from a `ProgramStore` needs none."""
+    import cvxpy as cp
+
+    n, m = b2.shape
+    w = b1.shape[1]
+    bbt = b1 @ b1.T
+    tri = n * (n + 1) // 2
+    # One parameter vector: [A e (n), the vertices stacked (L n x n, row-major), lo (m),
+    # hi (m), Hbar, sqrt(q3), sqrt(q_i), r, 1/gamma, 1/(gamma^2 r)].
+    theta = cp.Parameter(n + n * n * n_vertices + 2 * m + 6)
+    ae = theta[:n]
+    at = n + n * n * n_vertices
+    stacked = cp.reshape(theta[n:at], (n * n_vertices, n), order="C")
+    lo, hi = theta[at : at + m], theta[at + m : at + 2 * m]
+    hbar, sqrt_q3, sqrt_qi, r, g_inv, w_scale = (theta[at + 2 * m + k] for k in range(6))
+    # One variable vector: [alpha1, alpha2, u (m), Z (lower triangle), Y (m x n, by
+    # columns), S (lower triangle)], so a solution is read by slicing (`RobotSdp`).
+    x = cp.Variable(2 + m + tri + m * n + tri)
+    a1, a2, u = x[0], x[1], x[2 : 2 + m]
+    z = _symmetric(x[2 + m : 2 + m + tri], n)
+    y = cp.reshape(x[2 + m + tri : 2 + m + tri + m * n], (m, n), order="F")
+    s = _symmetric(x[2 + m + tri + m * n :], n)
+
+    x_next = cp.reshape(ae + b2 @ u, (n, 1), order="F")
+    u_col = cp.reshape(u, (m, 1), order="F")
+    z_w = z - a2 * (w_scale * bbt)
+    cons = [
+        a2 >= ALPHA2_MIN,
+        cp.bmat(
+            [
+                [cp.reshape(a1 - hbar, (1, 1), order="F"), sqrt_q3 * u_col.T],
+                [sqrt_q3 * u_col, np.eye(m)],
+            ]
+        )
+        >> 0,  # (27a)
+        cp.bmat([[np.ones((1, 1)), x_next.T], [x_next, z_w]]) >> 0,  # (27b)
+        cp.bmat([[r * a2 * np.eye(w), g_inv * a2 * b1.T], [g_inv * a2 * b1, z]]) >> STRICT_EPS * np.eye(w + n),  # (27c)
+        u >= lo,  # (27e)
+        u <= hi,
+    ]
+    # (27d), in an equivalent smaller form: with G = (q_i Z Z + q3 Y^T Y) / alpha2,
+    # Schur on the alpha2 blocks turns (27d) into [[Z - G, X_n^T], [X_n, Zw]] >= 0,
+    # X_n = A_n Z + B2 Y. One shared S >= G (a 12x12 LMI, by Schur again) and
+    # [[Z - S, X_n^T], [X_n, Zw]] >= 0 per vertex (10x10) hold iff (27d) holds
+    # (S = G one way, Z - G >= Z - S the other), and cost a fraction of L 17x17 cones.
+    gains = cp.vstack([sqrt_qi * z, sqrt_q3 * y])
+    cons.append(cp.bmat([[s, gains.T], [gains, a2 * np.eye(n + m)]]) >> 0)
+    for k in range(n_vertices):
+        x_n = stacked[n * k : n * (k + 1), :] @ z + b2 @ y
+        cons.append(cp.bmat([[z - s, x_n.T], [x_n, z_w]]) >> 0)
+    problem = cp.Problem(cp.Minimize(a1 + a2), cons)
+    assert problem.is_dcp(dpp=True)
+    return SdpModel(problem, theta, x)
+
+
+def cone_program(model: SdpModel) -> ConeProgram:
+    """Clarabel's (q, A, b) of the model as affine maps of theta, read from cvxpy once.
 
     A DPP problem's canonical data are affine in its parameters, and cvxpy keeps that map
     as a tensor (the data's values = tensor @ [theta, 1], in a fixed sparsity pattern): it
@@ -297,6 +442,11 @@ def _compile(problem: cp.Problem, theta: cp.Parameter) -> _ConeProgram:
     before, took 0.08 s for 3 vertices and 0.47 s for 12). A solve is then one small matrix
     product and Clarabel's own call: cvxpy's per-solve work (parameters in, solution out,
     about 2.5 ms here, holding the GIL) is gone, and two threads solve two SDPs at once."""
+    import cvxpy as cp
+    from cvxpy.lin_ops.lin_op import CONSTANT_ID
+    from cvxpy.reductions.solvers.conic_solvers.conic_solver import ConicSolver
+
+    problem, theta = model.problem, model.theta
     theta.value = np.zeros(theta.size)
     data = problem.get_problem_data(cp.CLARABEL)[0]
     param_prog = data[cp.settings.PARAM_PROB]
@@ -314,13 +464,11 @@ def _compile(problem: cp.Problem, theta: cp.Parameter) -> _ConeProgram:
     if np.any(q_map[:, :-1]):
         raise ValueError("the objective must not depend on the parameters")
     dims = data[ConicSolver.DIMS]
-    cones = [clarabel.ZeroConeT(dims.zero)] if dims.zero else []
-    cones += [clarabel.NonnegativeConeT(dims.nonneg)] if dims.nonneg else []
-    cones += [clarabel.SecondOrderConeT(k) for k in dims.soc]
-    cones += [clarabel.PSDTriangleConeT(k) for k in dims.psd]
     if dims.exp or dims.p3d or getattr(dims, "pnd", None):
         raise ValueError("unexpected cones in the SDP")
-    return _ConeProgram(
+    if n_var != model.x.size:
+        raise ValueError("cvxpy added variables of its own; the solution could not be read")
+    return ConeProgram(
         # Clarabel's form is A x + s = b: cvxpy's tensor holds -A (ConicSolver.apply).
         q=q_map[:n_var, -1].copy(),
         a_values=-values[:in_a],
@@ -328,74 +476,29 @@ def _compile(problem: cp.Problem, theta: cp.Parameter) -> _ConeProgram:
         a_indptr=indptr[: n_var + 1].astype(np.int64),
         a_shape=(rows, n_var),
         b_values=b_values,
-        cones=cones,
-        layout=None if dims.zero or dims.soc else structured_sdp.cone_layout(int(dims.nonneg), tuple(dims.psd)),
+        zero=int(dims.zero),
+        nonneg=int(dims.nonneg),
+        soc=tuple(int(k) for k in dims.soc),
+        psd=tuple(int(k) for k in dims.psd),
     )
 
 
 class RobotSdp:
-    """The SDP (27a)-(27e) for a fixed vertex count: modelled once in cvxpy, solved by
-    Clarabel directly (`_compile`). A solve's result depends on its input alone (each
-    thread keeps a Clarabel solver whose data it replaces, equal to the bit to a new one),
-    so one instance serves every robot, from any thread."""
+    """The SDP (27a)-(27e) for a fixed vertex count, solved from its cone program (built
+    once from the cvxpy model, `cone_program`, or given). A solve's result depends on its
+    input alone (each thread keeps a Clarabel solver whose data it replaces, equal to the
+    bit to a new one), so one instance serves every robot, from any thread."""
 
-    def __init__(self, b1: np.ndarray, b2: np.ndarray, n_vertices: int) -> None:
+    def __init__(self, b1: np.ndarray, b2: np.ndarray, n_vertices: int, program: ConeProgram | None = None) -> None:
         self.b1, self.b2, self.n_vertices = b1, b2, n_vertices
         n, m = b2.shape
-        w = b1.shape[1]
-        bbt = b1 @ b1.T
         tri = n * (n + 1) // 2
-        # One parameter vector: [A e (n), the vertices stacked (L n x n, row-major), lo (m),
-        # hi (m), Hbar, sqrt(q3), sqrt(q_i), r, 1/gamma, 1/(gamma^2 r)].
-        self.theta = theta = cp.Parameter(n + n * n * n_vertices + 2 * m + 6)
-        ae = theta[:n]
-        at = n + n * n * n_vertices
-        stacked = cp.reshape(theta[n:at], (n * n_vertices, n), order="C")
-        lo, hi = theta[at : at + m], theta[at + m : at + 2 * m]
-        hbar, sqrt_q3, sqrt_qi, r, g_inv, w_scale = (theta[at + 2 * m + k] for k in range(6))
-        # One variable vector: [alpha1, alpha2, u (m), Z (lower triangle), Y (m x n, by
-        # columns), S (lower triangle)], so a solution is read by slicing.
-        self._size = 2 + m + tri + m * n + tri
-        self.x = x = cp.Variable(self._size)
-        a1, a2, u = x[0], x[1], x[2 : 2 + m]
-        z = _symmetric(x[2 + m : 2 + m + tri], n)
-        y = cp.reshape(x[2 + m + tri : 2 + m + tri + m * n], (m, n), order="F")
-        s = _symmetric(x[2 + m + tri + m * n :], n)
+        self._size = 2 + m + tri + m * n + tri  # sdp_model's x
         self._slices = (slice(2, 2 + m), slice(2 + m, 2 + m + tri), slice(2 + m + tri, 2 + m + tri + m * n))
-
-        x_next = cp.reshape(ae + b2 @ u, (n, 1), order="F")
-        u_col = cp.reshape(u, (m, 1), order="F")
-        z_w = z - a2 * (w_scale * bbt)
-        cons = [
-            a2 >= ALPHA2_MIN,
-            cp.bmat(
-                [
-                    [cp.reshape(a1 - hbar, (1, 1), order="F"), sqrt_q3 * u_col.T],
-                    [sqrt_q3 * u_col, np.eye(m)],
-                ]
-            )
-            >> 0,  # (27a)
-            cp.bmat([[np.ones((1, 1)), x_next.T], [x_next, z_w]]) >> 0,  # (27b)
-            cp.bmat([[r * a2 * np.eye(w), g_inv * a2 * b1.T], [g_inv * a2 * b1, z]])
-            >> STRICT_EPS * np.eye(w + n),  # (27c)
-            u >= lo,  # (27e)
-            u <= hi,
-        ]
-        # (27d), in an equivalent smaller form: with G = (q_i Z Z + q3 Y^T Y) / alpha2,
-        # Schur on the alpha2 blocks turns (27d) into [[Z - G, X_n^T], [X_n, Zw]] >= 0,
-        # X_n = A_n Z + B2 Y. One shared S >= G (a 12x12 LMI, by Schur again) and
-        # [[Z - S, X_n^T], [X_n, Zw]] >= 0 per vertex (10x10) hold iff (27d) holds
-        # (S = G one way, Z - G >= Z - S the other), and cost a fraction of L 17x17 cones.
-        gains = cp.vstack([sqrt_qi * z, sqrt_q3 * y])
-        cons.append(cp.bmat([[s, gains.T], [gains, a2 * np.eye(n + m)]]) >> 0)
-        for k in range(n_vertices):
-            x_n = stacked[n * k : n * (k + 1), :] @ z + b2 @ y
-            cons.append(cp.bmat([[z - s, x_n.T], [x_n, z_w]]) >> 0)
-        self.problem = cp.Problem(cp.Minimize(a1 + a2), cons)
-        assert self.problem.is_dcp(dpp=True)
-        self._program = _compile(self.problem, theta)
-        if self._program.a_shape[1] != self._size:
-            raise ValueError("cvxpy added variables of its own; the solution could not be read")
+        self._program = cone_program(self.model) if program is None else program
+        theta_size = n + n * n * n_vertices + 2 * m + 6  # sdp_model's theta
+        if self._program.a_shape[1] != self._size or self._program.b_values.shape[1] != theta_size + 1:
+            raise ValueError(f"the cone program is not this SDP's ({n_vertices} vertices)")
         self._no_quadratic = sparse.csc_matrix((self._size, self._size))
         self._settings = clarabel.DefaultSettings()
         self._settings.verbose = False
@@ -403,6 +506,15 @@ class RobotSdp:
             setattr(self._settings, key, value)
         self._solvers = threading.local()
         """Each thread's Clarabel solver of this problem, its data replaced at every solve."""
+
+    @functools.cached_property
+    def model(self) -> SdpModel:
+        """The cvxpy model behind the cone program (built when first asked for)."""
+        return sdp_model(self.b1, self.b2, self.n_vertices)
+
+    @property
+    def program(self) -> ConeProgram:
+        return self._program
 
     def parameters(self, data: SdpInput, weights: Weights, q_i: float) -> tuple[np.ndarray, float]:
         """theta for `data` at unit error scale, and the scale s (see the module's Numerics)."""
@@ -456,7 +568,7 @@ class RobotSdp:
             )
             iterate = found.iterate
             if found.converged:
-                status = cp.OPTIMAL if found.reason == "solved" else cp.OPTIMAL_INACCURATE
+                status = OPTIMAL if found.reason == "solved" else OPTIMAL_INACCURATE
                 res = self._result(status, found.x, scale, start, time.perf_counter() - start, "structured")
                 res, holds = self._checked(res, data, weights, q_i)
                 if holds:
@@ -470,7 +582,7 @@ class RobotSdp:
             else:  # same pattern, new values: the same as a new solver (SOLVER_OPTS), without its set-up
                 clarabel_solver.update(A=a_values, b=b)
             solution = clarabel_solver.solve()
-            status = CLARABEL.STATUS_MAP.get(str(solution.status), cp.SOLVER_ERROR)
+            status = CLARABEL_STATUSES.get(str(solution.status), SOLVER_ERROR)
             solver_time = float(solution.solve_time)
         except (RuntimeError, ValueError) as exc:  # Clarabel's own errors
             self._solvers.solver = None  # the next solve starts from a new solver
@@ -509,16 +621,48 @@ class RobotSdp:
         return replace(res, certificate_margin=least), least >= -LMI_TOLERANCE and margins["27c"] > 0
 
 
+_program_stores: list[ProgramStore] = []
+"""The store `compiled_sdp` reads cone programs from and adds to, if the edge gave one."""
+
+
+def use_program_store(store: ProgramStore | None) -> None:
+    """Keep compiled cone programs in `store` (None: build them in each process). The
+    edge's processes give one at their start (`formation_sim.quiet.prepare_solvers`)."""
+    _program_stores[:] = [] if store is None else [store]
+    _compiled.cache_clear()
+
+
+def program_key(b1: np.ndarray, b2: np.ndarray, n_vertices: int) -> str:
+    """What names the cone program of these B1, B2 and vertex count in a `ProgramStore`."""
+    digest = hashlib.sha256()
+    for array in (b1, b2):
+        digest.update(np.ascontiguousarray(array, float).tobytes() + repr(array.shape).encode())
+    return f"{digest.hexdigest()[:24]}-{n_vertices}"
+
+
 def compiled_sdp(b1: np.ndarray, b2: np.ndarray, n_vertices: int) -> RobotSdp:
     """The SDP for these B1, B2 and vertex count, built once per process and kept: every
-    robot, thread and task of the process solves the same instance (building one takes
-    0.05-0.12 s; a cluster worker keeps its own)."""
+    robot, thread and task of the process solves the same instance. Building one from
+    cvxpy takes 0.1-0.3 s and cvxpy's import 0.5-0.9 s more; with a `ProgramStore` that
+    holds its program it takes milliseconds (a cluster worker keeps its own)."""
     return _compiled(b1.tobytes(), b1.shape, b2.tobytes(), b2.shape, n_vertices)
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(b1: bytes, b1_shape: tuple, b2: bytes, b2_shape: tuple, n_vertices: int) -> RobotSdp:
-    return RobotSdp(np.frombuffer(b1).reshape(b1_shape), np.frombuffer(b2).reshape(b2_shape), n_vertices)
+def _compiled(b1_bytes: bytes, b1_shape: tuple, b2_bytes: bytes, b2_shape: tuple, n_vertices: int) -> RobotSdp:
+    b1, b2 = np.frombuffer(b1_bytes).reshape(b1_shape), np.frombuffer(b2_bytes).reshape(b2_shape)
+    key = program_key(b1, b2, n_vertices)
+    for store in _program_stores:
+        arrays = store.load(key)
+        if arrays is not None:
+            try:
+                return RobotSdp(b1, b2, n_vertices, ConeProgram.from_arrays(arrays))
+            except (KeyError, ValueError, TypeError, IndexError):
+                pass  # not a program of this SDP (a damaged or foreign entry): built again below
+    sdp = RobotSdp(b1, b2, n_vertices)
+    for store in _program_stores:
+        store.save(key, sdp.program.arrays())
+    return sdp
 
 
 def solve_sdps(

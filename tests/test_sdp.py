@@ -199,7 +199,7 @@ def test_the_polytope_holds_this_sample_and_the_plants_next(example1):
 
 
 def test_direct_clarabel_call_solves_the_modelled_problem():
-    # The solve skips cvxpy: its data are an affine map read once (sdp._compile). The
+    # The solve skips cvxpy: its data are an affine map read once (sdp.cone_program). The
     # same parameters through cvxpy's own Clarabel path give the same solution.
     rng = np.random.default_rng(21)
     for curved in (False, True):
@@ -208,10 +208,10 @@ def test_direct_clarabel_call_solves_the_modelled_problem():
         weights = Weights(q1=3.0, q3=0.5, r=2.0, gamma=1.5)
         res = sdp.solve(data, weights, Q_I, "clarabel")
         theta, scale = sdp.parameters(data, weights, Q_I)
-        sdp.theta.value = theta
-        sdp.problem.solve(solver="CLARABEL", tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
-        x = sdp.x.value
-        assert res.ok and sdp.problem.status == "optimal"
+        sdp.model.theta.value = theta
+        sdp.model.problem.solve(solver="CLARABEL", tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
+        x = sdp.model.x.value
+        assert res.ok and sdp.model.problem.status == "optimal"
         assert res.u == pytest.approx(scale * x[2:4], rel=1e-3, abs=1e-5 * scale)
         assert res.alpha1 + res.alpha2 == pytest.approx(scale**2 * (x[0] + x[1]), rel=1e-4)
 
@@ -276,10 +276,10 @@ def test_a_solve_depends_on_its_input_alone(solver):
 def tight_solution(sdp: RobotSdp, data: SdpInput, weights: Weights) -> tuple[np.ndarray, float]:
     """u and alpha1 + alpha2 of (27) solved through cvxpy's own Clarabel path, tolerances 1e-10."""
     theta, scale = sdp.parameters(data, weights, Q_I)
-    sdp.theta.value = theta
-    sdp.problem.solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
-    assert sdp.problem.status == "optimal"
-    x = sdp.x.value
+    sdp.model.theta.value = theta
+    sdp.model.problem.solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    assert sdp.model.problem.status == "optimal"
+    x = sdp.model.x.value
     return scale * x[2:4], scale**2 * (x[0] + x[1])
 
 

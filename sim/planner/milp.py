@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
@@ -16,14 +15,19 @@ MILP_BLOCK = 4
 
 
 def solve_milp(
-    lin: Linearisation, max_nodes: int, time_limit: float | None, solver: str = cp.HIGHS, block: int = MILP_BLOCK
+    lin: Linearisation, max_nodes: int, time_limit: float | None, solver: str = "HIGHS", block: int = MILP_BLOCK
 ) -> tuple[str, np.ndarray | None, dict]:
     """Choose the faces: a MILP on HiGHS with the L1 effort. Returns the status, z and
     the face that holds for each group.
 
     Binaries are shared by MILP_BLOCK consecutive intervals of one obstacle and robot
     (the same face holds over all of them): fewer binaries, a much faster MILP, and
-    still a choice of faces that the QP iterations then refine interval by interval."""
+    still a choice of faces that the QP iterations then refine interval by interval.
+
+    cvxpy is imported here: a run that never needs a MILP (most do not) starts 0.5-0.9 s
+    sooner without it."""
+    import cvxpy as cp
+
     z = cp.Variable(lin.nx + lin.nu)
     eq, e, le, g = lin.hard_blocks()
     cons = [eq @ z == e, le @ z <= g]

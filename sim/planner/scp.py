@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import time
 
-import cvxpy as cp
 import numpy as np
 
 from sim.planner.constraints import PENALTY, Linearisation, face_slacks, merit, plan_clearance
@@ -183,7 +182,7 @@ def _checked(req: PlanRequest, end: np.ndarray, status: str, ub: np.ndarray) -> 
 def replan(
     req: PlanRequest,
     max_iterations: int = 15,
-    milp_solver: str = cp.HIGHS,
+    milp_solver: str = "HIGHS",
     global_stage: bool = True,
     milp_block: int = MILP_BLOCK,
 ) -> Plan:

@@ -1,0 +1,72 @@
+"""The robots' SDP cone programs kept on disk between processes (`sim.sdp.ProgramStore`).
+
+Building a vertex count's program from cvxpy takes 0.1-0.3 s and importing cvxpy 0.5-0.9 s
+of every process's start, more than a tenth of Example 1's whole run from the shell. The
+program depends only on B1, B2, the vertex count, the model's code and cvxpy's version, so
+it is kept beside numba's cache of the structured solver (the same writable place:
+NUMBA_CACHE_DIR when set, else `sim/__pycache__`), one `.npz` file per program, named by
+all of those. A file that is missing, unreadable or not a program is built again and
+written over; a place that cannot be written only costs the build, in each process.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import tempfile
+import zipfile
+from collections.abc import Mapping
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+import sim
+from sim import sdp
+
+
+def cache_dir() -> Path:
+    """Where numba keeps the structured solver's cache, and this store its programs."""
+    return Path(os.environ.get("NUMBA_CACHE_DIR") or Path(sim.__file__).parent / "__pycache__")
+
+
+def model_fingerprint() -> str:
+    """What else a program depends on: the model's code (sim/sdp.py) and cvxpy's version."""
+    digest = hashlib.sha256(Path(sdp.__file__).read_bytes())
+    digest.update(metadata.version("cvxpy").encode())
+    return digest.hexdigest()[:16]
+
+
+class ProgramFiles:
+    """A `sim.sdp.ProgramStore` of `.npz` files in one directory."""
+
+    def __init__(self, directory: Path | None = None) -> None:
+        self.directory = cache_dir() if directory is None else directory
+        self._fingerprint = model_fingerprint()
+
+    def path(self, key: str) -> Path:
+        return self.directory / f"sdp-program-{key}-{self._fingerprint}.npz"
+
+    def load(self, key: str) -> Mapping[str, np.ndarray] | None:
+        try:
+            with np.load(self.path(key), allow_pickle=False) as found:
+                return {name: found[name] for name in found.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+            return None
+
+    def save(self, key: str, arrays: Mapping[str, np.ndarray]) -> None:
+        # Written whole, then renamed into place: processes starting together (a sweep's
+        # workers) each read either no file or a complete one.
+        temporary = None
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=self.directory, suffix=".tmp", delete=False) as out:
+                temporary = out.name
+                np.savez(out, **arrays)
+            os.chmod(temporary, 0o644)  # as numba leaves its cache files
+            os.replace(temporary, self.path(key))
+        except OSError:
+            if temporary is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(temporary)
