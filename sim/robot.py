@@ -72,7 +72,9 @@ class Team:
 def dynamics(state: np.ndarray, u: np.ndarray, beta: np.ndarray) -> np.ndarray:
     """Right-hand side of (1). state (..., 5), u (..., 2), beta (..., 2) -> (..., 5)."""
     phi, v = state[..., 2], state[..., 3]
-    out = np.empty((*np.broadcast_shapes(state.shape[:-1], u.shape[:-1], beta.shape[:-1]), 5))
+    # np.broadcast, not np.broadcast_shapes: the same shape at a third of the cost, and this
+    # runs some 25,000 times in Example 1's 80 s (the plant, the team layer's futures).
+    out = np.empty((*np.broadcast(phi, u[..., 0], beta[..., 0]).shape, 5))
     out[..., 0] = v * np.cos(phi)
     out[..., 1] = v * np.sin(phi)
     out[..., 2] = state[..., 4]
