@@ -611,7 +611,29 @@ def cmd_figures(args: argparse.Namespace) -> int:
 
 def cmd_warm(args: argparse.Namespace) -> int:
     print(f"structured SDP solver ready ({warm_solver():.1f} s)")
+    start = time.perf_counter()
+    count = keep_bundled_programs()
+    print(f"{count} SDP cone programs of the bundled scenarios kept ({time.perf_counter() - start:.1f} s)")
     return 0
+
+
+def keep_bundled_programs() -> int:
+    """Each bundled scenario's SDP cone programs, at every vertex count Omega_i(k) takes (3
+    on straight references, 6 or 12 on curves), built into the program store
+    (`formation_sim.program_store`), so that their first runs need no cvxpy; how many."""
+    from sim.error_model import b1_matrix, b2_matrix
+    from sim.scenario_file import BUNDLED_SCENARIOS, load_scenario
+    from sim.sdp import compiled_sdp
+
+    kept = set()
+    for path in sorted(BUNDLED_SCENARIOS.glob("*.toml")):
+        sc = load_scenario(str(path))
+        b1 = b1_matrix(sc.period, sc.params.dbeta_max, sc.controller.model)
+        b2 = b2_matrix(sc.period, sc.params.beta_nominal, sc.controller.model)
+        for n_vertices in (3, 6, 12):
+            compiled_sdp(b1, b2, n_vertices)
+            kept.add((b1.tobytes(), b2.tobytes(), n_vertices))
+    return len(kept)
 
 
 def main(argv: list[str] | None = None) -> int:

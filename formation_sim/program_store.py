@@ -6,7 +6,9 @@ program depends only on B1, B2, the vertex count, the model's code and cvxpy's v
 it is kept beside numba's cache of the structured solver (the same writable place:
 NUMBA_CACHE_DIR when set, else `sim/__pycache__`), one `.npz` file per program, named by
 all of those. A file that is missing, unreadable or not a program is built again and
-written over; a place that cannot be written only costs the build, in each process.
+written over (and that program's files of older models removed); a place that cannot be
+written only costs the build, in each process. `formation-sim warm` builds the bundled
+scenarios' programs.
 """
 
 from __future__ import annotations
@@ -66,6 +68,9 @@ class ProgramFiles:
                 np.savez(out, **arrays)
             os.chmod(temporary, 0o644)  # as numba leaves its cache files
             os.replace(temporary, self.path(key))
+            for stale in self.directory.glob(f"sdp-program-{key}-*.npz"):  # of older models
+                if stale != self.path(key):
+                    stale.unlink(missing_ok=True)
         except OSError:
             if temporary is not None:
                 with contextlib.suppress(OSError):

@@ -23,9 +23,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
-from scipy.spatial import ConvexHull
 
 from sim.obstacles import Obstacle
 from sim.reference import rotation
@@ -102,6 +99,10 @@ def leader_regions(polygon: np.ndarray, offsets: np.ndarray, rho: np.ndarray, wh
     """Corners of the convex regions of leader positions where a place (leader + offsets
     (Na, 2)) comes within rho (Na,) of the convex polygon (P, 2): one region per place,
     or (`whole`) their convex hull, one for the team."""
+    # scipy.spatial is imported here, when a plan is first made: a tenth of a second of the
+    # start of every process, most of whose runs never plan.
+    from scipy.spatial import ConvexHull
+
     pts = polygon[None, :, None, :] - offsets[:, None, None, :] + (rho + CORNER_ROOM)[:, None, None, None] * OCTAGON
     pts = pts.reshape(1 if whole else len(offsets), -1, 2)
     return [p[ConvexHull(p).vertices] for p in pts]
@@ -162,6 +163,9 @@ def find_routes(
     footprint: Footprint,
 ) -> Routes:
     """Route classes for the leader from start to goal (positions, (2,)) over [t0, t_end]."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra  # (imported here: see leader_regions)
+
     heading = float(np.arctan2(*(goal - start)[::-1])) if np.linalg.norm(goal - start) > 1e-9 else 0.0
     offsets = footprint.world_offsets(heading)
     size = float(np.max(np.linalg.norm(offsets, axis=1) + footprint.rho))

@@ -87,3 +87,26 @@ def test_a_run_whose_programs_are_kept_does_not_import_cvxpy(tmp_path):
     )
     runs = [subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True) for _ in "12"]
     assert "cvxpy imported: False" in runs[1].stdout, runs[1].stdout + runs[1].stderr
+
+
+def test_a_program_kept_again_removes_its_files_of_older_models(store):
+    stale = store.directory / f"sdp-program-{sdp.program_key(B1, B2, N)}-0123456789abcdef.npz"
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"an older model's program")
+    sdp.compiled_sdp(B1, B2, N)
+    assert not stale.exists()
+    assert store.path(sdp.program_key(B1, B2, N)).is_file()
+
+
+def test_warm_keeps_every_bundled_scenarios_programs(store, monkeypatch):
+    from formation_sim.cli import keep_bundled_programs
+
+    assert keep_bundled_programs() >= 3  # 3, 6 and 12 vertices of each robot model
+    sdp.use_program_store(store)
+    monkeypatch.setattr(sdp, "sdp_model", lambda *args: pytest.fail("built again, not read"))
+    from sim.scenario_file import BUNDLED_SCENARIOS, load_scenario
+    from sim.simulation import Simulation
+
+    with Simulation(load_scenario(str(BUNDLED_SCENARIOS / "circle.toml"))) as sim:  # curved: more than 3 vertices
+        sim.run(3.0)
+    assert {len(d.vertices) for r in sim.records for d in r.decision.inputs} - {3} != set()
