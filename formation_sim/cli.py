@@ -549,7 +549,7 @@ SLOW_LOAD_NOTE = (
 def warm_solver(announce_after: float = 2.0, say: Callable[[str], None] | None = None) -> float:
     """Load the structured SDP solver from numba's cache, or compile it once (about a
     minute, said on stderr when it takes longer than `announce_after` s); seconds taken."""
-    from sim import structured_sdp
+    from sim import separation, structured_sdp
 
     say = say or (lambda text: print(text, file=sys.stderr, flush=True))
     note = threading.Timer(announce_after, say, (SLOW_LOAD_NOTE,))
@@ -557,6 +557,7 @@ def warm_solver(announce_after: float = 2.0, say: Callable[[str], None] | None =
     note.start()
     try:
         structured_sdp.warm()
+        separation.warm()  # the team layer's kernel: a second to compile, once
     finally:
         note.cancel()
     return time.perf_counter() - start

@@ -45,6 +45,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from sim.obstacles import Obstacle, point_segment_distance, swept_clearance
 from sim.robot import RobotParams, rk4_integrate
@@ -197,11 +198,40 @@ def least_gaps(a: Futures, ia: np.ndarray, b: Futures, ib: np.ndarray) -> np.nda
     """For each pair (a's future ia[p], b's future ib[p]), the least distance between the two
     true paths over the horizon that the bound guarantees (P,), over every pair of pieces.
     Between two samples both paths move straight, so their offset does: the origin's
-    distance from a segment."""
-    d = a.points[:, ia, :, None] - b.points[:, ib, None, :]  # (K, P, PIECES, PIECES, 2)
-    centre = point_segment_distance(np.zeros(2), d[:-1], d[1:])
-    eps = a.eps[1:, ia, :, None] + b.eps[1:, ib, None, :]
-    return np.min(centre - eps, axis=(0, 2, 3))
+    distance from a segment (`sim.obstacles.point_segment_distance`, the same operations in
+    the same order, so the same numbers to the bit: `_least_gaps`)."""
+    return _least_gaps(a.points, a.eps, np.asarray(ia, np.int64), b.points, b.eps, np.asarray(ib, np.int64))
+
+
+@njit(cache=True, nogil=True)
+def _least_gaps(a_points, a_eps, ia, b_points, b_eps, ib):  # type: ignore[no-untyped-def]
+    """least_gaps in loops: in numpy its (K, P, PIECES, PIECES, 2) arrays took a sixth of
+    team50's closed loop (0.8 of 4.5 s over 10 s), of which this is a fraction."""
+    out = np.empty(ia.shape[0])
+    for p in range(ia.shape[0]):
+        i, j = ia[p], ib[p]
+        least = np.inf
+        for k in range(a_points.shape[0] - 1):
+            for u in range(a_points.shape[2]):
+                for v in range(b_points.shape[2]):
+                    d0x = a_points[k, i, u, 0] - b_points[k, j, v, 0]
+                    d0y = a_points[k, i, u, 1] - b_points[k, j, v, 1]
+                    abx = (a_points[k + 1, i, u, 0] - b_points[k + 1, j, v, 0]) - d0x
+                    aby = (a_points[k + 1, i, u, 1] - b_points[k + 1, j, v, 1]) - d0y
+                    along = ((0.0 - d0x) * abx + (0.0 - d0y) * aby) / max(abx * abx + aby * aby, 1e-300)
+                    along = min(max(along, 0.0), 1.0)
+                    fx, fy = 0.0 - (d0x + along * abx), 0.0 - (d0y + along * aby)
+                    gap = np.sqrt(fx * fx + fy * fy) - (a_eps[k + 1, i, u] + b_eps[k + 1, j, v])
+                    least = min(least, gap)
+        out[p] = least
+    return out
+
+
+def warm() -> None:
+    """Compile `_least_gaps` (about a second, once) or load it from numba's cache."""
+    futures_ = np.zeros((2, 1, PIECES, 2)), np.zeros((2, 1, PIECES))
+    one = np.zeros(1, np.int64)
+    _least_gaps(*futures_, one, *futures_, one)
 
 
 def give_way(positions: np.ndarray, places: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -447,3 +447,25 @@ def test_random_setup_56_arrives():
     outcome = check_setup(56)
     assert outcome.safe, outcome
     assert outcome.arrived, outcome
+
+
+def test_the_least_gaps_are_the_segment_distances_of_every_pair_of_pieces_to_the_bit():
+    """least_gaps in loops (numba) against the same bound in numpy, written out here: the
+    origin's distance from each segment of the futures' offset, less both bounds, least over
+    the samples and pieces. To the bit, so that the layer's choices are those it made before."""
+    from sim.obstacles import point_segment_distance
+
+    rng = np.random.default_rng(3)
+    params = RobotParams()
+    for _ in range(100):
+        n = int(rng.integers(2, 9))
+        state = np.zeros((n, 5))
+        state[:, :2] = rng.uniform(-3, 3, (n, 2))
+        state[:, 2:5] = rng.uniform([-np.pi, 0.0, -0.5], [np.pi, 1.2, 0.5], (n, 3))
+        u = rng.uniform(-1, 1, (n, 2)) * params.u_max_array
+        f = futures(state, u, params, 0.5, horizon_steps(state, params, 0.5))
+        ia, ib = rng.integers(0, n, 20), rng.integers(0, n, 20)
+        offset = f.points[:, ia, :, None] - f.points[:, ib, None, :]
+        centre = point_segment_distance(np.zeros(2), offset[:-1], offset[1:])
+        bound = f.eps[1:, ia, :, None] + f.eps[1:, ib, None, :]
+        np.testing.assert_array_equal(least_gaps(f, ia, f, ib), np.min(centre - bound, axis=(0, 2, 3)))
