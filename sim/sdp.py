@@ -335,6 +335,8 @@ class ConeProgram:
             program.q.shape == (cols,)
             and program.a_indptr.shape == (cols + 1,)
             and program.a_values.shape == (program.a_indices.shape[0], width)
+            and program.a_indptr[0] == 0
+            and np.all(np.diff(program.a_indptr) >= 0)
             and program.a_indptr[-1] == program.a_indices.shape[0]
             and program.b_values.shape[0] == rows == cone_rows
             and np.all((program.a_indices >= 0) & (program.a_indices < rows))
@@ -514,6 +516,7 @@ class RobotSdp:
 
     @property
     def program(self) -> ConeProgram:
+        """The cone program this SDP is solved from."""
         return self._program
 
     def parameters(self, data: SdpInput, weights: Weights, q_i: float) -> tuple[np.ndarray, float]:
