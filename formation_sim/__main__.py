@@ -1,5 +1,3 @@
-import sys
+from formation_sim.cli import entry
 
-from formation_sim.cli import main
-
-sys.exit(main())
+entry()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import signal
 import sys
 import tempfile
@@ -650,5 +651,17 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The `formation-sim` command: main, then the process ends at once. Python's own exit
+    tears down numba's compiled code and LLVM, which took 0.1-0.4 s of every run from the
+    shell (Example 1's whole run is 4 s). Every command has finished its work by then: its
+    files are written whole and renamed, its threads, pools and clients closed."""
+    code = main()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError):  # a reader gone (`| head`) has what it wanted
+            stream.flush()
+    os._exit(0 if code is None else code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
