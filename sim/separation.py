@@ -42,7 +42,7 @@ what they ask like any other input.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
@@ -269,10 +269,12 @@ class Steering:
     """Robots steering back to their places (see `steer`)."""
     on_trail: np.ndarray
     """Those of them following their place's path, not going straight."""
+    detouring: np.ndarray | None = None
+    """Those of them going round an obstacle (`detour_points`; None: none)."""
 
     @staticmethod
     def start(n: int) -> Steering:
-        return Steering(np.full(n, -1), np.zeros(n, bool), np.zeros(n, bool))
+        return Steering(np.full(n, -1), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool))
 
 
 def pursuit_points(positions: np.ndarray, trail: np.ndarray, places: np.ndarray) -> np.ndarray:
@@ -338,7 +340,8 @@ def steer(
     until it is within REJOIN_NEAR: straight for it (within REJOIN_FAR of it, for the point
     CARROT ahead of it) while that way is WAY_CLEAR of the obstacles and the obstacle filter
     has not braked it, else along the path its place took (which the planner kept clear of
-    them). Far behind its place and turned round by the layer, the paper's SDP and its
+    them), round an obstacle its way to that point would pass too near (`detour_points`).
+    Far behind its place and turned round by the layer, the paper's SDP and its
     fallback took turns with saturated torques and the robot circled for good (random set-up
     2: 44 m behind after 56 s)."""
     blocker, target = give_way(state[:, :2], places[:, :2], radii)
@@ -361,10 +364,97 @@ def steer(
     # 3). Within CARROT instead, set-ups 18 and 29 ended 6.7 m and 1.0 m short.
     near = rejoining & ~on_trail & (blocker < 0) & (error < REJOIN_FAR)
     target[near] = ahead_of(places[near])
+    # Round an obstacle once the obstacle filter has stopped a rejoining robot steering for a
+    # point beyond it, until that way is open: on any blocked way, or whenever braked,
+    # set-up 29's robot 3 went round from 23.5 s, and its robot 2 ended 3.0-3.5 m short.
+    was = np.zeros(len(state), bool) if last.detouring is None else last.detouring
+    stuck = braked & (np.abs(state[:, 3]) < STUCK_SPEED)
+    round_ = rejoining & (blocker < 0) & (stuck | was)
+    if obstacles and round_.any():
+        goals = target[round_]
+        target[round_] = detour_points(state[round_, :2], goals, radii[round_], obstacles, t)
+        round_[round_] = np.any(target[round_] != goals, axis=1)
+    memory = replace(memory, detouring=round_ & bool(obstacles))
     out = u.copy()
     speed = np.abs(places[steering, 3]) + np.minimum(CATCH_UP, 0.5 * error[steering])
     out[steering] = pursuit_torques(state[steering], target[steering], speed, params, period)
     return out, memory
+
+
+STUCK_SPEED = 0.05
+"""A rejoining robot braked by the obstacle filter and slower than this (m/s) is stuck."""
+DETOUR_ROOM = 0.5
+"""How far beyond its radius a rejoining robot keeps from an obstacle's corners as it goes
+round (`detour_points`)."""
+
+
+def detour_points(
+    positions: np.ndarray, targets: np.ndarray, radii: np.ndarray, obstacles: list[Obstacle], t: float
+) -> np.ndarray:
+    """[gap] Where rejoining robots steer: each target (B, 2), or, where the straight way to
+    it passes within WAY_CLEARANCE of an obstacle, the first corner of the shortest way
+    round that obstacle: a path through its corners grown by the radius and DETOUR_ROOM,
+    each leg clear of it (the first no nearer it than the robot is now). Steering straight
+    at a point on its place's path beyond an obstacle, a robot was braked by the obstacle
+    filter at its face and stood there for good (random set-up 56's robot 5, 51 m behind
+    at the end)."""
+    out = targets.copy()
+    times = np.array([t, t])
+    for b in range(len(positions)):
+        way = np.stack([positions[b], targets[b]])[:, None, :]
+        clear = np.array([swept_clearance([o], way, times, radii[b : b + 1])[0] for o in obstacles])
+        k = int(np.argmin(clear))
+        if clear[k] >= WAY_CLEARANCE:
+            continue
+        obstacle = obstacles[k]
+        corners = _grown_corners(obstacle.finite_polygon(t), radii[b] + DETOUR_ROOM)
+        corners = corners[np.min([o.signed_distance(corners, t) for o in obstacles], axis=0) > radii[b] + CLEARANCE]
+        nodes = np.concatenate([positions[b][None], corners, targets[b][None]])  # start, corners, goal
+        i, j = np.triu_indices(len(nodes), 1)
+        legs = np.stack([nodes[i], nodes[j]])
+        leg_clear = swept_clearance([obstacle], legs, times, np.full(len(i), radii[b]))
+        now = float(obstacle.signed_distance(positions[b], t)) - radii[b]
+        need = np.where(i == 0, min(now, 0.5 * DETOUR_ROOM) - 1e-6, 0.5 * DETOUR_ROOM)
+        use = leg_clear >= need
+        use &= ~((i == 0) & (j == len(nodes) - 1))  # the straight way is what is not clear
+        length = np.full((len(nodes), len(nodes)), np.inf)
+        length[i[use], j[use]] = length[j[use], i[use]] = np.linalg.norm(nodes[j[use]] - nodes[i[use]], axis=1)
+        first = _first_step(length)
+        if first is not None:
+            out[b] = nodes[first]
+    return out
+
+
+def _first_step(length: np.ndarray) -> int | None:
+    """The node after node 0 on the shortest path from node 0 to the last (Dijkstra over a
+    dense matrix of leg lengths, inf where there is no leg), None when there is none."""
+    n = len(length)
+    dist, prev, done = np.full(n, np.inf), np.full(n, -1), np.zeros(n, bool)
+    dist[0] = 0.0
+    for _ in range(n):
+        k = int(np.argmin(np.where(done, np.inf, dist)))
+        if not np.isfinite(dist[k]):
+            break
+        done[k] = True
+        better = dist[k] + length[k] < dist
+        dist[better], prev[better] = dist[k] + length[k][better], k
+    node = n - 1
+    if not np.isfinite(dist[node]):
+        return None
+    while prev[node] != 0:
+        node = int(prev[node])
+    return node
+
+
+def _grown_corners(polygon: np.ndarray, grow: float) -> np.ndarray:
+    """Points `grow` out from a convex counter-clockwise polygon's corners (P, 2): along
+    each corner's two faces' outward normals and their bisector, (3 P, 2)."""
+    edges = np.roll(polygon, -1, axis=0) - polygon
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1) / np.linalg.norm(edges, axis=1, keepdims=True)
+    before, after = np.roll(normals, 1, axis=0), normals  # the faces ending and starting at each corner
+    middle = before + after
+    middle /= np.maximum(np.linalg.norm(middle, axis=1, keepdims=True), 1e-12)
+    return np.concatenate([polygon + grow * before, polygon + grow * middle, polygon + grow * after])
 
 
 @dataclass(frozen=True)

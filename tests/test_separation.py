@@ -434,14 +434,13 @@ def test_random_setups_keep_apart_and_arrive(seeds):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known: a rejoining robot frozen against an obstacle")
 def test_random_setup_56_arrives():
     """Seed 56 since the team layer checks each option's own future (see
     test_in_random_crowds_the_futures_applied_keep_the_gaps_the_layer_claims): robot 5,
-    rejoining along its place's path, stops 0.07 m from an obstacle at 26 s facing a trail
-    point behind the obstacle's corner; pursuit asks for straight ahead, the obstacle filter
-    brakes, and it stands there to the end, 51 m behind. Safe, not live: the layer's
-    liveness needs a design of its own (README, "The team layer's liveness")."""
+    rejoining along its place's path, stopped 0.07 m from an obstacle at 26 s facing a trail
+    point behind the obstacle's corner; pursuit asked for straight ahead, the obstacle filter
+    braked, and it stood there to the end, 51 m behind (safe, not live). Stopped there, it
+    now goes round the obstacle (`detour_points`)."""
     from formation_sim.random_setups import check_setup
 
     outcome = check_setup(56)
@@ -469,3 +468,29 @@ def test_the_least_gaps_are_the_segment_distances_of_every_pair_of_pieces_to_the
         centre = point_segment_distance(np.zeros(2), offset[:-1], offset[1:])
         bound = f.eps[1:, ia, :, None] + f.eps[1:, ib, None, :]
         np.testing.assert_array_equal(least_gaps(f, ia, f, ib), np.min(centre - bound, axis=(0, 2, 3)))
+
+
+def test_a_rejoining_robot_facing_an_obstacle_steers_round_it():
+    """Random set-up 56's robot 5 stood 0.07 m from an obstacle's face for good, steering
+    straight at a point of its place's path beyond it (the obstacle filter braking it). Now
+    it steers for a corner of the way round: a leg clear of the obstacle, no nearer it than
+    the robot is, and from there on a way to the point. (Independently of `detour_points`'s
+    own search: the legs are checked here by sampling.)"""
+    from sim.obstacles import Obstacle
+    from sim.separation import DETOUR_ROOM, detour_points
+
+    box = Obstacle.from_vertices(np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]), np.zeros(2))
+    robot, point, radius = np.array([0.2, -1.37]), np.array([0.0, 3.0]), 0.3  # 0.07 m off its face
+
+    def clearance(a: np.ndarray, b: np.ndarray) -> float:
+        along = a + np.linspace(0.0, 1.0, 400)[:, None] * (b - a)
+        return float(box.signed_distance(along, 0.0).min()) - radius
+
+    assert clearance(robot, point) < 0  # the straight way goes through it
+    corner = detour_points(robot[None], point[None], np.array([radius]), [box], 0.0)[0]
+    assert not np.allclose(corner, point)
+    assert clearance(robot, corner) >= 0.07 - 1e-3
+    assert float(box.signed_distance(corner, 0.0)) > radius + 0.5 * DETOUR_ROOM
+    # From the corner the rest of the way round exists: the next corner, then the point.
+    after = detour_points(corner[None], point[None], np.array([radius]), [box], 0.0)[0]
+    assert np.allclose(after, point) or (clearance(corner, after) > 0 and clearance(after, point) > 0)
