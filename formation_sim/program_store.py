@@ -13,10 +13,9 @@ scenarios' programs.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
+import io
 import os
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from importlib import metadata
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 import sim
+from formation_sim.files import write_atomic
 from sim import sdp
 
 
@@ -58,20 +58,15 @@ class ProgramFiles:
             return None
 
     def save(self, key: str, arrays: Mapping[str, np.ndarray]) -> None:
-        # Written whole, then renamed into place: processes starting together (a sweep's
-        # workers) each read either no file or a complete one.
-        temporary = None
+        # Written whole (`write_atomic`): processes starting together (a sweep's workers)
+        # each read either no file or a complete one. Not compressed: read at every start.
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            with tempfile.NamedTemporaryFile(dir=self.directory, suffix=".tmp", delete=False) as out:
-                temporary = out.name
-                np.savez(out, **arrays)
-            os.chmod(temporary, 0o644)  # as numba leaves its cache files
-            os.replace(temporary, self.path(key))
+            write_atomic(self.path(key), buffer.getvalue())
             for stale in self.directory.glob(f"sdp-program-{key}-*.npz"):  # of older models
                 if stale != self.path(key):
                     stale.unlink(missing_ok=True)
         except OSError:
-            if temporary is not None:
-                with contextlib.suppress(OSError):
-                    os.unlink(temporary)
+            pass  # a place that cannot be written: each process builds its own

@@ -398,6 +398,9 @@ def detour_points(
     at a point on its place's path beyond an obstacle, a robot was braked by the obstacle
     filter at its face and stood there for good (random set-up 56's robot 5, 51 m behind
     at the end)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra  # (imported here: see sim.routes)
+
     out = targets.copy()
     times = np.array([t, t])
     for b in range(len(positions)):
@@ -417,33 +420,14 @@ def detour_points(
         need = np.where(i == 0, min(now, 0.5 * DETOUR_ROOM) - 1e-6, 0.5 * DETOUR_ROOM)
         use = leg_clear >= need
         use &= ~((i == 0) & (j == len(nodes) - 1))  # the straight way is what is not clear
-        length = np.full((len(nodes), len(nodes)), np.inf)
-        length[i[use], j[use]] = length[j[use], i[use]] = np.linalg.norm(nodes[j[use]] - nodes[i[use]], axis=1)
-        first = _first_step(length)
-        if first is not None:
-            out[b] = nodes[first]
+        legs = csr_matrix((np.linalg.norm(nodes[j[use]] - nodes[i[use]], axis=1), (i[use], j[use])), (len(nodes),) * 2)
+        _, previous = dijkstra(legs, directed=False, indices=0, return_predecessors=True)
+        node = len(nodes) - 1
+        while previous[node] > 0:  # back along the shortest way to its first corner
+            node = int(previous[node])
+        if previous[node] == 0:
+            out[b] = nodes[node]
     return out
-
-
-def _first_step(length: np.ndarray) -> int | None:
-    """The node after node 0 on the shortest path from node 0 to the last (Dijkstra over a
-    dense matrix of leg lengths, inf where there is no leg), None when there is none."""
-    n = len(length)
-    dist, prev, done = np.full(n, np.inf), np.full(n, -1), np.zeros(n, bool)
-    dist[0] = 0.0
-    for _ in range(n):
-        k = int(np.argmin(np.where(done, np.inf, dist)))
-        if not np.isfinite(dist[k]):
-            break
-        done[k] = True
-        better = dist[k] + length[k] < dist
-        dist[better], prev[better] = dist[k] + length[k][better], k
-    node = n - 1
-    if not np.isfinite(dist[node]):
-        return None
-    while prev[node] != 0:
-        node = int(prev[node])
-    return node
 
 
 def _grown_corners(polygon: np.ndarray, grow: float) -> np.ndarray:
