@@ -241,7 +241,7 @@ def _ipm(
     h_norm = max(1.0, np.sqrt(np.sum(b * b)))
     q_norm = max(1.0, np.sqrt(np.sum(q * q)))
     r_inv = np.zeros((nb, d, d))
-    r_mat = np.zeros((nb, d, d))
+    r_scaled = np.zeros((nb, d, d))
     lam = np.ones((nb, d))
     x_almost = np.full(n, np.nan)
     for it in range(max_iterations):
@@ -284,7 +284,6 @@ def _ipm(
             isq = 1.0 / np.sqrt(sv)
             lam[blk, :db] = sv
             rm = ls @ v * isq[None, :]
-            r_mat[blk, :db, :db] = rm
             r_inv[blk, :db, :db] = (1.0 / sv)[:, None] * (rm.T @ np.ascontiguousarray(z_m[blk, :db, :db]))
         w_nn = np.sqrt(s_nn / z_nn)
         lam_nn = np.sqrt(s_nn * z_nn)
@@ -301,6 +300,8 @@ def _ipm(
             db = sizes[blk]
             ri = np.ascontiguousarray(r_inv[blk, :db, :db])
             qm = ri.T @ ri
+            # The scaled primal residual R^-1 r_z R^-T, which both Newton systems use.
+            r_scaled[blk, :db, :db] = ri @ np.ascontiguousarray(r_m[blk, :db, :db]) @ ri.T
             for e in range(e_start[blk], e_start[blk + 1]):
                 ce, ke, le, ve = e_col[e], e_k[e], e_l[e], 2.0 * e_v[e]
                 h_half[ce, ce] += 0.5 * ve * e_v[e] * (qm[le, ke] * qm[ke, le] + qm[le, le] * qm[ke, ke])
@@ -312,15 +313,15 @@ def _ipm(
         if not ok:
             return _stopped(3, it, x, x_almost)
         args = (
-            nz_ptr, nz_row, nz_val, a_nn, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_inv, p, row_block, row_i,
-            row_j, row_w, sizes, d,
+            nz_ptr, nz_row, nz_val, a_nn, h_chol, r_x, r_nn, r_m, r_scaled, w_nn, lam_nn, lam, r_inv, p, row_block,
+            row_i, row_j, row_w, sizes, d,
         )  # fmt: skip
         rc_nn = -lam_nn * lam_nn
         rc_m = np.zeros((nb, d, d))
         for blk in range(nb):
             for k in range(sizes[blk]):
                 rc_m[blk, k, k] = -(lam[blk, k] ** 2)
-        dx, ds_nn, ds_m, dz_nn, dz_m, dst_nn, dst_m, dzt_nn, dzt_m = _newton(rc_nn, rc_m, *args)
+        dx, ds_nn, ds_m, dz_nn, dz_m, dst_nn, dst_m, dzt_nn, dzt_m = _newton(rc_nn, rc_m, False, *args)
         alpha = min(
             _max_step(lam_nn, lam, dst_nn, dst_m, sizes, 1.0), _max_step(lam_nn, lam, dzt_nn, dzt_m, sizes, 1.0)
         )
@@ -332,7 +333,7 @@ def _ipm(
             for k in range(sizes[blk]):
                 rc_m[blk, k, k] += sigma * mu
         rc_nn = rc_nn - dst_nn * dzt_nn + sigma * mu
-        dx, ds_nn, ds_m, dz_nn, dz_m, dst_nn, dst_m, dzt_nn, dzt_m = _newton(rc_nn, rc_m, *args)
+        dx, ds_nn, ds_m, dz_nn, dz_m, dst_nn, dst_m, dzt_nn, dzt_m = _newton(rc_nn, rc_m, True, *args)
         alpha = min(
             1.0,
             STEP_FRACTION * _max_step(lam_nn, lam, dst_nn, dst_m, sizes, np.inf),
@@ -358,25 +359,29 @@ def _stopped(code, it, x, x_almost):
 
 @njit(cache=True, nogil=True)
 def _newton(
-    rc_nn, rc_m, nz_ptr, nz_row, nz_val, a_nn, h_chol, r_x, r_nn, r_m, w_nn, lam_nn, lam, r_mat, r_inv, p, row_block,
-    row_i, row_j, row_w, sizes, d
+    rc_nn, rc_m, want_dz, nz_ptr, nz_row, nz_val, a_nn, h_chol, r_x, r_nn, r_m, r_scaled, w_nn, lam_nn, lam, r_inv, p,
+    row_block, row_i, row_j, row_w, sizes, d
 ):  # fmt: skip
     """The direction of lambda o (W dz + W^-T ds) = rc, G dx + ds = -r_z, G^T dz = -r_x,
-    through the Schur complement; with W dz and W^-T ds, which the step length needs.
-    Each block's products in its own size (the stack's padding would be a 12x12 product
-    for a 3x3 block)."""
+    through the Schur complement; with W dz and W^-T ds, which the step length needs, and
+    dz itself only when want_dz (the predictor needs only the step length). In the blocks,
+    W^-T ds = R^-1 ds R^-T and W dz = R^T dz R, R^-1 = Lambda^-1 R^T Z; as R^T Z R = Lambda,
+    R^-1 R = I, and both follow from R^-1 (G dx) R^-T and the scaled residual r_scaled =
+    R^-1 r_z R^-T with no product by R: 6 small products a block instead of 12. Each block's
+    products in its own size (the stack's padding would be a 12x12 product for a 3x3 block)."""
     rows, nb = p + row_block.shape[0], sizes.shape[0]
     t_nn = rc_nn / lam_nn  # lambda \ rc
-    winv = np.zeros((nb, d, d))  # (W^T W)^-1 r_z + W^-1 t
+    inner = np.zeros((nb, d, d))  # R^-1 r_z R^-T + Lambda \ rc
+    winv = np.zeros((nb, d, d))  # (W^T W)^-1 r_z + W^-1 (lambda \ rc)
     for blk in range(nb):
         db = sizes[blk]
         ri = np.ascontiguousarray(r_inv[blk, :db, :db])
         t_b = np.empty((db, db))
         for k in range(db):
             for c in range(db):
-                t_b[k, c] = 2.0 * rc_m[blk, k, c] / (lam[blk, k] + lam[blk, c])
-        inner = ri @ np.ascontiguousarray(r_m[blk, :db, :db]) @ ri.T + t_b
-        winv[blk, :db, :db] = ri.T @ inner @ ri
+                t_b[k, c] = r_scaled[blk, k, c] + 2.0 * rc_m[blk, k, c] / (lam[blk, k] + lam[blk, c])
+        inner[blk, :db, :db] = t_b
+        winv[blk, :db, :db] = ri.T @ t_b @ ri
     rhs = -r_x - a_nn.T @ (r_nn / (w_nn * w_nn) + t_nn / w_nn)
     rhs -= _at_times(nz_ptr, nz_row, nz_val, _vec(np.zeros(p), winv, p, row_block, row_i, row_j, rows))
     dx = _cho_solve(h_chol, rhs)
@@ -393,11 +398,12 @@ def _newton(
     for blk in range(nb):
         db = sizes[blk]
         ri = np.ascontiguousarray(r_inv[blk, :db, :db])
-        rm = np.ascontiguousarray(r_mat[blk, :db, :db])
-        dz_b = ri.T @ (ri @ np.ascontiguousarray(gdx_m[blk, :db, :db]) @ ri.T) @ ri + winv[blk, :db, :db]
-        dz_m[blk, :db, :db] = dz_b
-        dzt_m[blk, :db, :db] = rm.T @ dz_b @ rm
-        dst_m[blk, :db, :db] = ri @ np.ascontiguousarray(ds_m[blk, :db, :db]) @ ri.T
+        g_scaled = ri @ np.ascontiguousarray(gdx_m[blk, :db, :db]) @ ri.T
+        dzt_b = g_scaled + inner[blk, :db, :db]
+        dzt_m[blk, :db, :db] = dzt_b
+        dst_m[blk, :db, :db] = -r_scaled[blk, :db, :db] - g_scaled
+        if want_dz:
+            dz_m[blk, :db, :db] = ri.T @ dzt_b @ ri
     return dx, ds_nn, ds_m, dz_nn, dz_m, ds_nn / w_nn, dst_m, w_nn * dz_nn, dzt_m
 
 
