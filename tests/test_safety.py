@@ -329,13 +329,23 @@ def test_robots_driving_through_each_other_is_a_collision(example1):
 
 def test_robot_separation_is_the_least_over_the_whole_motion():
     """`robot_separation` against the motion cut into 1000 pieces an interval, on random
-    teams, two robots crossing between two samples among them."""
+    teams (a crowd of 80 among them, where most pairs are left out), two robots crossing
+    between two samples, and an overlap nearer than neither robot's nearest at the start."""
     from sim.simulation import robot_separation
 
     rng = np.random.default_rng(1)
-    for n in (2, 3, 5):
-        positions = rng.normal(0.0, 2.0, (4, n, 2))
-        radii = rng.uniform(0.1, 0.4, n)
+    # Robots 0 and 1 overlap by 0.5 m, robots 2 and 3 by 0.45 m, and 2 and 3 pass robot 0
+    # together, 2 overlapping it by 0.1 m on the way: that overlap is nearer than neither
+    # robot's nearest at the start (followed only because it may overlap).
+    passing = np.zeros((4, 4, 2))
+    passing[:, 1, 0] = 0.1
+    passing[:, 2:, 0] = np.linspace(-5.0, 5.0, 4)[:, None]
+    passing[:, 2, 1], passing[:, 3, 1] = 0.5, 0.65
+    crowd = np.cumsum(rng.normal(0.0, 0.3, (4, 80, 2)), axis=0) + rng.uniform(-6.0, 6.0, (1, 80, 2))
+    cases = [rng.normal(0.0, 2.0, (4, n, 2)) for n in (2, 3, 5)] + [passing, crowd]
+    for positions in cases:
+        n = positions.shape[1]
+        radii = rng.uniform(0.1, 0.4, n) if n != 4 else np.full(4, 0.3)
         gap, overlaps = robot_separation(positions, radii)
         s = np.linspace(0.0, 1.0, 1001)[:, None, None]
         fine = np.concatenate([positions[k] + s * (positions[k + 1] - positions[k]) for k in range(3)])
