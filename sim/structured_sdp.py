@@ -279,7 +279,9 @@ def _ipm(
             # objectives agree with the SVD's to 5e-7 (6e-9 of their size), no instance
             # more failed, and an iteration takes 0.71 of the time.
             g = lz.T @ ls
-            w2, v = np.linalg.eigh(g.T @ g)
+            ok_eig, w2, v = _eigh(g.T @ g)
+            if not ok_eig:
+                return _stopped(2, it, x, x_almost)
             sv = np.sqrt(w2)
             isq = 1.0 / np.sqrt(sv)
             lam[blk, :db] = sv
@@ -462,11 +464,19 @@ def _max_step(lam_nn, lam, d_nn, d_m, sizes, cap):
     scaled = np.empty((d, d))
     for blk in range(sizes.shape[0]):
         db = sizes[blk]
+        # Gershgorin's discs first: a block whose discs all lie right of the least found so
+        # far cannot lower it (most blocks, once one has set the bound).
+        disc_least = np.inf
         for i in range(db):
             isq_i = 1.0 / np.sqrt(lam[blk, i])
+            radius = 0.0
             for j in range(db):
                 scaled[i, j] = 0.5 * (d_m[blk, i, j] + d_m[blk, j, i]) * isq_i / np.sqrt(lam[blk, j])
-        least = _below(scaled, db, least)
+                if j != i:
+                    radius += abs(scaled[i, j])
+            disc_least = min(disc_least, scaled[i, i] - radius)
+        if disc_least < least:
+            least = _below(scaled, db, least)
     return cap if least >= -1.0 / cap else -1.0 / least
 
 
@@ -527,6 +537,132 @@ def _below(m, n, bound):
         else:
             lo = mid
     return lo
+
+
+@njit(cache=True, nogil=True)
+def _eigh(m):
+    """(converged, eigenvalues in no order, eigenvectors in columns) of the symmetric m:
+    Householder's reduction to a tridiagonal matrix with the transformations kept, then QL
+    with implicit shifts (Wilkinson and Reinsch's tred2 and tql2, as in Press et al.,
+    Numerical Recipes, 11.2-11.3). LAPACK's eigh through numba took 1.1-10.5 us for these
+    blocks (3 to 12 rows), most of it the call's own copying and workspace; this, 0.5-5.7,
+    backward stable as LAPACK's (residual and orthogonality within 4e-15 of the matrix's
+    norm on spectra over 7 orders). False when an eigenvalue takes more than 60 QL steps.
+    """
+    n = m.shape[0]
+    a = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            a[i, j] = m[i, j]
+    d, e = np.zeros(n), np.zeros(n)
+    # The reduction, from the last row up: row i's part left of the diagonal reflected onto
+    # its last entry (e[i]), the reflector kept in row i, h its scale.
+    for i in range(n - 1, 0, -1):
+        lo = i - 1
+        h = 0.0
+        scale = 0.0
+        if lo > 0:
+            for k in range(lo + 1):
+                scale += abs(a[i, k])
+            if scale == 0.0:
+                e[i] = a[i, lo]
+            else:
+                for k in range(lo + 1):
+                    a[i, k] /= scale
+                    h += a[i, k] * a[i, k]
+                f = a[i, lo]
+                g = -np.sqrt(h) if f >= 0.0 else np.sqrt(h)
+                e[i] = scale * g
+                h -= f * g
+                a[i, lo] = f - g
+                f = 0.0
+                for j in range(lo + 1):
+                    a[j, i] = a[i, j] / h
+                    g = 0.0
+                    for k in range(j + 1):
+                        g += a[j, k] * a[i, k]
+                    for k in range(j + 1, lo + 1):
+                        g += a[k, j] * a[i, k]
+                    e[j] = g / h
+                    f += e[j] * a[i, j]
+                hh = f / (h + h)
+                for j in range(lo + 1):
+                    f = a[i, j]
+                    g = e[j] - hh * f
+                    e[j] = g
+                    for k in range(j + 1):
+                        a[j, k] -= f * e[k] + g * a[i, k]
+        else:
+            e[i] = a[i, lo]
+        d[i] = h
+    d[0] = 0.0
+    e[0] = 0.0
+    # The reflectors' product, accumulated in a; d the diagonal.
+    for i in range(n):
+        if d[i] != 0.0:
+            for j in range(i):
+                g = 0.0
+                for k in range(i):
+                    g += a[i, k] * a[k, j]
+                for k in range(i):
+                    a[k, j] -= g * a[k, i]
+        d[i] = a[i, i]
+        a[i, i] = 1.0
+        for j in range(i):
+            a[j, i] = 0.0
+            a[i, j] = 0.0
+    for i in range(1, n):
+        e[i - 1] = e[i]
+    e[n - 1] = 0.0
+    # QL steps with Wilkinson's shift on the block from lo to the first negligible
+    # off-diagonal entry, each a sweep of Givens rotations applied to the vectors too.
+    eps = 2.220446049250313e-16
+    for lo in range(n):
+        it = 0
+        while True:
+            top = n - 1
+            for k in range(lo, n - 1):
+                dd = abs(d[k]) + abs(d[k + 1])
+                if abs(e[k]) <= eps * dd:
+                    top = k
+                    break
+            if top == lo:
+                break
+            it += 1
+            if it > 60:
+                return False, d, a
+            g = (d[lo + 1] - d[lo]) / (2.0 * e[lo])
+            r = np.hypot(g, 1.0)
+            g = d[top] - d[lo] + e[lo] / (g + (r if g >= 0.0 else -r))
+            s, c, p = 1.0, 1.0, 0.0
+            early = False
+            for i in range(top - 1, lo - 1, -1):
+                f = s * e[i]
+                b = c * e[i]
+                r = np.hypot(f, g)
+                e[i + 1] = r
+                if r == 0.0:
+                    d[i + 1] -= p
+                    e[top] = 0.0
+                    early = True
+                    break
+                s = f / r
+                c = g / r
+                g = d[i + 1] - p
+                r = (d[i] - g) * s + 2.0 * c * b
+                p = s * r
+                d[i + 1] = g + p
+                g = c * r - b
+                for k in range(n):
+                    f = a[k, i + 1]
+                    a[k, i + 1] = s * a[k, i] + c * f
+                    a[k, i] = c * a[k, i] - s * f
+            if early:
+                continue
+            d[lo] -= p
+            e[lo] = g
+            e[top] = 0.0
+    return True, d, a
 
 
 @njit(cache=True, nogil=True)

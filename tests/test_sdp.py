@@ -391,6 +391,34 @@ def test_the_structured_solvers_least_eigenvalue_is_lapacks():
         assert abs(got - min(bound, eigs[0])) <= 1e-12 * np.abs(eigs).max(), (n, got, eigs[0], bound)
 
 
+def test_the_structured_solvers_eigenvectors_are_lapacks():
+    """`_eigh` (the scaling's eigendecomposition, in place of LAPACK's eigh) against numpy's:
+    every size of the solver's blocks, scales from 1e-8 to 1e8, graded spectra, repeated
+    eigenvalues, diagonal and zero matrices: eigenvalues within 1e-13 of the norm, the
+    vectors orthonormal and A V = V diag(w) to 1e-13."""
+    rng = np.random.default_rng(27)
+    for trial in range(3000):
+        n = int(rng.integers(1, 13))
+        a = rng.standard_normal((n, n)) * 10.0 ** rng.uniform(-8, 8)
+        kind = trial % 5
+        if kind == 1:  # graded, eigenvalues over 8 orders (the scaling's G^T G near the optimum)
+            a = a @ np.diag(10.0 ** rng.uniform(-8, 0, n)) @ a.T
+        elif kind == 2:  # repeated eigenvalues
+            q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+            a = q @ np.diag(np.repeat(rng.uniform(0.1, 2.0, (n + 1) // 2), 2)[:n]) @ q.T
+        elif kind == 3:
+            a = np.diag(rng.standard_normal(n))
+        elif kind == 4 and trial % 50 == 4:
+            a = np.zeros((n, n))
+        sym = 0.5 * (a + a.T)
+        ok, w, v = structured_sdp._eigh(sym)
+        size = max(np.abs(np.linalg.eigvalsh(sym)).max(), 1e-300)
+        assert ok
+        assert np.abs(np.sort(w) - np.linalg.eigvalsh(sym)).max() <= 1e-13 * size, (trial, n)
+        assert np.abs(v.T @ v - np.eye(n)).max() <= 1e-13, (trial, n)
+        assert np.abs(sym @ v - v * w).max() <= 1e-13 * size, (trial, n)
+
+
 def test_a_warm_started_solve_is_a_cold_ones_answer_in_fewer_iterations(example1, monkeypatch):
     """Each robot's solve starts from its last one's early iterate (structured_sdp.WARM_ITERATION):
     over Example 1's first 10 s, the same optimum (within the solver's tolerances; every
