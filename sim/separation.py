@@ -542,6 +542,19 @@ def keep_apart(
             out[ks] = gaps.reshape(len(ks), r)
         return out
 
+    def make_candidates(robots: list[int]) -> None:
+        """The options and their futures of those of robots that have none yet, in one call
+        (one per robot took a third of team200's layer): each row's future is its own."""
+        new = [i for i in robots if i not in candidates]
+        options = [np.vstack([u[i], fallback_options(state[i], u[i], params, period)]) for i in new]  # braking 2nd
+        made = futures(
+            np.repeat(state[new], [len(o) for o in options], 0), np.concatenate(options), params, period, steps
+        )
+        at = 0
+        for i, o in zip(new, options, strict=True):
+            candidates[i] = (o, Futures(made.points[:, at : at + len(o)], made.eps[:, at : at + len(o)]))
+            at += len(o)
+
     while True:
         chosen: dict[int, tuple[Futures, int]] = {k: (nominal, slot[k]) for k in neighbours if k not in conflicted}
         choice: dict[int, tuple[np.ndarray, float, int]] = {}
@@ -553,11 +566,7 @@ def keep_apart(
                 choice[i], chosen[i] = (u[i], float(own.min()), -1), (nominal, slot[i])
                 continue
             if i not in candidates:
-                options = np.vstack([u[i], fallback_options(state[i], u[i], params, period)])  # braking second
-                candidates[i] = (
-                    options,
-                    futures(np.repeat(state[i : i + 1], len(options), 0), options, params, period, steps),
-                )
+                make_candidates(sorted(conflicted))
             options, mine = candidates[i]
             gaps = gaps_to_neighbours(i, mine, np.arange(len(options)), chosen)
             worst = gaps.min(axis=0)
