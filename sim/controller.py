@@ -19,6 +19,7 @@ never left with zero torque because its SDP cannot help it.
 
 from __future__ import annotations
 
+import pickle
 from collections.abc import Callable, Iterable
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -29,7 +30,7 @@ import numpy as np
 from sim.error_model import a_matrix, b1_matrix, b2_matrix, polytope_vertices
 from sim.formation import Formation, hbar
 from sim.robot import RobotParams, saturate
-from sim.sdp import WEIGHT_RANGES, SdpInput, SdpResult, Weights, compiled_sdp, solve_sdps
+from sim.sdp import WEIGHT_RANGES, SdpInput, SdpResult, Weights, compiled_sdp, solve_pickled_sdps
 from sim.structured_sdp import Iterate
 from sim.tracking import fallback_torques
 
@@ -186,7 +187,7 @@ class TeamController:
     ) -> None:
         """executor: where the SDPs are solved instead of this process's threads (a Dask
         cluster's `Client.get_executor()`): the robots are sent in `settings.workers`
-        batches to `sdp.solve_sdps`, and each worker keeps its compiled problems."""
+        batches to `sdp.solve_pickled_sdps`, and each worker keeps its compiled problems."""
         self.params, self.formation, self.period, self.settings = params, formation, period, settings
         self.b1 = b1_matrix(period, params.dbeta_max, settings.model)
         self.b2 = b2_matrix(period, params.beta_nominal, settings.model)
@@ -259,21 +260,12 @@ class TeamController:
             )
         else:
             parts = np.array_split(np.arange(len(inputs)), min(self.settings.workers, len(inputs)))
-            batches = [list(b) for b in parts]
-            k = len(batches)
-            work = [[inputs[i] for i in b] for b in batches]
-            work_starts = [[starts[i] for i in b] for b in batches]
-            tasks = self._executor.map(
-                solve_sdps,
-                [self.b1] * k,
-                [self.b2] * k,
-                work,
-                [weights] * k,
-                [q_i] * k,
-                [self.settings.solver] * k,
-                work_starts,
-            )
-            results = [res for batch in tasks for res in batch]
+            solver = self.settings.solver
+            work = [
+                pickle.dumps((self.b1, self.b2, [inputs[i] for i in b], weights, q_i, solver, [starts[i] for i in b]))
+                for b in parts
+            ]
+            results = [res for batch in self._executor.map(solve_pickled_sdps, work) for res in pickle.loads(batch)]
         if keep:
             for i, res in zip(robots, results, strict=True):
                 if res.iterate is None:

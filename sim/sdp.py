@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import pickle
 import threading
 import time
 from collections.abc import Mapping
@@ -684,3 +685,11 @@ def solve_sdps(
         compiled_sdp(b1, b2, data.vertices.shape[0]).solve(data, weights, q_i, solver, start)
         for data, start in zip(batch, starts, strict=True)
     ]
+
+
+def solve_pickled_sdps(batch: bytes) -> bytes:
+    """`solve_sdps` on its arguments pickled, its results pickled: the task the controller
+    sends an executor. Dask serialises each NumPy array of a task's arguments and results on
+    its own, about 0.2 ms an array here: a step of 200 robots in two batches sent some 1,400
+    arrays each way, 90-300 ms a step; one bytes object goes as one frame (1.2 MB: 20 ms)."""
+    return pickle.dumps(solve_sdps(*pickle.loads(batch)))

@@ -544,7 +544,8 @@ def keep_apart(
 
     def make_candidates(robots: list[int]) -> None:
         """The options and their futures of those of robots that have none yet, in one call
-        (one per robot took a third of team200's layer): each row's future is its own."""
+        (a call per robot: team200's layer took 1.15-1.4x the time); each row's future is its
+        own, so the batch changes no result."""
         new = [i for i in robots if i not in candidates]
         options = [np.vstack([u[i], fallback_options(state[i], u[i], params, period)]) for i in new]  # braking 2nd
         made = futures(
