@@ -42,7 +42,7 @@ what they ask like any other input.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -272,8 +272,8 @@ class Steering:
     """Robots steering back to their places (see `steer`)."""
     on_trail: np.ndarray
     """Those of them following their place's path, not going straight."""
-    detouring: np.ndarray | None = None
-    """Those of them going round an obstacle (`detour_points`; None: none)."""
+    detouring: np.ndarray
+    """Those of them going round an obstacle (`detour_points`)."""
 
     @staticmethod
     def start(n: int) -> Steering:
@@ -356,9 +356,8 @@ def steer(
         way = np.stack([state[rejoining, :2], places[rejoining, :2]])  # (2, B, 2): a segment each
         on_trail[rejoining] |= swept_clearance(obstacles, way, np.array([t, t]), radii[rejoining]) < WAY_CLEAR
     steering = (blocker >= 0) | rejoining
-    memory = Steering(blocker, rejoining, on_trail)
     if not steering.any():
-        return u, memory
+        return u, Steering(blocker, rejoining, on_trail, np.zeros(len(state), bool))
     follow = on_trail & (blocker < 0)
     target[follow] = pursuit_points(state[follow, :2], trail[:, follow], places[follow])
     # Straight for a place within REJOIN_FAR of it: CARROT ahead of the place, as on the
@@ -370,18 +369,16 @@ def steer(
     # Round an obstacle once the obstacle filter has stopped a rejoining robot steering for a
     # point beyond it, until that way is open: on any blocked way, or whenever braked,
     # set-up 29's robot 3 went round from 23.5 s, and its robot 2 ended 3.0-3.5 m short.
-    was = np.zeros(len(state), bool) if last.detouring is None else last.detouring
     stuck = braked & (np.abs(state[:, 3]) < STUCK_SPEED)
-    round_ = rejoining & (blocker < 0) & (stuck | was)
+    round_ = rejoining & (blocker < 0) & (stuck | last.detouring)
     if obstacles and round_.any():
         goals = target[round_]
         target[round_] = detour_points(state[round_, :2], goals, radii[round_], obstacles, t)
         round_[round_] = np.any(target[round_] != goals, axis=1)
-    memory = replace(memory, detouring=round_ & bool(obstacles))
     out = u.copy()
     speed = np.abs(places[steering, 3]) + np.minimum(CATCH_UP, 0.5 * error[steering])
     out[steering] = pursuit_torques(state[steering], target[steering], speed, params, period)
-    return out, memory
+    return out, Steering(blocker, rejoining, on_trail, round_ & bool(obstacles))
 
 
 STUCK_SPEED = 0.05

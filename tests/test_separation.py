@@ -165,7 +165,7 @@ def test_a_robot_rejoining_from_just_behind_its_place_gets_back_to_it():
     params, period = RobotParams(), 0.5
     beta = params.beta_nominal + np.array([-0.363214, -0.90197322]) * params.dbeta_max
     state = np.array([[-1.07, -0.53, -0.50, 0.95, 0.39]])
-    last = Steering(np.full(1, -1), np.ones(1, bool), np.zeros(1, bool))
+    last = Steering(np.full(1, -1), np.ones(1, bool), np.zeros(1, bool), np.zeros(1, bool))
     no = np.zeros(1, bool)
     for k in range(10):
         place = np.array([[0.81 * k * period, 0.0, 0.0, 0.81, 0.0]])
