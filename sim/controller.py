@@ -192,10 +192,11 @@ class TeamController:
         self.b1 = b1_matrix(period, params.dbeta_max, settings.model)
         self.b2 = b2_matrix(period, params.beta_nominal, settings.model)
         self._executor = executor
-        self._warm_starts: dict[int, Iterate] = {}
-        """Per robot, the structured solver's iterate of its last sample's solve, where its
-        next starts (`RobotSdp.solve`): 0.6 of the iterations. Kept here, not by the solving
-        threads or workers, so that which thread or worker solves a robot changes nothing."""
+        self._warm_starts: dict[int, tuple[int, Iterate]] = {}
+        """Per robot, its vertex count and the structured solver's iterate of its last
+        sample's solve, where its next starts (`RobotSdp.solve`): 0.6 of the iterations. Kept
+        here, not by the solving threads or workers, so that which thread or worker solves a
+        robot changes nothing."""
         n = formation.n_robots
         # One thread per robot when there are at most twice as many robots as workers: the
         # solves release the GIL and share the cores, so 3 robots on 2 cores take 1.5 solve
@@ -247,32 +248,65 @@ class TeamController:
         self, inputs: list[SdpInput], weights: Weights, q_i: float, robots: list[int], keep: bool = False
     ) -> list[SdpResult]:
         """The SDPs of inputs, those of `robots`, each started from its robot's warm start;
-        keep: the new iterates become the robots' warm starts. Results without iterates."""
-        starts = [self._warm_starts.get(i) for i in robots]
-        if self._executor is None:
-            # Built here, once, not by two threads at a time.
-            sdps = {n: compiled_sdp(self.b1, self.b2, n) for n in {d.vertices.shape[0] for d in inputs}}
-            results = self._map(
-                lambda i: sdps[inputs[i].vertices.shape[0]].solve(
-                    inputs[i], weights, q_i, self.settings.solver, starts[i]
-                ),
-                range(len(inputs)),
-            )
-        else:
-            parts = np.array_split(np.arange(len(inputs)), min(self.settings.workers, len(inputs)))
-            solver = self.settings.solver
-            work = [
-                pickle.dumps((self.b1, self.b2, [inputs[i] for i in b], weights, q_i, solver, [starts[i] for i in b]))
-                for b in parts
-            ]
-            results = [res for batch in self._executor.map(solve_pickled_sdps, work) for res in pickle.loads(batch)]
+        keep: the new iterates become the robots' warm starts. Results without iterates.
+
+        A robot with no start of its vertex count (the first sample, a new count) starts from
+        the lowest-numbered robot's of that count; when none has one (and the solver is the
+        structured one), that robot's SDP is solved first, alone, and the rest of that count
+        start from it. The problems are at unit error scale and such an early iterate is well
+        inside the cone: the first sample of 200 robots took 11 iterations (median) instead of
+        21, 0.85 -> 0.51 s on 2 threads."""
+        counts = [d.vertices.shape[0] for d in inputs]
+        own = [self._warm_starts.get(i) for i in robots]
+        starts = [w[1] if w is not None and w[0] == n else None for w, n in zip(own, counts, strict=True)]
+        donors: dict[int, Iterate] = {}
+        for i in sorted(self._warm_starts):
+            donors.setdefault(*self._warm_starts[i])
+        first: dict[int, int] = {}  # vertex count -> the robot solved ahead of the others
+        if self.settings.solver == "structured":  # (Clarabel keeps no iterates)
+            for k, n in enumerate(counts):
+                if starts[k] is None and n not in donors:
+                    first.setdefault(n, k)
+        results: list[SdpResult | None] = [None] * len(inputs)
+        ahead = list(first.values())
+        for k, res in zip(
+            ahead, self._solve_batch([inputs[k] for k in ahead], [None] * len(ahead), weights, q_i), strict=True
+        ):
+            results[k] = res
+            if res.iterate is not None:
+                donors[counts[k]] = res.iterate
+        rest = [k for k in range(len(inputs)) if results[k] is None]
+        rest_starts = [starts[k] or donors.get(counts[k]) for k in rest]
+        for k, res in zip(rest, self._solve_batch([inputs[k] for k in rest], rest_starts, weights, q_i), strict=True):
+            results[k] = res
         if keep:
-            for i, res in zip(robots, results, strict=True):
+            for i, n, res in zip(robots, counts, results, strict=True):
                 if res.iterate is None:
                     self._warm_starts.pop(i, None)
                 else:
-                    self._warm_starts[i] = res.iterate
+                    self._warm_starts[i] = (n, res.iterate)
         return [res if res.iterate is None else replace(res, iterate=None) for res in results]
+
+    def _solve_batch(
+        self, inputs: list[SdpInput], starts: list[Iterate | None], weights: Weights, q_i: float
+    ) -> list[SdpResult]:
+        """The SDPs of inputs from these warm starts, on the robots' threads or the executor."""
+        if not inputs:
+            return []
+        solver = self.settings.solver
+        if self._executor is None:
+            # Built here, once, not by two threads at a time.
+            sdps = {n: compiled_sdp(self.b1, self.b2, n) for n in {d.vertices.shape[0] for d in inputs}}
+            return self._map(
+                lambda k: sdps[inputs[k].vertices.shape[0]].solve(inputs[k], weights, q_i, solver, starts[k]),
+                range(len(inputs)),
+            )
+        parts = np.array_split(np.arange(len(inputs)), min(self.settings.workers, len(inputs)))
+        work = [
+            pickle.dumps((self.b1, self.b2, [inputs[k] for k in b], weights, q_i, solver, [starts[k] for k in b]))
+            for b in parts
+        ]
+        return [res for batch in self._executor.map(solve_pickled_sdps, work) for res in pickle.loads(batch)]
 
     def diagnose(
         self, i: int, data: SdpInput, result: SdpResult, place: np.ndarray, e3: float, weights: Weights

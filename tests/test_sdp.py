@@ -241,6 +241,53 @@ def test_threads_give_the_serial_decisions(solver):
             assert [r.solver for r in serial.results] == [r.solver for r in other.results]
 
 
+def test_a_robot_without_a_start_of_its_own_starts_from_the_first_robots(monkeypatch):
+    """The first sample: one robot's SDP is solved cold, ahead of the others, which start
+    from its iterate (`TeamController._solve_all`): each the cold solve's answer, certified,
+    in fewer iterations; on threads as serially."""
+    n = 8
+    formation = Formation(n, tuple((k - 1, k) for k in range(1, n)), np.tile([-1.5, 0.0], (n - 1, 1)))
+    rng = np.random.default_rng(12)
+    places = np.zeros((2, n, 5))
+    places[..., 3] = 1.0
+    # As a team starts (bench.team_scenario): at rest, each robot up to 0.5 m off its place.
+    errors = np.column_stack([rng.uniform(-0.5, 0.5, (n, 2)), rng.uniform(-0.1, 0.1, n), -np.ones(n), np.zeros(n)])
+    weights = Weights()
+    q_i = formation.q_scalar(weights.q1, weights.q2)
+    calls: list[tuple[bool, int]] = []
+    solve = structured_sdp.solve_cone_program
+
+    def recording(*args):
+        found = solve(*args)
+        calls.append((args[-1] is not None, found.iterations))
+        return found
+
+    monkeypatch.setattr(structured_sdp, "solve_cone_program", recording)
+    decisions = []
+    for workers in (1, 2):
+        calls.clear()
+        ctl = TeamController(P, formation, T, ControllerSettings(workers=workers, solver="structured"))
+        try:
+            decisions.append(ctl.decide(errors, places, np.zeros((n, 2)), weights))
+        finally:
+            ctl.close()
+        assert [warm for warm, _ in calls].count(False) == 1 and len(calls) == n, calls
+    assert np.array_equal(decisions[0].u, decisions[1].u)
+    shared = [its for warm, its in calls if warm]
+    calls.clear()
+    sdp = RobotSdp(B1, B2, 3)
+    for data, res in zip(decisions[0].inputs, decisions[0].results, strict=True):
+        cold = sdp.solve(data, weights, q_i, "structured")
+        assert res.solver == cold.solver == "structured"
+        eigs = certificate_eigs(res, data, weights)
+        assert min(eigs.values()) > -LMI_TOLERANCE and eigs["27c"] > 0, eigs
+        s2 = error_scale(data) ** 2
+        assert res.alpha1 + res.alpha2 == pytest.approx(cold.alpha1 + cold.alpha2, rel=1e-5, abs=1e-7 * s2)
+        assert np.linalg.norm(res.u - cold.u) < 1e-2 * np.sqrt(s2)
+    cold_its = [its for _, its in calls]
+    assert np.median(shared) <= 0.75 * np.median(cold_its), (shared, cold_its)
+
+
 def test_the_benchmarks_certificate_check_agrees_with_the_tests():
     rng = np.random.default_rng(5)
     data = random_case(rng, True)
