@@ -103,9 +103,16 @@ class Futures:
     eps_max: np.ndarray = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "lo", self.points.min(axis=(0, 2)))
-        object.__setattr__(self, "hi", self.points.max(axis=(0, 2)))
-        object.__setattr__(self, "eps_max", self.eps.max(axis=(0, 2)))
+        if self.lo is None:
+            object.__setattr__(self, "lo", self.points.min(axis=(0, 2)))
+            object.__setattr__(self, "hi", self.points.max(axis=(0, 2)))
+            object.__setattr__(self, "eps_max", self.eps.max(axis=(0, 2)))
+
+    def rows(self, start: int, stop: int) -> Futures:
+        """Futures start..stop-1, their boxes taken, not made again (a slice's box is the
+        slice of the boxes: team200's layer made them 30 times a step, 15 ms)."""
+        sl = slice(start, stop)
+        return Futures(self.points[:, sl], self.eps[:, sl], self.lo[sl], self.hi[sl], self.eps_max[sl])
 
 
 def horizon_steps(state: np.ndarray, params: RobotParams, period: float) -> int:
@@ -550,7 +557,7 @@ def keep_apart(
         )
         at = 0
         for i, o in zip(new, options, strict=True):
-            candidates[i] = (o, Futures(made.points[:, at : at + len(o)], made.eps[:, at : at + len(o)]))
+            candidates[i] = (o, made.rows(at, at + len(o)))
             at += len(o)
 
     while True:
