@@ -276,7 +276,7 @@ class TeamController:
             if res.iterate is not None:
                 donors[counts[k]] = res.iterate
         rest = [k for k in range(len(inputs)) if results[k] is None]
-        rest_starts = [starts[k] or donors.get(counts[k]) for k in rest]
+        rest_starts = [donors.get(counts[k]) if starts[k] is None else starts[k] for k in rest]
         for k, res in zip(rest, self._solve_batch([inputs[k] for k in rest], rest_starts, weights, q_i), strict=True):
             results[k] = res
         if keep:
