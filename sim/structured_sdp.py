@@ -483,44 +483,11 @@ def _max_step(lam_nn, lam, d_nn, d_m, sizes, cap):
 @njit(cache=True, nogil=True)
 def _below(m, n, bound):
     """min(bound, the least eigenvalue of m's symmetric top-left n x n corner), m overwritten:
-    Householder's reduction to a tridiagonal matrix, then bisection on its Sturm sequence
-    (Golub and Van Loan, 8.3.1 and 8.4.1). LAPACK's eigvalsh through numba took 2-8 us a
-    block for these sizes, most of it the call's own work; this is a fraction of that, and
-    bisects only when an eigenvalue lies below the bound."""
-    diag, off = np.empty(n), np.zeros(n)
-    v, w = np.empty(n), np.empty(n)
-    for k in range(n - 2):
-        norm2 = 0.0
-        for i in range(k + 1, n):
-            norm2 += m[i, k] * m[i, k]
-        if norm2 == 0.0:
-            diag[k], off[k] = m[k, k], 0.0
-            continue
-        alpha = -np.sqrt(norm2) if m[k + 1, k] >= 0.0 else np.sqrt(norm2)
-        vv = 0.0
-        for i in range(k + 1, n):
-            v[i] = m[i, k]
-        v[k + 1] -= alpha
-        for i in range(k + 1, n):
-            vv += v[i] * v[i]
-        beta = 2.0 / vv
-        vp = 0.0
-        for i in range(k + 1, n):
-            acc = 0.0
-            for j in range(k + 1, n):
-                acc += m[i, j] * v[j]
-            w[i] = beta * acc
-            vp += v[i] * w[i]
-        half = 0.5 * beta * vp
-        for i in range(k + 1, n):
-            w[i] -= half * v[i]
-        for i in range(k + 1, n):
-            for j in range(k + 1, n):
-                m[i, j] -= v[i] * w[j] + w[i] * v[j]
-        diag[k], off[k] = m[k, k], alpha
-    if n >= 2:
-        diag[n - 2], off[n - 2] = m[n - 2, n - 2], m[n - 1, n - 2]
-    diag[n - 1] = m[n - 1, n - 1]
+    `_tridiagonal`, then bisection on its Sturm sequence (Golub and Van Loan, 8.4.1). LAPACK's
+    eigvalsh through numba took 2-8 us a block for these sizes, most of it the call's own
+    work; this is a fraction of that, and bisects only when an eigenvalue lies below the bound."""
+    diag, off = np.empty(n), np.empty(n)
+    _tridiagonal(m, n, diag, off, False)
     if _count_below(diag, off, n, bound) == 0:
         return bound
     lo = np.inf
@@ -542,78 +509,19 @@ def _below(m, n, bound):
 @njit(cache=True, nogil=True)
 def _eigh(m):
     """(converged, eigenvalues in no order, eigenvectors in columns) of the symmetric m:
-    Householder's reduction to a tridiagonal matrix with the transformations kept, then QL
-    with implicit shifts (Wilkinson and Reinsch's tred2 and tql2, as in Press et al.,
-    Numerical Recipes, 11.2-11.3). LAPACK's eigh through numba took 1.1-10.5 us for these
-    blocks (3 to 12 rows), most of it the call's own copying and workspace; this, 0.5-5.7,
-    backward stable as LAPACK's (residual and orthogonality within 4e-15 of the matrix's
-    norm on spectra over 7 orders). False when an eigenvalue takes more than 60 QL steps.
-    """
+    `_tridiagonal` with the transformations kept, then QL with implicit shifts (Wilkinson
+    and Reinsch's tql2, as in Press et al., Numerical Recipes, 11.3). LAPACK's eigh through
+    numba took 1.1-10.5 us for these blocks (3 to 12 rows), most of it the call's own copying
+    and workspace; this, 0.5-5.7, backward stable as LAPACK's (residual and orthogonality
+    within 4e-15 of the matrix's norm on spectra over 7 orders). False when an eigenvalue
+    takes more than 60 QL steps."""
     n = m.shape[0]
     a = np.empty((n, n))
     for i in range(n):
         for j in range(n):
             a[i, j] = m[i, j]
     d, e = np.zeros(n), np.zeros(n)
-    # The reduction, from the last row up: row i's part left of the diagonal reflected onto
-    # its last entry (e[i]), the reflector kept in row i, h its scale.
-    for i in range(n - 1, 0, -1):
-        lo = i - 1
-        h = 0.0
-        scale = 0.0
-        if lo > 0:
-            for k in range(lo + 1):
-                scale += abs(a[i, k])
-            if scale == 0.0:
-                e[i] = a[i, lo]
-            else:
-                for k in range(lo + 1):
-                    a[i, k] /= scale
-                    h += a[i, k] * a[i, k]
-                f = a[i, lo]
-                g = -np.sqrt(h) if f >= 0.0 else np.sqrt(h)
-                e[i] = scale * g
-                h -= f * g
-                a[i, lo] = f - g
-                f = 0.0
-                for j in range(lo + 1):
-                    a[j, i] = a[i, j] / h
-                    g = 0.0
-                    for k in range(j + 1):
-                        g += a[j, k] * a[i, k]
-                    for k in range(j + 1, lo + 1):
-                        g += a[k, j] * a[i, k]
-                    e[j] = g / h
-                    f += e[j] * a[i, j]
-                hh = f / (h + h)
-                for j in range(lo + 1):
-                    f = a[i, j]
-                    g = e[j] - hh * f
-                    e[j] = g
-                    for k in range(j + 1):
-                        a[j, k] -= f * e[k] + g * a[i, k]
-        else:
-            e[i] = a[i, lo]
-        d[i] = h
-    d[0] = 0.0
-    e[0] = 0.0
-    # The reflectors' product, accumulated in a; d the diagonal.
-    for i in range(n):
-        if d[i] != 0.0:
-            for j in range(i):
-                g = 0.0
-                for k in range(i):
-                    g += a[i, k] * a[k, j]
-                for k in range(i):
-                    a[k, j] -= g * a[k, i]
-        d[i] = a[i, i]
-        a[i, i] = 1.0
-        for j in range(i):
-            a[j, i] = 0.0
-            a[i, j] = 0.0
-    for i in range(1, n):
-        e[i - 1] = e[i]
-    e[n - 1] = 0.0
+    _tridiagonal(a, n, d, e, True)
     # QL steps with Wilkinson's shift on the block from lo to the first negligible
     # off-diagonal entry, each a sweep of Givens rotations applied to the vectors too.
     eps = 2.220446049250313e-16
@@ -663,6 +571,78 @@ def _eigh(m):
             e[lo] = g
             e[top] = 0.0
     return True, d, a
+
+
+@njit(cache=True, nogil=True)
+def _tridiagonal(a, n, d, e, vectors):
+    """Householder's reduction of the symmetric top-left n x n corner of a to a tridiagonal
+    matrix, in place (Wilkinson and Reinsch's tred2, as in Press et al., Numerical Recipes,
+    11.2): its diagonal in d, e[i] its entry (i, i + 1) (e[n - 1] = 0); with vectors, a's
+    corner then holds the orthogonal matrix that reduces it (a = Q T Q^T), else the
+    reflectors. d and e are the same either way."""
+    # From the last row up: row i's part left of the diagonal reflected onto its last entry
+    # (e[i]), the reflector kept in row i, h its scale.
+    for i in range(n - 1, 0, -1):
+        lo = i - 1
+        h = 0.0
+        scale = 0.0
+        if lo > 0:
+            for k in range(lo + 1):
+                scale += abs(a[i, k])
+            if scale == 0.0:
+                e[i] = a[i, lo]
+            else:
+                for k in range(lo + 1):
+                    a[i, k] /= scale
+                    h += a[i, k] * a[i, k]
+                f = a[i, lo]
+                g = -np.sqrt(h) if f >= 0.0 else np.sqrt(h)
+                e[i] = scale * g
+                h -= f * g
+                a[i, lo] = f - g
+                f = 0.0
+                for j in range(lo + 1):
+                    a[j, i] = a[i, j] / h
+                    g = 0.0
+                    for k in range(j + 1):
+                        g += a[j, k] * a[i, k]
+                    for k in range(j + 1, lo + 1):
+                        g += a[k, j] * a[i, k]
+                    e[j] = g / h
+                    f += e[j] * a[i, j]
+                hh = f / (h + h)
+                for j in range(lo + 1):
+                    f = a[i, j]
+                    g = e[j] - hh * f
+                    e[j] = g
+                    for k in range(j + 1):
+                        a[j, k] -= f * e[k] + g * a[i, k]
+        else:
+            e[i] = a[i, lo]
+        d[i] = h
+    d[0] = 0.0
+    e[0] = 0.0
+    # The reflectors' product, accumulated in a (row i's diagonal entry is read before any
+    # later row's product touches it, so d is the same without it).
+    for i in range(n):
+        if vectors:
+            if d[i] != 0.0:
+                for j in range(i):
+                    g = 0.0
+                    for k in range(i):
+                        g += a[i, k] * a[k, j]
+                    for k in range(i):
+                        a[k, j] -= g * a[k, i]
+        d[i] = a[i, i]
+        if vectors:
+            a[i, i] = 1.0
+            for j in range(i):
+                a[j, i] = 0.0
+                a[i, j] = 0.0
+    for i in range(1, n):
+        e[i - 1] = e[i]
+    if n > 0:
+        e[n - 1] = 0.0
 
 
 @njit(cache=True, nogil=True)
