@@ -281,6 +281,7 @@ def run_cluster_bench(quick: bool = False) -> Iterator[str]:
     """The robots' SDPs on a Dask LocalCluster (`run --scheduler`) against this process's threads."""
     from distributed import Client, LocalCluster
 
+    from formation_sim.cluster import ClusterExecutor
     from formation_sim.quiet import prepare_solvers
 
     duration = 3.0 if quick else 10.0
@@ -299,7 +300,7 @@ def run_cluster_bench(quick: bool = False) -> Iterator[str]:
                 scenario = replace(scenario, controller=replace(scenario.controller, solver=solver))
                 rtf_local, local = _loop(scenario, duration)
                 remote_sc = replace(scenario, controller=replace(scenario.controller, workers=2))
-                with Simulation(remote_sc, executor=client.get_executor()) as sim:
+                with Simulation(remote_sc, executor=ClusterExecutor(client)) as sim:
                     start = time.perf_counter()
                     sim.run(duration)
                     rtf_remote = sim.t / (time.perf_counter() - start)

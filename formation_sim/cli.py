@@ -54,14 +54,18 @@ def _cluster(scenario: Scenario, address: str, stack: contextlib.ExitStack) -> t
     the cluster has threads."""
     from distributed import Client
 
+    from formation_sim.cluster import ClusterExecutor
+
     try:
         client = stack.enter_context(Client(address, timeout="3s"))
     except (OSError, TimeoutError, ValueError) as exc:
         raise UsageError(f"--scheduler {address}: cannot reach a Dask scheduler there ({exc})") from exc
+    if not client.nthreads():
+        raise UsageError(f"--scheduler {address}: the cluster has no workers to solve the SDPs")
     client.run(prepare_solvers)  # the workers solve the SDPs: one BLAS thread there too
-    threads = max(1, sum(client.nthreads().values()))
+    threads = sum(client.nthreads().values())
     controller = replace(scenario.controller, workers=threads)
-    return replace(scenario, controller=controller), client.get_executor()
+    return replace(scenario, controller=controller), ClusterExecutor(client)
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -217,8 +217,9 @@ class TeamController:
         u_place: np.ndarray,
         weights: Weights,
         ranges: np.ndarray | None = None,
+        robots: Iterable[int] | None = None,
     ) -> list[SdpInput]:
-        """What each robot's SDP needs at this sample.
+        """What each robot's SDP needs at this sample (of `robots`, default all).
 
         e_tilde (Na, 5); places_ahead (H + 1, Na, 5), the places from now on at the
         sample times; u_place (Na, 2), the places' nominal torques now; ranges (Na, 2),
@@ -229,8 +230,8 @@ class TeamController:
         if ranges is None:
             ranges = heading_error_range(e_tilde, self.period, self.settings.e3_margin)
         out = []
-        for i, e in enumerate(e_tilde):
-            now = places_ahead[0, i]
+        for i in range(len(e_tilde)) if robots is None else robots:
+            e, now = e_tilde[i], places_ahead[0, i]
             a = a_matrix(self.period, now[3], now[2], e[2])
             e3_range = (float(ranges[i, 0]), float(ranges[i, 1]))
             vertices = polytope_vertices(self.period, places_ahead[:, i, 3], np.unwrap(places_ahead[:, i, 2]), e3_range)
@@ -368,11 +369,11 @@ class TeamController:
             wider[outside, 0] = np.minimum(ranges[outside, 0], reach[outside, 0] - self.settings.e3_margin)
             wider[outside, 1] = np.maximum(ranges[outside, 1], reach[outside, 1] + self.settings.e3_margin)
             again = np.flatnonzero(outside)
-            widened = self.sdp_inputs(e_tilde, places_ahead, u_place, weights, wider)
-            retried = self._solve_all([widened[i] for i in again], weights, q_i, list(again))
-            for i, res in zip(again, retried, strict=True):
+            widened = self.sdp_inputs(e_tilde, places_ahead, u_place, weights, wider, again)
+            retried = self._solve_all(widened, weights, q_i, list(again))
+            for i, data, res in zip(again, widened, retried, strict=True):
                 if solved(res):
-                    inputs[i], results[i], ranges[i] = widened[i], res, wider[i]
+                    inputs[i], results[i], ranges[i] = data, res, wider[i]
                 else:
                     kept[i] = True
         ok = np.array([solved(res) for res in results])

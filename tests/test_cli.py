@@ -184,6 +184,21 @@ def test_run_refuses_an_unreachable_scheduler(tmp_path):
     assert proc.returncode == 2 and "cannot reach a Dask scheduler" in proc.stderr, proc.stderr
 
 
+@pytest.mark.slow
+def test_run_refuses_a_cluster_without_workers(tmp_path):
+    # It waited for workers that never came (the plain executor); now the actors need them.
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=0, processes=True, dashboard_address=None) as cluster:
+        proc = subprocess.run(
+            [*RUN, "example1", "--out", str(tmp_path), "--duration", "1", "--scheduler", cluster.scheduler_address],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert proc.returncode == 2 and "the cluster has no workers" in proc.stderr, proc.stderr
+
+
 def test_run_imports_nothing_it_does_not_use(tmp_path):
     # Process start counts in a run's time: the web app, plots and clusters stay unloaded.
     code = (
