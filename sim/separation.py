@@ -98,7 +98,7 @@ class Futures:
     eps: np.ndarray
     lo: np.ndarray = None  # type: ignore[assignment]
     """(B, 2), (B, 2), (B,): the corners of the box holding each robot's paths, and its
-    largest bound (for `box_gaps`)."""
+    largest bound (for `checked_gaps`)."""
     hi: np.ndarray = None  # type: ignore[assignment]
     eps_max: np.ndarray = None  # type: ignore[assignment]
 
@@ -184,21 +184,14 @@ def futures(state: np.ndarray, u_first: np.ndarray, params: RobotParams, period:
     return Futures(xs[..., :2].reshape(k, n, PIECES, 2), eps.reshape(k, n, PIECES))
 
 
-def box_gaps(a: Futures, ia: np.ndarray, b: Futures, ib: np.ndarray) -> np.ndarray:
-    """A lower bound of `least_gaps` (P,), cheap: the distance between the boxes that hold
-    the two futures, less their largest bounds."""
-    apart = np.maximum(np.maximum(b.lo[ib] - a.hi[ia], a.lo[ia] - b.hi[ib]), 0.0)
-    return np.linalg.norm(apart, axis=1) - a.eps_max[ia] - b.eps_max[ib]
-
-
 def checked_gaps(a: Futures, ia: np.ndarray, b: Futures, ib: np.ndarray, need: np.ndarray) -> np.ndarray:
-    """least_gaps - need (P,) where that can be negative; elsewhere the boxes' lower bound
-    less need, which is not (a crowd's robots have many neighbours, few of them near)."""
-    out = box_gaps(a, ia, b, ib) - need
-    near = out < 0.0
-    if near.any():
-        out[near] = least_gaps(a, ia[near], b, ib[near]) - need[near]
-    return out
+    """least_gaps - need (P,) where that can be negative; elsewhere a lower bound of it less
+    need, which is not: the distance between the boxes that hold the two futures less their
+    largest bounds (a crowd's robots have many neighbours, few of them near). In loops
+    (`_checked_gaps`): in numpy, with its fancy indexing a call, team200's layer took 55 ms
+    a sample in these (0.3 of it)."""
+    ia, ib = np.asarray(ia, np.int64), np.asarray(ib, np.int64)
+    return _checked_gaps(a.points, a.eps, a.lo, a.hi, a.eps_max, ia, b.points, b.eps, b.lo, b.hi, b.eps_max, ib, need)
 
 
 def least_gaps(a: Futures, ia: np.ndarray, b: Futures, ib: np.ndarray) -> np.ndarray:
@@ -206,39 +199,59 @@ def least_gaps(a: Futures, ia: np.ndarray, b: Futures, ib: np.ndarray) -> np.nda
     true paths over the horizon that the bound guarantees (P,), over every pair of pieces.
     Between two samples both paths move straight, so their offset does: the origin's
     distance from a segment (`sim.obstacles.point_segment_distance`, the same operations in
-    the same order, so the same numbers to the bit: `_least_gaps`)."""
+    the same order, so the same numbers to the bit: `_least_gap`)."""
     return _least_gaps(a.points, a.eps, np.asarray(ia, np.int64), b.points, b.eps, np.asarray(ib, np.int64))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _least_gap(a_points, a_eps, i, b_points, b_eps, j):  # type: ignore[no-untyped-def]
+    """least_gaps of one pair in loops: in numpy its (K, P, PIECES, PIECES, 2) arrays took a
+    sixth of team50's closed loop (0.8 of 4.5 s over 10 s), of which this is a fraction."""
+    least = np.inf
+    for k in range(a_points.shape[0] - 1):
+        for u in range(a_points.shape[2]):
+            for v in range(b_points.shape[2]):
+                d0x = a_points[k, i, u, 0] - b_points[k, j, v, 0]
+                d0y = a_points[k, i, u, 1] - b_points[k, j, v, 1]
+                abx = (a_points[k + 1, i, u, 0] - b_points[k + 1, j, v, 0]) - d0x
+                aby = (a_points[k + 1, i, u, 1] - b_points[k + 1, j, v, 1]) - d0y
+                along = ((0.0 - d0x) * abx + (0.0 - d0y) * aby) / max(abx * abx + aby * aby, 1e-300)
+                along = min(max(along, 0.0), 1.0)
+                fx, fy = 0.0 - (d0x + along * abx), 0.0 - (d0y + along * aby)
+                gap = np.sqrt(fx * fx + fy * fy) - (a_eps[k + 1, i, u] + b_eps[k + 1, j, v])
+                least = min(least, gap)
+    return least
 
 
 @njit(cache=True, nogil=True)
 def _least_gaps(a_points, a_eps, ia, b_points, b_eps, ib):  # type: ignore[no-untyped-def]
-    """least_gaps in loops: in numpy its (K, P, PIECES, PIECES, 2) arrays took a sixth of
-    team50's closed loop (0.8 of 4.5 s over 10 s), of which this is a fraction."""
+    out = np.empty(ia.shape[0])
+    for p in range(ia.shape[0]):
+        out[p] = _least_gap(a_points, a_eps, ia[p], b_points, b_eps, ib[p])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _checked_gaps(a_points, a_eps, a_lo, a_hi, a_eps_max, ia, b_points, b_eps, b_lo, b_hi, b_eps_max, ib, need):  # type: ignore[no-untyped-def]
     out = np.empty(ia.shape[0])
     for p in range(ia.shape[0]):
         i, j = ia[p], ib[p]
-        least = np.inf
-        for k in range(a_points.shape[0] - 1):
-            for u in range(a_points.shape[2]):
-                for v in range(b_points.shape[2]):
-                    d0x = a_points[k, i, u, 0] - b_points[k, j, v, 0]
-                    d0y = a_points[k, i, u, 1] - b_points[k, j, v, 1]
-                    abx = (a_points[k + 1, i, u, 0] - b_points[k + 1, j, v, 0]) - d0x
-                    aby = (a_points[k + 1, i, u, 1] - b_points[k + 1, j, v, 1]) - d0y
-                    along = ((0.0 - d0x) * abx + (0.0 - d0y) * aby) / max(abx * abx + aby * aby, 1e-300)
-                    along = min(max(along, 0.0), 1.0)
-                    fx, fy = 0.0 - (d0x + along * abx), 0.0 - (d0y + along * aby)
-                    gap = np.sqrt(fx * fx + fy * fy) - (a_eps[k + 1, i, u] + b_eps[k + 1, j, v])
-                    least = min(least, gap)
-        out[p] = least
+        dx = max(max(b_lo[j, 0] - a_hi[i, 0], a_lo[i, 0] - b_hi[j, 0]), 0.0)
+        dy = max(max(b_lo[j, 1] - a_hi[i, 1], a_lo[i, 1] - b_hi[j, 1]), 0.0)
+        gap = np.sqrt(dx * dx + dy * dy) - a_eps_max[i] - b_eps_max[j] - need[p]
+        if gap < 0.0:
+            gap = _least_gap(a_points, a_eps, i, b_points, b_eps, j) - need[p]
+        out[p] = gap
     return out
 
 
 def warm() -> None:
-    """Compile `_least_gaps` (about a second, once) or load it from numba's cache."""
-    futures_ = np.zeros((2, 1, PIECES, 2)), np.zeros((2, 1, PIECES))
+    """Compile `_least_gaps` and `_checked_gaps` (a few seconds, once) or load them from
+    numba's cache."""
+    f = Futures(np.zeros((2, 1, PIECES, 2)), np.zeros((2, 1, PIECES)))
     one = np.zeros(1, np.int64)
-    _least_gaps(*futures_, one, *futures_, one)
+    least_gaps(f, one, f, one)
+    checked_gaps(f, one, f, one, np.zeros(1))
 
 
 def give_way(positions: np.ndarray, places: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -19,6 +19,7 @@ from sim.separation import (
     PIECES,
     SUBSTEPS,
     Steering,
+    checked_gaps,
     futures,
     horizon_steps,
     keep_apart,
@@ -468,6 +469,28 @@ def test_the_least_gaps_are_the_segment_distances_of_every_pair_of_pieces_to_the
         centre = point_segment_distance(np.zeros(2), offset[:-1], offset[1:])
         bound = f.eps[1:, ia, :, None] + f.eps[1:, ib, None, :]
         np.testing.assert_array_equal(least_gaps(f, ia, f, ib), np.min(centre - bound, axis=(0, 2, 3)))
+
+
+def test_the_checked_gaps_are_the_boxes_bound_or_the_least_gaps_to_the_bit():
+    """checked_gaps in loops against numpy, written out here: the boxes' distance less their
+    largest bounds less need where that is not negative, least_gaps less need where it is.
+    To the bit, so that the layer's choices are those it made when it was numpy."""
+    rng = np.random.default_rng(4)
+    params = RobotParams()
+    for _ in range(50):
+        n = int(rng.integers(2, 12))
+        state = np.zeros((n, 5))
+        state[:, :2] = rng.uniform(-6, 6, (n, 2))
+        state[:, 2:5] = rng.uniform([-np.pi, 0.0, -0.5], [np.pi, 1.2, 0.5], (n, 3))
+        u = rng.uniform(-1, 1, (n, 2)) * params.u_max_array
+        f = futures(state, u, params, 0.5, horizon_steps(state, params, 0.5))
+        ia, ib = rng.integers(0, n, 30), rng.integers(0, n, 30)
+        need = rng.uniform(0.2, 1.0, 30)
+        apart = np.maximum(np.maximum(f.lo[ib] - f.hi[ia], f.lo[ia] - f.hi[ib]), 0.0)
+        boxes = np.linalg.norm(apart, axis=1) - f.eps_max[ia] - f.eps_max[ib] - need
+        expected = np.where(boxes < 0.0, least_gaps(f, ia, f, ib) - need, boxes)
+        assert (boxes < 0.0).any() and (boxes >= 0.0).any()  # both branches taken
+        np.testing.assert_array_equal(checked_gaps(f, ia, f, ib, need), expected)
 
 
 def test_a_rejoining_robot_facing_an_obstacle_steers_round_it():
