@@ -108,11 +108,16 @@ class Futures:
             object.__setattr__(self, "hi", self.points.max(axis=(0, 2)))
             object.__setattr__(self, "eps_max", self.eps.max(axis=(0, 2)))
 
-    def rows(self, start: int, stop: int) -> Futures:
-        """Futures start..stop-1, their boxes taken, not made again (a slice's box is the
-        slice of the boxes: team200's layer made them 30 times a step, 15 ms)."""
-        sl = slice(start, stop)
-        return Futures(self.points[:, sl], self.eps[:, sl], self.lo[sl], self.hi[sl], self.eps_max[sl])
+    @staticmethod
+    def concatenate(parts: list[Futures]) -> Futures:
+        """The futures of parts one after another, their boxes taken, not made again."""
+        return Futures(
+            np.concatenate([f.points for f in parts], axis=1),
+            np.concatenate([f.eps for f in parts], axis=1),
+            np.concatenate([f.lo for f in parts]),
+            np.concatenate([f.hi for f in parts]),
+            np.concatenate([f.eps_max for f in parts]),
+        )
 
 
 def horizon_steps(state: np.ndarray, params: RobotParams, period: float) -> int:
@@ -533,31 +538,34 @@ def keep_apart(
     braking = futures(
         state[involved], braking_torques(state[involved], params.beta_nominal, period, u_max), params, period, steps
     )
+    m = len(involved)
+    pool = [Futures.concatenate([nominal, braking])]
+    """Every future made, in one: a robot's nominal one at its slot, its braking one at m +
+    its slot, then the options' (`make_candidates`); one `checked_gaps` call a robot checks
+    its futures against its neighbours' current ones, wherever they are (a call per kind of
+    future, grouped in Python: team200's layer took 0.4 more of the time)."""
     neighbours: dict[int, list[int]] = {int(k): [] for k in involved}
     for a, b in zip(pi, pj, strict=True):
         neighbours[int(a)].append(int(b))
         neighbours[int(b)].append(int(a))
-    candidates: dict[int, tuple[np.ndarray, Futures]] = {}
-    """Each robot's options and their futures, made once (promotions go round again)."""
+    near: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    """Each robot's neighbours and r + delta to each."""
+    candidates: dict[int, tuple[np.ndarray, int]] = {}
+    """Each robot's options and the pool's row of the first one's future, made once
+    (promotions go round again)."""
 
-    def gaps_to_neighbours(i: int, mine: Futures, rows: np.ndarray, chosen: dict[int, tuple[Futures, int]]):
-        """(neighbours, len(rows)): robot i's futures `rows` of `mine` against the futures
-        chosen so far, and the braking futures of the robots still to choose, less r + delta."""
-        js = np.array(neighbours[i])
-        need = _required(state[:, :2], radii, np.full(len(js), i), js)
-        # One call per set of futures checked against (the chosen, the braking), not one per
-        # neighbour: the pairs' numbers are the same, and team50's layer takes 0.84 of the time.
-        groups: dict[int, tuple[Futures, list[int], list[int]]] = {}
-        for k, j in enumerate(neighbours[i]):
-            theirs, s = chosen.get(j, (braking, slot[j]))
-            _, ks, ss = groups.setdefault(id(theirs), (theirs, [], []))
-            ks.append(k)
-            ss.append(int(s))
-        out, r = np.empty((len(js), len(rows))), len(rows)
-        for theirs, ks, ss in groups.values():
-            gaps = checked_gaps(mine, np.tile(rows, len(ks)), theirs, np.repeat(ss, r), np.repeat(need[ks], r))
-            out[ks] = gaps.reshape(len(ks), r)
-        return out
+    def gaps_to_neighbours(i: int, rows: np.ndarray, current: np.ndarray) -> np.ndarray:
+        """(neighbours, len(rows)): robot i's futures at the pool's `rows` against each
+        neighbour's at its `current` row (the future it chose, or its braking one while it
+        is still to choose), less r + delta."""
+        if i not in near:
+            js = np.array(neighbours[i])
+            near[i] = js, _required(state[:, :2], radii, np.full(len(js), i), js)
+        js, need = near[i]
+        f, r = pool[0], len(rows)
+        return checked_gaps(f, np.tile(rows, len(js)), f, np.repeat(current[js], r), np.repeat(need, r)).reshape(
+            len(js), r
+        )
 
     def make_candidates(robots: list[int]) -> None:
         """The options and their futures of those of robots that have none yet, in one call
@@ -568,25 +576,29 @@ def keep_apart(
         made = futures(
             np.repeat(state[new], [len(o) for o in options], 0), np.concatenate(options), params, period, steps
         )
-        at = 0
+        at = len(pool[0].lo)
+        pool[0] = Futures.concatenate([pool[0], made])
         for i, o in zip(new, options, strict=True):
-            candidates[i] = (o, made.rows(at, at + len(o)))
+            candidates[i] = (o, at)
             at += len(o)
 
     while True:
-        chosen: dict[int, tuple[Futures, int]] = {k: (nominal, slot[k]) for k in neighbours if k not in conflicted}
+        current = np.full(n, -1)
+        current[involved] = m + slot[involved]
+        calm = np.array([k for k in neighbours if k not in conflicted], int)
+        current[calm] = slot[calm]
         choice: dict[int, tuple[np.ndarray, float, int]] = {}
         promote: set[int] = set()
         for i in sorted(conflicted):
             others = neighbours[i]
-            own = gaps_to_neighbours(i, nominal, np.array([slot[i]]), chosen)[:, 0]
+            own = gaps_to_neighbours(i, np.array([slot[i]]), current)[:, 0]
             if own.min() >= 0.0:  # its own input keeps apart from what the others do now
-                choice[i], chosen[i] = (u[i], float(own.min()), -1), (nominal, slot[i])
+                choice[i], current[i] = (u[i], float(own.min()), -1), slot[i]
                 continue
             if i not in candidates:
                 make_candidates(sorted(conflicted))
-            options, mine = candidates[i]
-            gaps = gaps_to_neighbours(i, mine, np.arange(len(options)), chosen)
+            options, first = candidates[i]
+            gaps = gaps_to_neighbours(i, first + np.arange(len(options)), current)
             worst = gaps.min(axis=0)
             ok = worst >= 0.0
             if obstacles and ok.any():
@@ -603,7 +615,7 @@ def keep_apart(
                 promote |= {j for j, g in zip(others, gaps[:, 1], strict=True) if g < 0.0 and j not in conflicted}
                 best = int(np.argmax(worst))
             choice[i] = (options[best], float(worst[best]), int(others[int(np.argmin(gaps[:, best]))]))
-            chosen[i] = (mine, best)
+            current[i] = first + best
         if not promote:
             break
         conflicted |= promote
