@@ -174,6 +174,18 @@ def shifted_error(state: np.ndarray, place: np.ndarray) -> np.ndarray:
     return e
 
 
+def balanced_batches(costs: list[float], n: int) -> list[list[int]]:
+    """The indices of costs in n batches of near-equal total: the costliest first, each to
+    the batch with least so far (and, of equal totals, fewest), each batch in order."""
+    loads = [(0.0, 0, b) for b in range(n)]
+    batches: list[list[int]] = [[] for _ in range(n)]
+    for k in sorted(range(len(costs)), key=lambda k: -costs[k]):
+        total, count, b = min(loads)
+        loads[b] = (total + costs[k], count + 1, b)
+        batches[b].append(k)
+    return [sorted(b) for b in batches]
+
+
 class TeamController:
     """Owns every robot's SDPs (one per vertex count, built on first use) and its gains."""
 
@@ -197,6 +209,8 @@ class TeamController:
         sample's solve, where its next starts (`RobotSdp.solve`): 0.6 of the iterations. Kept
         here, not by the solving threads or workers, so that which thread or worker solves a
         robot changes nothing."""
+        self._solve_times: dict[int, float] = {}
+        """Per robot, the time its last SDP took on the executor (to balance its batches)."""
         n = formation.n_robots
         # One thread per robot when there are at most twice as many robots as workers: the
         # solves release the GIL and share the cores, so 3 robots on 2 cores take 1.5 solve
@@ -270,15 +284,13 @@ class TeamController:
                     first.setdefault(n, k)
         results: list[SdpResult | None] = [None] * len(inputs)
         ahead = list(first.values())
-        for k, res in zip(
-            ahead, self._solve_batch([inputs[k] for k in ahead], [None] * len(ahead), weights, q_i), strict=True
-        ):
+        for k, res in zip(ahead, self._solve_batch(ahead, robots, inputs, {}, weights, q_i), strict=True):
             results[k] = res
             if res.iterate is not None:
                 donors[counts[k]] = res.iterate
         rest = [k for k in range(len(inputs)) if results[k] is None]
-        rest_starts = [donors.get(counts[k]) if starts[k] is None else starts[k] for k in rest]
-        for k, res in zip(rest, self._solve_batch([inputs[k] for k in rest], rest_starts, weights, q_i), strict=True):
+        rest_starts = {k: donors.get(counts[k]) if starts[k] is None else starts[k] for k in rest}
+        for k, res in zip(rest, self._solve_batch(rest, robots, inputs, rest_starts, weights, q_i), strict=True):
             results[k] = res
         if keep:
             for i, n, res in zip(robots, counts, results, strict=True):
@@ -289,25 +301,41 @@ class TeamController:
         return [res if res.iterate is None else replace(res, iterate=None) for res in results]
 
     def _solve_batch(
-        self, inputs: list[SdpInput], starts: list[Iterate | None], weights: Weights, q_i: float
+        self,
+        ks: list[int],
+        robots: list[int],
+        inputs: list[SdpInput],
+        starts: dict[int, Iterate | None],
+        weights: Weights,
+        q_i: float,
     ) -> list[SdpResult]:
-        """The SDPs of inputs from these warm starts, on the robots' threads or the executor."""
-        if not inputs:
+        """The SDPs of inputs[k] for k in ks (robot robots[k]'s), each from starts.get(k), on
+        the robots' threads or the executor."""
+        if not ks:
             return []
         solver = self.settings.solver
         if self._executor is None:
             # Built here, once, not by two threads at a time.
-            sdps = {n: compiled_sdp(self.b1, self.b2, n) for n in {d.vertices.shape[0] for d in inputs}}
+            sdps = {n: compiled_sdp(self.b1, self.b2, n) for n in {inputs[k].vertices.shape[0] for k in ks}}
             return self._map(
-                lambda k: sdps[inputs[k].vertices.shape[0]].solve(inputs[k], weights, q_i, solver, starts[k]),
-                range(len(inputs)),
+                lambda k: sdps[inputs[k].vertices.shape[0]].solve(inputs[k], weights, q_i, solver, starts.get(k)), ks
             )
-        parts = np.array_split(np.arange(len(inputs)), min(self.settings.workers, len(inputs)))
+        # The sample waits for the slowest batch: balanced by each robot's last solve time (the
+        # threads take the robots one at a time; halves in order left 30-55 ms of team200's
+        # sample, a median, between its two batches). Which batch solves a robot changes
+        # nothing in its result.
+        parts = balanced_batches([self._solve_times.get(robots[k], 0.0) for k in ks], self.settings.workers)
+        batches = [[ks[p] for p in part] for part in parts if part]
         work = [
-            pickle.dumps((self.b1, self.b2, [inputs[k] for k in b], weights, q_i, solver, [starts[k] for k in b]))
-            for b in parts
+            pickle.dumps((self.b1, self.b2, [inputs[k] for k in b], weights, q_i, solver, [starts.get(k) for k in b]))
+            for b in batches
         ]
-        return [res for batch in self._executor.map(solve_pickled_sdps, work) for res in pickle.loads(batch)]
+        solved: dict[int, SdpResult] = {}
+        for b, batch in zip(batches, self._executor.map(solve_pickled_sdps, work), strict=True):
+            for k, res in zip(b, pickle.loads(batch), strict=True):
+                solved[k] = res
+                self._solve_times[robots[k]] = res.solve_time
+        return [solved[k] for k in ks]
 
     def diagnose(
         self, i: int, data: SdpInput, result: SdpResult, place: np.ndarray, e3: float, weights: Weights

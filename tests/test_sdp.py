@@ -523,3 +523,20 @@ def test_a_warm_start_of_another_shape_or_outside_the_cone_changes_nothing():
         res = sdp.solve(data, Weights(), Q_I, "structured", start)
         assert res.solver == "structured"
         assert np.array_equal(res.u, cold.u) and np.array_equal(res.z, cold.z)
+
+
+def test_the_cluster_batches_share_the_cost_and_hold_every_robot_once():
+    """balanced_batches: what the cluster's batches are made of (costliest first to the least
+    loaded). On costs where the halves in order are far apart (the slow robots together),
+    the batches' totals are within the largest single cost."""
+    from sim.controller import balanced_batches
+
+    rng = np.random.default_rng(0)
+    costs = list(np.sort(rng.uniform(2e-3, 6e-3, 200)))
+    batches = balanced_batches(costs, 2)
+    assert sorted(k for b in batches for k in b) == list(range(200))
+    totals = [sum(costs[k] for k in b) for b in batches]
+    halves = [sum(costs[:100]), sum(costs[100:])]
+    assert abs(totals[0] - totals[1]) <= max(costs) < abs(halves[0] - halves[1])
+    assert balanced_batches([0.0] * 5, 2) == [[0, 2, 4], [1, 3]]  # no times yet: in turn
+    assert balanced_batches([1.0], 3) == [[0], [], []]
