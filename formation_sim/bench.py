@@ -282,7 +282,6 @@ def run_cluster_bench(quick: bool = False) -> Iterator[str]:
     from distributed import Client, LocalCluster
 
     from formation_sim.cluster import ClusterExecutor
-    from formation_sim.quiet import prepare_solvers
 
     duration = 3.0 if quick else 10.0
     yield (
@@ -293,14 +292,14 @@ def run_cluster_bench(quick: bool = False) -> Iterator[str]:
         LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
         Client(cluster) as client,
     ):
-        client.run(prepare_solvers)  # as `run --scheduler` does: one BLAS thread on the workers
+        executor = ClusterExecutor(client)  # as `run --scheduler` makes it
         for n in (50, 200):
             for solver in SOLVERS:
                 scenario = team_scenario(n)
                 scenario = replace(scenario, controller=replace(scenario.controller, solver=solver))
                 rtf_local, local = _loop(scenario, duration)
                 remote_sc = replace(scenario, controller=replace(scenario.controller, workers=2))
-                with Simulation(remote_sc, executor=ClusterExecutor(client)) as sim:
+                with Simulation(remote_sc, executor=executor) as sim:
                     start = time.perf_counter()
                     sim.run(duration)
                     rtf_remote = sim.t / (time.perf_counter() - start)

@@ -62,10 +62,9 @@ def _cluster(scenario: Scenario, address: str, stack: contextlib.ExitStack) -> t
         raise UsageError(f"--scheduler {address}: cannot reach a Dask scheduler there ({exc})") from exc
     if not client.nthreads():
         raise UsageError(f"--scheduler {address}: the cluster has no workers to solve the SDPs")
-    client.run(prepare_solvers)  # the workers solve the SDPs: one BLAS thread there too
-    threads = sum(client.nthreads().values())
-    controller = replace(scenario.controller, workers=threads)
-    return replace(scenario, controller=controller), ClusterExecutor(client)
+    executor = ClusterExecutor(client)
+    controller = replace(scenario.controller, workers=sum(client.nthreads().values()))
+    return replace(scenario, controller=controller), executor
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -15,6 +15,18 @@ from typing import Any
 
 from distributed import Client
 
+from formation_sim.quiet import prepare_solvers
+
+
+def prepare_workers() -> None:
+    """On a worker, before its first SDP: the process set up as every process of the edge
+    is, and the structured solver's kernel loaded (0.3-0.45 s from numba's cache, a
+    minute's compile without it), so that the first sample does not wait for it."""
+    from sim import structured_sdp
+
+    prepare_solvers()
+    structured_sdp.warm()
+
 
 class Caller:
     """What lives on a worker: runs calls of a function on as many threads as the worker has
@@ -37,6 +49,8 @@ class ClusterExecutor(Executor):
     makes them again on the workers there are, once, and goes again."""
 
     def __init__(self, client: Client) -> None:
+        """Sets up the cluster's workers (`prepare_workers`) and places the actors."""
+        client.run(prepare_workers)
         self._client = client
         self._actors: list[Any] = []
         self._slots: list[int] = []
