@@ -449,6 +449,18 @@ def test_random_setup_56_arrives():
     assert outcome.arrived, outcome
 
 
+def random_futures(rng: np.random.Generator, most: int, spread: float):
+    """2..most robots anywhere within +-spread m, any heading, speed and torques: how many
+    and their futures (a period of 0.5 s)."""
+    params = RobotParams()
+    n = int(rng.integers(2, most + 1))
+    state = np.zeros((n, 5))
+    state[:, :2] = rng.uniform(-spread, spread, (n, 2))
+    state[:, 2:5] = rng.uniform([-np.pi, 0.0, -0.5], [np.pi, 1.2, 0.5], (n, 3))
+    u = rng.uniform(-1, 1, (n, 2)) * params.u_max_array
+    return n, futures(state, u, params, 0.5, horizon_steps(state, params, 0.5))
+
+
 def test_the_least_gaps_are_the_segment_distances_of_every_pair_of_pieces_to_the_bit():
     """least_gaps in loops (numba) against the same bound in numpy, written out here: the
     origin's distance from each segment of the futures' offset, less both bounds, least over
@@ -456,14 +468,8 @@ def test_the_least_gaps_are_the_segment_distances_of_every_pair_of_pieces_to_the
     from sim.obstacles import point_segment_distance
 
     rng = np.random.default_rng(3)
-    params = RobotParams()
     for _ in range(100):
-        n = int(rng.integers(2, 9))
-        state = np.zeros((n, 5))
-        state[:, :2] = rng.uniform(-3, 3, (n, 2))
-        state[:, 2:5] = rng.uniform([-np.pi, 0.0, -0.5], [np.pi, 1.2, 0.5], (n, 3))
-        u = rng.uniform(-1, 1, (n, 2)) * params.u_max_array
-        f = futures(state, u, params, 0.5, horizon_steps(state, params, 0.5))
+        n, f = random_futures(rng, 8, 3.0)
         ia, ib = rng.integers(0, n, 20), rng.integers(0, n, 20)
         offset = f.points[:, ia, :, None] - f.points[:, ib, None, :]
         centre = point_segment_distance(np.zeros(2), offset[:-1], offset[1:])
@@ -476,14 +482,8 @@ def test_the_checked_gaps_are_the_boxes_bound_or_the_least_gaps_to_the_bit():
     largest bounds less need where that is not negative, least_gaps less need where it is.
     To the bit, so that the layer's choices are those it made when it was numpy."""
     rng = np.random.default_rng(4)
-    params = RobotParams()
     for _ in range(50):
-        n = int(rng.integers(2, 12))
-        state = np.zeros((n, 5))
-        state[:, :2] = rng.uniform(-6, 6, (n, 2))
-        state[:, 2:5] = rng.uniform([-np.pi, 0.0, -0.5], [np.pi, 1.2, 0.5], (n, 3))
-        u = rng.uniform(-1, 1, (n, 2)) * params.u_max_array
-        f = futures(state, u, params, 0.5, horizon_steps(state, params, 0.5))
+        n, f = random_futures(rng, 11, 6.0)
         ia, ib = rng.integers(0, n, 30), rng.integers(0, n, 30)
         need = rng.uniform(0.2, 1.0, 30)
         apart = np.maximum(np.maximum(f.lo[ib] - f.hi[ia], f.lo[ia] - f.hi[ib]), 0.0)
