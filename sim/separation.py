@@ -251,11 +251,10 @@ def _checked_gaps(a_points, a_eps, a_lo, a_hi, a_eps_max, ia, b_points, b_eps, b
 
 
 def warm() -> None:
-    """Compile `_least_gaps` and `_checked_gaps` (a few seconds, once) or load them from
-    numba's cache."""
+    """Compile `_checked_gaps`, the layer's kernel (a few seconds, once), or load it from
+    numba's cache (`least_gaps` alone is the tests' and compiles when first called)."""
     f = Futures(np.zeros((2, 1, PIECES, 2)), np.zeros((2, 1, PIECES)))
     one = np.zeros(1, np.int64)
-    least_gaps(f, one, f, one)
     checked_gaps(f, one, f, one, np.zeros(1))
 
 
@@ -539,7 +538,7 @@ def keep_apart(
         state[involved], braking_torques(state[involved], params.beta_nominal, period, u_max), params, period, steps
     )
     m = len(involved)
-    pool = [Futures.concatenate([nominal, braking])]
+    pool = Futures.concatenate([nominal, braking])
     """Every future made, in one: a robot's nominal one at its slot, its braking one at m +
     its slot, then the options' (`make_candidates`); one `checked_gaps` call a robot checks
     its futures against its neighbours' current ones, wherever they are (a call per kind of
@@ -562,10 +561,9 @@ def keep_apart(
             js = np.array(neighbours[i])
             near[i] = js, _required(state[:, :2], radii, np.full(len(js), i), js)
         js, need = near[i]
-        f, r = pool[0], len(rows)
-        return checked_gaps(f, np.tile(rows, len(js)), f, np.repeat(current[js], r), np.repeat(need, r)).reshape(
-            len(js), r
-        )
+        r = len(rows)
+        gaps = checked_gaps(pool, np.tile(rows, len(js)), pool, np.repeat(current[js], r), np.repeat(need, r))
+        return gaps.reshape(len(js), r)
 
     def make_candidates(robots: list[int]) -> None:
         """The options and their futures of those of robots that have none yet, in one call
@@ -576,8 +574,9 @@ def keep_apart(
         made = futures(
             np.repeat(state[new], [len(o) for o in options], 0), np.concatenate(options), params, period, steps
         )
-        at = len(pool[0].lo)
-        pool[0] = Futures.concatenate([pool[0], made])
+        nonlocal pool
+        at = len(pool.lo)
+        pool = Futures.concatenate([pool, made])
         for i, o in zip(new, options, strict=True):
             candidates[i] = (o, at)
             at += len(o)
